@@ -1,0 +1,727 @@
+//! The design stage: turn a target into the spectrum and moments the later stages aim
+//! for, and check whether any formation can have them.
+//!
+//! Every condition checked here is *necessary*: a formation under the target's model and
+//! constraints must satisfy it. The derivations are in `docs/realizability.md`. A failed
+//! condition proves the target unrealizable; passing them all proves nothing, which is why
+//! the verdict is then `unknown` until a certificate formation is found (the target's own
+//! formation, or one found by the offline optimizer).
+
+use nalgebra::DMatrix;
+use serde::Serialize;
+
+use crate::network::{Formation, Metric};
+use crate::spectrum::{self, moments, moments_to_eigenvalues, nearest_real_spectrum};
+use crate::target::{Constraints, Spec, Target};
+
+/// Relative floor for comparisons of exactly given numbers: what floating point can
+/// resolve in an eigendecomposition of a small matrix, with room to spare.
+const NUMERICAL: f64 = 1e-9;
+
+/// How precisely the target's numbers are known.
+///
+/// ```
+/// use spectral_design::design::Precision;
+/// let p = Precision::infer(&[-0.51, 0.05, 1.7]);
+/// assert_eq!(p.decimals, Some(2));
+/// assert_eq!(p.delta, 0.01);
+/// assert_eq!(Precision::infer(&[std::f64::consts::PI]).decimals, None);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Precision {
+    /// Decimal places the values are written to, if they look rounded (at most 6).
+    pub decimals: Option<u32>,
+    /// Uncertainty of each value: `10^-decimals` (covers both rounding and the paper's
+    /// truncation), or 0 for values given to full precision.
+    pub delta: f64,
+}
+
+impl Precision {
+    /// Values given to full precision.
+    pub const EXACT: Precision = Precision {
+        decimals: None,
+        delta: 0.0,
+    };
+
+    /// The fewest decimals (up to 6) that write every value exactly.
+    pub fn infer(values: &[f64]) -> Precision {
+        let decimals_of = |x: f64| {
+            (0..=6u32).find(|&d| {
+                let scaled = x * 10f64.powi(d as i32);
+                (scaled - scaled.round()).abs() <= 1e-8 * scaled.abs().max(1.0)
+            })
+        };
+        let mut worst = 0;
+        for &v in values {
+            match decimals_of(v) {
+                Some(d) => worst = worst.max(d),
+                None => return Precision::EXACT,
+            }
+        }
+        Precision {
+            decimals: Some(worst),
+            delta: 10f64.powi(-(worst as i32)),
+        }
+    }
+
+    /// A sentence for the report.
+    pub fn explanation(&self, what: &str) -> String {
+        match self.decimals {
+            Some(d) => format!(
+                "the {what} are written to {d} decimal place(s), so each is taken as known to \
+                 ±{:e} (rounded or truncated, as the paper prints them); every condition \
+                 allows that uncertainty, propagated to the moments",
+                self.delta
+            ),
+            None => format!(
+                "the {what} are given to full precision; conditions allow only a relative \
+                 numerical tolerance of {NUMERICAL:e}"
+            ),
+        }
+    }
+}
+
+/// The spectrum and moments a target asks for, resolved from whichever form it was given
+/// in.
+#[derive(Debug, Clone, Serialize)]
+pub struct TargetSpectrum {
+    /// Eigenvalues, ascending; `None` for a truncated-moment target.
+    pub eigenvalues: Option<Vec<f64>>,
+    /// Moments `m_1..m_n` (or `m_1..m_s` for a truncated-moment target).
+    pub moments: Vec<f64>,
+    /// How precisely the given numbers are known.
+    pub precision: Precision,
+    /// Uncertainty of each moment, `moments_tolerance[k-1]` for `m_k`.
+    pub moments_tolerance: Vec<f64>,
+    /// How the eigenvalues were obtained, when not given directly.
+    pub note: Option<String>,
+    /// Why no real spectrum could be found, for full-moment targets.
+    pub failure: Option<String>,
+}
+
+impl TargetSpectrum {
+    /// Resolve a target. For a formation, the spectrum of its adjacency matrix; for
+    /// eigenvalues, the values themselves; for the full moments, the inverse map (Newton's
+    /// identities and the characteristic roots), falling back to the nearest real
+    /// spectrum within the rounding tolerance.
+    ///
+    /// ```
+    /// use spectral_design::{design::TargetSpectrum, Target};
+    /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
+    ///     "moments": [0, 0.25], "n": 2}"#).unwrap();
+    /// let s = TargetSpectrum::of(&t);
+    /// let l = s.eigenvalues.unwrap();
+    /// assert!((l[0] + 0.5).abs() < 1e-9 && (l[1] - 0.5).abs() < 1e-9);
+    /// ```
+    pub fn of(target: &Target) -> TargetSpectrum {
+        let n = target.n;
+        match &target.spec {
+            Spec::Formation(f) => {
+                let l = spectrum::eigenvalues(&target.model.adjacency(f.coords()));
+                Self::from_eigenvalues(l, Precision::EXACT, None)
+            }
+            Spec::Eigenvalues(l) => Self::from_eigenvalues(l.clone(), Precision::infer(l), None),
+            Spec::Moments(m) => {
+                let precision = Precision::infer(m);
+                let tol: Vec<f64> = m
+                    .iter()
+                    .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
+                    .collect();
+                let mut out = TargetSpectrum {
+                    eigenvalues: None,
+                    moments: m.clone(),
+                    precision,
+                    moments_tolerance: tol.clone(),
+                    note: None,
+                    failure: None,
+                };
+                if m.len() < n {
+                    return out;
+                }
+                match moments_to_eigenvalues(m) {
+                    Ok(l) => {
+                        out.note = Some(
+                            "eigenvalues from the moments by Newton's identities and the roots \
+                             of the characteristic polynomial"
+                                .into(),
+                        );
+                        out.eigenvalues = Some(l);
+                    }
+                    Err(e) => {
+                        let (l, worst) = nearest_real_spectrum(m, &tol);
+                        if precision.decimals.is_some() && worst <= 1.0 {
+                            out.note = Some(format!(
+                                "the rounded moments have no exactly real spectrum ({e}); the \
+                                 nearest real spectrum matches every moment within its \
+                                 rounding (worst {worst:.2} of the tolerance) and is used"
+                            ));
+                            out.eigenvalues = Some(l);
+                        } else {
+                            out.failure = Some(format!(
+                                "{e}; the nearest real spectrum misses a moment by {worst:.3e} \
+                                 times its tolerance"
+                            ));
+                        }
+                    }
+                }
+                out
+            }
+        }
+    }
+
+    fn from_eigenvalues(
+        mut l: Vec<f64>,
+        precision: Precision,
+        note: Option<String>,
+    ) -> TargetSpectrum {
+        l.sort_by(f64::total_cmp);
+        let n = l.len();
+        let m = moments(&l, n);
+        let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs())) + precision.delta;
+        // |d m_k / d λ_i| ≤ (k/n) ρ^{k-1}, summed over n values each off by ≤ δ.
+        let tol = (1..=n)
+            .map(|k| {
+                k as f64 * rho.powi(k as i32 - 1) * precision.delta
+                    + NUMERICAL * (1.0 + rho.powi(k as i32))
+            })
+            .collect();
+        TargetSpectrum {
+            eigenvalues: Some(l),
+            moments: m,
+            precision,
+            moments_tolerance: tol,
+            note,
+            failure: None,
+        }
+    }
+}
+
+/// The outcome of the realizability check.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Verdict {
+    /// A formation with this spectrum that meets the constraints is known.
+    Realizable,
+    /// Some necessary condition fails.
+    Unrealizable,
+    /// Every necessary condition passes; only a certificate can settle it.
+    Unknown,
+}
+
+impl Verdict {
+    /// `"realizable"`, `"unrealizable"` or `"unknown"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Verdict::Realizable => "realizable",
+            Verdict::Unrealizable => "unrealizable",
+            Verdict::Unknown => "unknown",
+        }
+    }
+}
+
+/// One necessary condition and how it came out.
+#[derive(Debug, Clone, Serialize)]
+pub struct Condition {
+    /// Short name.
+    pub name: String,
+    /// Whether it holds within the tolerance.
+    pub passed: bool,
+    /// How far inside (positive) or outside (negative) the bound the target lies, before
+    /// the tolerance is applied.
+    pub margin: f64,
+    /// The uncertainty allowed.
+    pub tolerance: f64,
+    /// The numbers behind the verdict.
+    pub detail: String,
+}
+
+impl Condition {
+    fn new(name: &str, margin: f64, tolerance: f64, detail: String) -> Condition {
+        Condition {
+            name: name.to_string(),
+            passed: margin >= -tolerance,
+            margin,
+            tolerance,
+            detail,
+        }
+    }
+}
+
+/// The realizability report.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckReport {
+    /// Target name.
+    pub target: String,
+    /// Number of robots.
+    pub n: usize,
+    /// The verdict.
+    pub verdict: Verdict,
+    /// Every condition checked, in order.
+    pub checks: Vec<Condition>,
+    /// Eigenvalues, ascending; `None` for a truncated-moment target.
+    pub eigenvalues: Option<Vec<f64>>,
+    /// Moments `m_1..`.
+    pub moments: Vec<f64>,
+    /// How the tolerances were chosen.
+    pub precision: String,
+    /// Further remarks (how eigenvalues were recovered, what settles `unknown`).
+    pub notes: Vec<String>,
+}
+
+/// `μ_k = tr((J − I)^k)/n` for the complete graph with unit weights: the spectrum is
+/// `{n − 1, −1 (n − 1 times)}`.
+fn complete_graph_moment(n: usize, k: usize) -> f64 {
+    let n1 = (n - 1) as f64;
+    let sign = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
+    (n1.powi(k as i32) + n1 * sign) / n as f64
+}
+
+/// Run every necessary condition on a target and give the verdict.
+///
+/// ```
+/// use spectral_design::{design::{check, Verdict}, Target};
+/// // λ_min = -1.2 breaks positive-definiteness of I + A.
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
+///     "eigenvalues": [-1.2, 0.1, 1.1]}"#).unwrap();
+/// let r = check(&t);
+/// assert_eq!(r.verdict, Verdict::Unrealizable);
+/// assert!(r.checks.iter().any(|c| c.name == "I + A positive definite" && !c.passed));
+/// ```
+pub fn check(target: &Target) -> CheckReport {
+    let resolved = TargetSpectrum::of(target);
+    check_spectrum(target, &resolved)
+}
+
+/// [`check`] with the target's spectrum already resolved.
+pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
+    let n = target.n;
+    let delta = ts.precision.delta;
+    let mut checks = Vec::new();
+    let mut notes: Vec<String> = ts.note.iter().cloned().collect();
+
+    let what = match target.spec {
+        Spec::Formation(_) => "eigenvalues (computed from the formation)",
+        Spec::Eigenvalues(_) => "eigenvalues",
+        Spec::Moments(_) => "moments",
+    };
+
+    match (&ts.eigenvalues, &ts.failure) {
+        (_, Some(why)) => checks.push(Condition {
+            name: "real spectrum".into(),
+            passed: false,
+            margin: f64::NAN,
+            tolerance: delta,
+            detail: why.clone(),
+        }),
+        (Some(l), None) => {
+            let finite = l.len() == n && l.iter().all(|v| v.is_finite());
+            checks.push(Condition {
+                name: "n finite real values".into(),
+                passed: finite,
+                margin: if finite { 0.0 } else { -1.0 },
+                tolerance: 0.0,
+                detail: format!("{} values for n = {n}", l.len()),
+            });
+            spectrum_conditions(l, n, delta, &mut checks);
+        }
+        (None, None) => {}
+    }
+    moment_conditions(target, ts, &mut checks);
+    constraint_conditions(target, ts, &mut checks);
+
+    let mut verdict = if checks.iter().all(|c| c.passed) {
+        Verdict::Unknown
+    } else {
+        Verdict::Unrealizable
+    };
+    if let Spec::Formation(f) = &target.spec {
+        let violation = target.constraints.violation(f, target.model.metric);
+        let ok = violation <= 1e-12;
+        checks.push(Condition::new(
+            "certificate formation meets the constraints",
+            0.0 - violation,
+            1e-12,
+            if ok {
+                "the target formation itself has this spectrum and meets spacing and workspace"
+                    .into()
+            } else {
+                format!("the target formation violates its constraints by {violation:.3e}")
+            },
+        ));
+        if ok && verdict == Verdict::Unknown {
+            verdict = Verdict::Realizable;
+        }
+    }
+    if verdict == Verdict::Unknown {
+        notes.push(
+            "every necessary condition holds; `spectral-design optimize` searches for a \
+             certificate formation"
+                .into(),
+        );
+    }
+    CheckReport {
+        target: target.display_name(),
+        n,
+        verdict,
+        checks,
+        eigenvalues: ts.eigenvalues.clone(),
+        moments: ts.moments.clone(),
+        precision: ts.precision.explanation(what),
+        notes,
+    }
+}
+
+/// Conditions on a full, real spectrum `l` (ascending).
+fn spectrum_conditions(l: &[f64], n: usize, delta: f64, checks: &mut Vec<Condition>) {
+    let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let num = NUMERICAL * (1.0 + rho);
+    let lmax = l[n - 1];
+    let sum: f64 = l.iter().sum();
+    checks.push(Condition::new(
+        "trace zero",
+        0.0 - (sum / n as f64).abs(),
+        delta + num,
+        format!("m_1 = Σλ/n = {:.3e} (a_ii = 0)", sum / n as f64),
+    ));
+    if n == 2 {
+        checks.push(Condition::new(
+            "Perron–Frobenius (n = 2)",
+            -(l[0] + l[1]).abs(),
+            2.0 * delta + num,
+            format!(
+                "n = 2 forces the spectrum {{−a, a}}: λ_1 + λ_2 = {:.3e}",
+                l[0] + l[1]
+            ),
+        ));
+    } else {
+        let second = l[..n - 1].iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        checks.push(Condition::new(
+            "Perron–Frobenius",
+            lmax - second - num,
+            2.0 * delta,
+            format!(
+                "λ_max = {lmax:.6} must be simple and exceed every other |λ_i| (largest {second:.6}), since A² > 0"
+            ),
+        ));
+    }
+    checks.push(Condition::new(
+        "I + A positive definite",
+        l[0] + 1.0 - num,
+        delta,
+        format!(
+            "exp(−c‖·‖) is a positive-definite kernel, so λ_min = {:.6} > −1",
+            l[0]
+        ),
+    ));
+    checks.push(Condition::new(
+        "entries below 1: λ_max",
+        (n - 1) as f64 - lmax - num,
+        delta,
+        format!("0 < a_ij < 1 gives λ_max = {lmax:.6} < n − 1 = {}", n - 1),
+    ));
+}
+
+/// Conditions on the moments: positivity and the bound `m_2 < n − 1` from `a_ij < 1`, and
+/// for a truncated-moment target the Hankel conditions on the moment sequence.
+fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Condition>) {
+    let n = target.n;
+    let m = &ts.moments;
+    let tol = &ts.moments_tolerance;
+    if matches!(target.spec, Spec::Moments(_)) {
+        checks.push(Condition::new(
+            "trace zero",
+            0.0 - m[0].abs(),
+            tol[0],
+            format!("m_1 = {:.3e} (a_ii = 0)", m[0]),
+        ));
+    }
+    if m.len() >= 2 {
+        checks.push(Condition::new(
+            "entries below 1: m_2",
+            (n - 1) as f64 - m[1],
+            tol[1],
+            format!(
+                "m_2 = (2/n)Σ_{{i<j}} a_ij² = {:.6} < n − 1 = {}",
+                m[1],
+                n - 1
+            ),
+        ));
+    }
+    // Closed walks of length k ≥ 2 have positive weight; for n = 2 only even k exist.
+    let mut worst = (f64::INFINITY, 0usize, 0.0);
+    for k in 2..=m.len() {
+        let (margin, t) = if n == 2 && k % 2 == 1 {
+            (-m[k - 1].abs(), tol[k - 1])
+        } else {
+            (m[k - 1], tol[k - 1])
+        };
+        if margin + t < worst.0 + worst.2 {
+            worst = (margin, k, t);
+        }
+    }
+    if worst.1 > 0 {
+        let k = worst.1;
+        let detail = if n == 2 {
+            format!(
+                "n = 2: even moments > 0, odd moments = 0 (tightest m_{k} = {:.6})",
+                m[k - 1]
+            )
+        } else {
+            format!(
+                "A has positive entries, so every m_k > 0 for k ≥ 2 (smallest m_{k} = {:.6})",
+                m[k - 1]
+            )
+        };
+        checks.push(Condition::new(
+            "closed walks positive",
+            worst.0,
+            worst.2,
+            detail,
+        ));
+    }
+    if matches!(target.spec, Spec::Moments(_)) {
+        hankel_conditions(n, m, tol, checks);
+    }
+}
+
+/// Positive semidefiniteness of the Hankel moment matrix of the spectral measure
+/// `(1/n)Σδ_λi`, and of its localizing matrices for the support `(−1, n − 1)`.
+/// The tolerance is Weyl's bound: a perturbation `E` of the entries moves the smallest
+/// eigenvalue by at most `‖E‖_F`.
+fn hankel_conditions(n: usize, m: &[f64], tol: &[f64], checks: &mut Vec<Condition>) {
+    let s = m.len();
+    // mu[k] = m_k with m_0 = 1, dmu[k] its uncertainty.
+    let mu: Vec<f64> = std::iter::once(1.0).chain(m.iter().copied()).collect();
+    let dmu: Vec<f64> = std::iter::once(0.0).chain(tol.iter().copied()).collect();
+    let n1 = (n - 1) as f64;
+    let mut test = |name: &str, size: usize, entry: &dyn Fn(usize) -> (f64, f64), what: &str| {
+        if size == 0 {
+            return;
+        }
+        let mut h = DMatrix::zeros(size, size);
+        let mut err = 0.0;
+        for i in 0..size {
+            for j in 0..size {
+                let (v, e) = entry(i + j);
+                h[(i, j)] = v;
+                err += e * e;
+            }
+        }
+        let min = spectrum::eigenvalues(&h)[0];
+        let scale = h.amax();
+        checks.push(Condition::new(
+            name,
+            min,
+            err.sqrt() + NUMERICAL * (1.0 + scale),
+            format!("smallest eigenvalue of the {size}×{size} {what} is {min:.3e}"),
+        ));
+    };
+    test(
+        "Hankel moment matrix PSD",
+        s / 2 + 1,
+        &|k| (mu[k], dmu[k]),
+        "Hankel matrix [m_(i+j)]",
+    );
+    test(
+        "localizing matrix for λ > −1",
+        s.div_ceil(2),
+        &|k| (mu[k + 1] + mu[k], dmu[k + 1] + dmu[k]),
+        "matrix [m_(i+j+1) + m_(i+j)]",
+    );
+    test(
+        "localizing matrix for λ < n − 1",
+        s.div_ceil(2),
+        &|k| (n1 * mu[k] - mu[k + 1], n1 * dmu[k] + dmu[k + 1]),
+        "matrix [(n−1) m_(i+j) − m_(i+j+1)]",
+    );
+}
+
+/// Bounds from the spacing (every `a_ij ≤ e^{−cr}`) and the workspace (every
+/// `a_ij ≥ e^{−cD}`, `D` the box's diameter), and whether the spacing fits in the box.
+fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Condition>) {
+    let n = target.n;
+    let c = target.model.c;
+    let Constraints { spacing, workspace } = &target.constraints;
+    let m = &ts.moments;
+    let tol = &ts.moments_tolerance;
+    let delta = ts.precision.delta;
+    let lmax = ts.eigenvalues.as_ref().map(|l| l[n - 1]);
+    // Entrywise 0 ≤ B ≤ A implies B^k ≤ A^k entrywise, so bounds on the entries bound
+    // every moment through the complete graph's moments μ_k.
+    let mut bound = |name: &str, q: f64, upper: bool, why: String| {
+        let sign = if upper { 1.0 } else { -1.0 };
+        let mut worst = (f64::INFINITY, String::new(), 0.0);
+        if let Some(lmax) = lmax {
+            let b = (n - 1) as f64 * q;
+            let margin = sign * (b - lmax);
+            let t = delta + NUMERICAL * (1.0 + b);
+            worst = (
+                margin,
+                format!("λ_max = {lmax:.6} vs (n−1)·{q:.4} = {b:.6}"),
+                t,
+            );
+        }
+        for k in 2..=m.len() {
+            let b = q.powi(k as i32) * complete_graph_moment(n, k);
+            let margin = sign * (b - m[k - 1]);
+            let t = tol[k - 1];
+            // Compare relative to each bound's size, so no single moment dominates.
+            if (margin + t) / (1.0 + b) < (worst.0 + worst.2) / (1.0 + worst.0.abs()) {
+                worst = (
+                    margin,
+                    format!("m_{k} = {:.6} vs bound {b:.6}", m[k - 1]),
+                    t,
+                );
+            }
+        }
+        checks.push(Condition::new(
+            name,
+            worst.0,
+            worst.2,
+            format!("{why}; tightest: {}", worst.1),
+        ));
+    };
+    if *spacing > 0.0 {
+        let q = (-c * spacing).exp();
+        bound(
+            "spacing upper bounds",
+            q,
+            true,
+            format!("spacing r = {spacing} gives a_ij ≤ e^(−cr) = {q:.6}"),
+        );
+    }
+    if let Some(w) = workspace {
+        let diameter = w.diameter(target.model.metric);
+        let p = (-c * diameter).exp();
+        bound(
+            "workspace lower bounds",
+            p,
+            false,
+            format!("workspace diameter D = {diameter:.4} gives a_ij ≥ e^(−cD) = {p:.6}"),
+        );
+        if *spacing > 0.0 {
+            checks.push(packing_condition(
+                n,
+                *spacing,
+                &w.sides(),
+                target.model.metric,
+            ));
+        }
+    }
+}
+
+/// Whether `n` robots at mutual distance ≥ `r` fit in a box with the given sides: the
+/// balls of radius `r/2` around them are disjoint and lie in the box grown by `r/2` on
+/// every side, so `n · vol(B_{r/2}) ≤ Π (L_i + r)`; and no two fit if `r` exceeds the
+/// diameter. In one dimension this is exact: `(n − 1) r ≤ L`.
+pub fn packing_condition(n: usize, r: f64, sides: &[f64], metric: Metric) -> Condition {
+    let d = sides.len();
+    let rho = r / 2.0;
+    let ball = match (metric, d) {
+        (_, 1) => 2.0 * rho,
+        (Metric::L1, 2) => 2.0 * rho * rho,
+        (Metric::L1, _) => 8.0 * rho.powi(3) / 6.0,
+        (Metric::L2, 2) => std::f64::consts::PI * rho * rho,
+        (Metric::L2, _) => 4.0 / 3.0 * std::f64::consts::PI * rho.powi(3),
+    };
+    let room: f64 = sides.iter().map(|s| s + r).product();
+    let needed = n as f64 * ball;
+    let diameter = metric.distance(&vec![0.0; d], sides);
+    let margin = (room - needed).min(diameter - r);
+    Condition::new(
+        "spacing fits in workspace",
+        margin,
+        1e-12 * room,
+        format!(
+            "{n} disjoint balls of radius r/2 need volume {needed:.4}; the grown box has {room:.4}; box diameter {diameter:.4} vs r = {r}"
+        ),
+    )
+}
+
+/// A realizability certificate check for a formation against a target: its spectrum,
+/// the largest eigenvalue error and the worst constraint violation. Used by the
+/// optimizer to upgrade an `unknown` verdict.
+///
+/// ```
+/// use spectral_design::{design::certify, Target, target::Spec};
+/// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l1",
+///     "formation": [[0], [1], [3]]}"#).unwrap();
+/// let Spec::Formation(f) = &t.spec else { unreachable!() };
+/// let (err, violation) = certify(&t, &spectral_design::design::TargetSpectrum::of(&t), f);
+/// assert!(err < 1e-12 && violation == 0.0);
+/// ```
+pub fn certify(target: &Target, ts: &TargetSpectrum, f: &Formation) -> (f64, f64) {
+    let got = spectrum::eigenvalues(&target.model.adjacency(f.coords()));
+    let err = match &ts.eigenvalues {
+        Some(l) => got
+            .iter()
+            .zip(l)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max),
+        None => {
+            let mm = moments(&got, ts.moments.len());
+            mm.iter()
+                .zip(&ts.moments)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        }
+    };
+    (err, target.constraints.violation(f, target.model.metric))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn target(json: &str) -> Target {
+        Target::from_json(json).unwrap()
+    }
+
+    #[test]
+    fn complete_graph_moments_match_its_spectrum() {
+        for n in 2..6 {
+            let mut l = vec![-1.0; n - 1];
+            l.push((n - 1) as f64);
+            let m = moments(&l, 6);
+            for k in 1..=6 {
+                assert!((m[k - 1] - complete_graph_moment(n, k)).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn paper_printed_spectra_pass() {
+        for json in [
+            r#"{"dim": 2, "c": 1, "metric": "l2",
+                "eigenvalues": [-0.51, -0.47, -0.40, -0.40, 0.05, 0.05, 1.70]}"#,
+            r#"{"dim": 2, "c": 1, "metric": "l2", "eigenvalues":
+                [-0.89, -0.85, -0.84, -0.79, -0.77, -0.68, -0.61, 0.02, 0.27, 5.16]}"#,
+            r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7,
+                "moments": [0, 0.53, 0.64, 1.22, 2.02, 3.47, 5.90]}"#,
+            r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7, "moments": [0, 0.53, 0.64, 1.22]}"#,
+        ] {
+            let r = check(&target(json));
+            assert_eq!(r.verdict, Verdict::Unknown, "{json}: {:#?}", r.checks);
+        }
+    }
+
+    #[test]
+    fn moment_targets_break_hankel() {
+        // m_2 < m_1² + ... : m_4 < m_2² violates the Hankel condition.
+        let r = check(&target(
+            r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7, "moments": [0, 0.5, 0.1234, 0.2012]}"#,
+        ));
+        assert_eq!(r.verdict, Verdict::Unrealizable);
+        assert!(
+            r.checks
+                .iter()
+                .any(|c| c.name == "Hankel moment matrix PSD" && !c.passed)
+        );
+    }
+
+    #[test]
+    fn packing_is_exact_in_one_dimension() {
+        assert!(packing_condition(3, 1.0, &[2.0], Metric::L2).passed);
+        assert!(!packing_condition(4, 1.0, &[2.0], Metric::L2).passed);
+    }
+}

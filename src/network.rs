@@ -1,0 +1,319 @@
+//! The position-dependent network of the paper: robots, their formation, and the
+//! weighted adjacency matrix `a_ij = exp(-c‖x_i − x_j‖)`.
+//!
+//! Everything that depends on *how* positions become edge weights lives here, so that
+//! the costs, the controller and the optimizer share one chain rule
+//! ([`NetworkModel::pull_back`]).
+
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
+
+use crate::error::ModelError;
+
+/// The distance used in the edge weights.
+///
+/// The paper's theory uses ℓ1 (its convexity argument needs it); its simulations use ℓ2.
+///
+/// ```
+/// use spectral_design::Metric;
+/// assert_eq!(Metric::L2.distance(&[0.0, 0.0], &[3.0, 4.0]), 5.0);
+/// assert_eq!(Metric::L1.distance(&[0.0, 0.0], &[3.0, 4.0]), 7.0);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Metric {
+    /// Manhattan distance, Σ_r |x_r − y_r|.
+    L1,
+    /// Euclidean distance.
+    L2,
+}
+
+impl Metric {
+    /// The distance between two points of equal dimension.
+    ///
+    /// ```
+    /// # use spectral_design::Metric;
+    /// assert_eq!(Metric::L1.distance(&[1.0], &[-1.0]), 2.0);
+    /// ```
+    pub fn distance(self, a: &[f64], b: &[f64]) -> f64 {
+        match self {
+            Metric::L1 => a.iter().zip(b).map(|(p, q)| (p - q).abs()).sum(),
+            Metric::L2 => a
+                .iter()
+                .zip(b)
+                .map(|(p, q)| (p - q) * (p - q))
+                .sum::<f64>()
+                .sqrt(),
+        }
+    }
+
+    /// The name used in target files, `"l1"` or `"l2"`.
+    ///
+    /// ```
+    /// # use spectral_design::Metric;
+    /// assert_eq!(Metric::L2.name(), "l2");
+    /// ```
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::L1 => "l1",
+            Metric::L2 => "l2",
+        }
+    }
+}
+
+/// The communication model: dimension `d`, decay constant `c` and metric.
+///
+/// ```
+/// use spectral_design::{Metric, NetworkModel};
+/// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+/// assert!(NetworkModel::new(4, 1.0, Metric::L2).is_err());
+/// assert!(NetworkModel::new(2, 0.0, Metric::L2).is_err());
+/// # let _ = model;
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NetworkModel {
+    /// Dimension of the workspace, 1 to 3.
+    pub dim: usize,
+    /// Decay constant `c > 0` of the edge weights.
+    pub c: f64,
+    /// The distance in the edge weights.
+    pub metric: Metric,
+}
+
+impl NetworkModel {
+    /// A validated model: `1 ≤ dim ≤ 3`, `c` finite and positive.
+    pub fn new(dim: usize, c: f64, metric: Metric) -> Result<Self, ModelError> {
+        if !(1..=3).contains(&dim) {
+            return Err(ModelError::Dimension(dim));
+        }
+        if !(c.is_finite() && c > 0.0) {
+            return Err(ModelError::DecayConstant(c));
+        }
+        Ok(NetworkModel { dim, c, metric })
+    }
+
+    /// The edge weight between two robots, `exp(-c‖x_i − x_j‖)`.
+    ///
+    /// ```
+    /// # use spectral_design::{Metric, NetworkModel};
+    /// let m = NetworkModel::new(1, 2.0, Metric::L1).unwrap();
+    /// assert!((m.weight(&[0.0], &[0.5]) - (-1.0f64).exp()).abs() < 1e-15);
+    /// ```
+    pub fn weight(&self, xi: &[f64], xj: &[f64]) -> f64 {
+        (-self.c * self.metric.distance(xi, xj)).exp()
+    }
+
+    /// The weighted adjacency matrix of stacked positions `x` (robot `i` at
+    /// `x[i*dim..(i+1)*dim]`), with zero diagonal.
+    ///
+    /// ```
+    /// # use spectral_design::{Metric, NetworkModel};
+    /// let m = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+    /// let a = m.adjacency(&[0.0, 1.0]);
+    /// assert_eq!(a[(0, 0)], 0.0);
+    /// assert!((a[(0, 1)] - (-1.0f64).exp()).abs() < 1e-15);
+    /// ```
+    pub fn adjacency(&self, x: &[f64]) -> DMatrix<f64> {
+        let d = self.dim;
+        let n = x.len() / d;
+        let mut a = DMatrix::zeros(n, n);
+        for i in 0..n {
+            for j in (i + 1)..n {
+                let w = self.weight(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+                a[(i, j)] = w;
+                a[(j, i)] = w;
+            }
+        }
+        a
+    }
+
+    /// The chain rule from the adjacency matrix back to positions.
+    ///
+    /// Given `G = ∂F/∂A`, the gradient of a cost `F` with respect to the matrix `A` taken
+    /// as `n²` independent entries (so `G` is symmetric whenever `F` depends on `A` only
+    /// through a symmetric function such as a trace or an eigenvalue), returns `∇_x F`.
+    ///
+    /// Because `a_ij = a_ji` both depend on `x_i`, the `(i, j)` and `(j, i)` entries each
+    /// contribute, which is where the paper's factor 2 in Lemma 2 goes:
+    /// `∂F/∂x_i = Σ_j 2 G_ij · (−c a_ij) · ∂‖x_i − x_j‖/∂x_i`.
+    ///
+    /// At non-differentiable points the zero subgradient is used (`sgn 0 = 0` for ℓ1, the
+    /// zero direction for coincident robots under ℓ2), so the result is never NaN.
+    ///
+    /// ```
+    /// # use spectral_design::{Metric, NetworkModel};
+    /// // F = a_01 + a_10 for two robots: dF/dx_0 = 2 · (-c a_01) · sign(x_0 - x_1).
+    /// let m = NetworkModel::new(1, 1.0, Metric::L1).unwrap();
+    /// let x = [0.0, 1.0];
+    /// let a = m.adjacency(&x);
+    /// let g = nalgebra::DMatrix::from_row_slice(2, 2, &[0.0, 1.0, 1.0, 0.0]);
+    /// let grad = m.pull_back(&x, &a, &g);
+    /// let e = (-1.0f64).exp();
+    /// assert!((grad[0] - 2.0 * e).abs() < 1e-15 && (grad[1] + 2.0 * e).abs() < 1e-15);
+    /// ```
+    pub fn pull_back(&self, x: &[f64], a: &DMatrix<f64>, g: &DMatrix<f64>) -> Vec<f64> {
+        let d = self.dim;
+        let n = a.nrows();
+        let mut grad = vec![0.0; n * d];
+        let mut dir = [0.0; 3];
+        for i in 0..n {
+            for j in (i + 1)..n {
+                // The pair term is shared by i and j with opposite signs, so it is
+                // computed once per unordered pair.
+                let s = -self.c * a[(i, j)] * (g[(i, j)] + g[(j, i)]);
+                let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+                self.distance_gradient(xi, xj, &mut dir[..d]);
+                for r in 0..d {
+                    grad[i * d + r] += s * dir[r];
+                    grad[j * d + r] -= s * dir[r];
+                }
+            }
+        }
+        grad
+    }
+
+    /// `∂‖x_i − x_j‖/∂x_i`, with the zero subgradient where it is not differentiable.
+    fn distance_gradient(&self, xi: &[f64], xj: &[f64], out: &mut [f64]) {
+        match self.metric {
+            Metric::L1 => {
+                for r in 0..out.len() {
+                    let diff = xi[r] - xj[r];
+                    out[r] = if diff > 0.0 {
+                        1.0
+                    } else if diff < 0.0 {
+                        -1.0
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            Metric::L2 => {
+                let dist = Metric::L2.distance(xi, xj);
+                for r in 0..out.len() {
+                    out[r] = if dist > 0.0 {
+                        (xi[r] - xj[r]) / dist
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// A formation: `n` robot positions in `R^d`, stored stacked as in the paper,
+/// `x = [x_1ᵀ … x_nᵀ]ᵀ`.
+///
+/// ```
+/// use spectral_design::Formation;
+/// let f = Formation::from_rows(&[vec![0.0, 0.0], vec![1.0, 0.0]]).unwrap();
+/// assert_eq!((f.n(), f.dim()), (2, 2));
+/// assert_eq!(f.position(1), &[1.0, 0.0]);
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct Formation {
+    dim: usize,
+    coords: Vec<f64>,
+}
+
+impl Formation {
+    /// A formation from stacked coordinates. Fails on a length that is not a multiple
+    /// of `dim`, fewer than two robots, non-finite numbers or a bad dimension.
+    ///
+    /// ```
+    /// # use spectral_design::Formation;
+    /// assert!(Formation::new(2, vec![0.0, 0.0, 1.0, 1.0]).is_ok());
+    /// assert!(Formation::new(2, vec![0.0, 0.0, 1.0]).is_err());
+    /// ```
+    pub fn new(dim: usize, coords: Vec<f64>) -> Result<Self, ModelError> {
+        if !(1..=3).contains(&dim) {
+            return Err(ModelError::Dimension(dim));
+        }
+        if !coords.len().is_multiple_of(dim) {
+            return Err(ModelError::Ragged {
+                len: coords.len(),
+                dim,
+            });
+        }
+        let n = coords.len() / dim;
+        if n < 2 {
+            return Err(ModelError::TooFewRobots(n));
+        }
+        if let Some(k) = coords.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite {
+                robot: k / dim,
+                coordinate: k % dim,
+            });
+        }
+        Ok(Formation { dim, coords })
+    }
+
+    /// A formation from one row per robot; every row must have the same length.
+    ///
+    /// ```
+    /// # use spectral_design::Formation;
+    /// assert!(Formation::from_rows(&[vec![0.0], vec![1.0, 2.0]]).is_err());
+    /// ```
+    pub fn from_rows(rows: &[Vec<f64>]) -> Result<Self, ModelError> {
+        let dim = rows.first().map_or(0, Vec::len);
+        if let Some(i) = rows.iter().position(|r| r.len() != dim) {
+            return Err(ModelError::RaggedRow {
+                robot: i,
+                len: rows[i].len(),
+                dim,
+            });
+        }
+        Formation::new(dim, rows.concat())
+    }
+
+    /// Number of robots.
+    pub fn n(&self) -> usize {
+        self.coords.len() / self.dim
+    }
+
+    /// Dimension of the space the robots live in.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// The stacked coordinates.
+    pub fn coords(&self) -> &[f64] {
+        &self.coords
+    }
+
+    /// Position of robot `i`.
+    pub fn position(&self, i: usize) -> &[f64] {
+        &self.coords[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// One row per robot, as written in target files.
+    pub fn rows(&self) -> Vec<Vec<f64>> {
+        self.coords.chunks(self.dim).map(<[f64]>::to_vec).collect()
+    }
+
+    /// The closest pair of robots under `metric`: `(distance, i, j)` with `i < j`.
+    ///
+    /// ```
+    /// # use spectral_design::{Formation, Metric};
+    /// let f = Formation::new(1, vec![0.0, 3.0, 1.0]).unwrap();
+    /// assert_eq!(f.min_distance(Metric::L2), (1.0, 0, 2));
+    /// ```
+    pub fn min_distance(&self, metric: Metric) -> (f64, usize, usize) {
+        let mut best = (f64::INFINITY, 0, 1);
+        for i in 0..self.n() {
+            for j in (i + 1)..self.n() {
+                let dist = metric.distance(self.position(i), self.position(j));
+                if dist < best.0 {
+                    best = (dist, i, j);
+                }
+            }
+        }
+        best
+    }
+
+    /// The first pair of robots at exactly the same position, if any.
+    pub fn coincident_pair(&self) -> Option<(usize, usize)> {
+        let (dist, i, j) = self.min_distance(Metric::L1);
+        (dist == 0.0).then_some((i, j))
+    }
+}

@@ -1,0 +1,355 @@
+//! Eigenvalues and spectral moments of the adjacency matrix, and the inverse map from
+//! moments back to eigenvalues.
+//!
+//! The spectral moments are `m_k = tr(A^k)/n = (1/n) Σ_i λ_i^k` (the paper's eq. (2)).
+//! The first `n` of them determine the spectrum: they are power sums, Newton's identities
+//! turn them into the coefficients of the characteristic polynomial, and its roots are the
+//! eigenvalues.
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::error::SpectrumError;
+
+/// The eigendecomposition of a symmetric matrix, eigenvalues **ascending** with their
+/// eigenvectors as the matching columns.
+///
+/// nalgebra returns eigenvalues unsorted; this type sorts them once, so every user sees
+/// the same order.
+///
+/// ```
+/// use nalgebra::DMatrix;
+/// use spectral_design::Spectrum;
+/// let a = DMatrix::from_row_slice(2, 2, &[0.0, 0.5, 0.5, 0.0]);
+/// let s = Spectrum::of(&a);
+/// assert!((s.values[0] + 0.5).abs() < 1e-15 && (s.values[1] - 0.5).abs() < 1e-15);
+/// ```
+#[derive(Debug, Clone)]
+pub struct Spectrum {
+    /// Eigenvalues, ascending.
+    pub values: DVector<f64>,
+    /// Orthonormal eigenvectors, column `i` belonging to `values[i]`.
+    pub vectors: DMatrix<f64>,
+}
+
+impl Spectrum {
+    /// Decompose a symmetric matrix.
+    pub fn of(a: &DMatrix<f64>) -> Self {
+        let eig = a.clone().symmetric_eigen();
+        let n = eig.eigenvalues.len();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&p, &q| eig.eigenvalues[p].total_cmp(&eig.eigenvalues[q]));
+        let values = DVector::from_iterator(n, order.iter().map(|&i| eig.eigenvalues[i]));
+        let mut vectors = DMatrix::zeros(n, n);
+        for (dst, &src) in order.iter().enumerate() {
+            vectors.set_column(dst, &eig.eigenvectors.column(src));
+        }
+        Spectrum { values, vectors }
+    }
+
+    /// The first `s` spectral moments.
+    pub fn moments(&self, s: usize) -> Vec<f64> {
+        moments(self.values.as_slice(), s)
+    }
+}
+
+/// The eigenvalues of a symmetric matrix, ascending.
+///
+/// ```
+/// # use nalgebra::DMatrix;
+/// let a = DMatrix::from_row_slice(2, 2, &[0.0, 2.0, 2.0, 0.0]);
+/// assert_eq!(spectral_design::spectrum::eigenvalues(&a), vec![-2.0, 2.0]);
+/// ```
+pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
+    let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+/// The moments `m_1..m_s` of a spectrum, `m_k = (1/n) Σ λ_i^k`.
+///
+/// ```
+/// let m = spectral_design::spectrum::moments(&[-1.0, 1.0], 3);
+/// assert_eq!(m, vec![0.0, 1.0, 0.0]);
+/// ```
+pub fn moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
+    let n = eigenvalues.len() as f64;
+    let mut m = vec![0.0; s];
+    for &l in eigenvalues {
+        let mut p = 1.0;
+        for mk in m.iter_mut() {
+            p *= l;
+            *mk += p;
+        }
+    }
+    m.iter_mut().for_each(|v| *v /= n);
+    m
+}
+
+/// The moments `m_1..m_s` straight from the matrix, `tr(A^k)/n`, by repeated
+/// multiplication. An independent route to the same numbers as [`moments`] of the
+/// eigenvalues, used to cross-check them.
+///
+/// ```
+/// # use nalgebra::DMatrix;
+/// let a = DMatrix::from_row_slice(2, 2, &[0.0, 0.5, 0.5, 0.0]);
+/// let m = spectral_design::spectrum::moments_of_matrix(&a, 2);
+/// assert!((m[1] - 0.25).abs() < 1e-15);
+/// ```
+pub fn moments_of_matrix(a: &DMatrix<f64>, s: usize) -> Vec<f64> {
+    let n = a.nrows() as f64;
+    let mut power = DMatrix::identity(a.nrows(), a.ncols());
+    (0..s)
+        .map(|_| {
+            power = &power * a;
+            power.trace() / n
+        })
+        .collect()
+}
+
+/// Elementary symmetric polynomials `e_0..e_n` from the power sums `p_k = n·m_k`,
+/// by Newton's identities `k e_k = Σ_{i=1..k} (−1)^{i−1} e_{k−i} p_i`.
+///
+/// ```
+/// // eigenvalues {1, 2}: e_1 = 3, e_2 = 2; moments m_1 = 1.5, m_2 = 2.5.
+/// let e = spectral_design::spectrum::elementary_from_moments(&[1.5, 2.5]);
+/// assert!((e[1] - 3.0).abs() < 1e-14 && (e[2] - 2.0).abs() < 1e-14);
+/// ```
+pub fn elementary_from_moments(m: &[f64]) -> Vec<f64> {
+    let n = m.len();
+    let p: Vec<f64> = m.iter().map(|v| v * n as f64).collect();
+    let mut e = vec![0.0; n + 1];
+    e[0] = 1.0;
+    for k in 1..=n {
+        let mut acc = 0.0;
+        for i in 1..=k {
+            let sign = if i % 2 == 1 { 1.0 } else { -1.0 };
+            acc += sign * e[k - i] * p[i - 1];
+        }
+        e[k] = acc / k as f64;
+    }
+    e
+}
+
+/// The spectrum whose first `n` moments are `m` (`n = m.len()`), ascending.
+///
+/// Newton's identities give the characteristic polynomial; its roots are the eigenvalues
+/// of the companion matrix (a Hessenberg QR, better conditioned than root polishing from
+/// scratch). A double eigenvalue comes back as a pair `a ± bi` with `b ≈ √ε`, so a root
+/// set is accepted as real when replacing every root by its real part reproduces the
+/// moments to a relative `1e-9`: the backward error, not the size of `b`, decides.
+///
+/// ```
+/// use spectral_design::spectrum::{moments, moments_to_eigenvalues};
+/// let l = [-0.5, -0.5, 0.2, 0.8];
+/// let back = moments_to_eigenvalues(&moments(&l, 4)).unwrap();
+/// for (a, b) in back.iter().zip(&l) { assert!((a - b).abs() < 1e-6); }
+/// // m_2 < m_1² is impossible for a real spectrum.
+/// assert!(moments_to_eigenvalues(&[1.0, 0.5]).is_err());
+/// ```
+pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
+    let n = m.len();
+    if n == 0 {
+        return Err(SpectrumError::Empty);
+    }
+    if let Some(k) = m.iter().position(|v| !v.is_finite()) {
+        return Err(SpectrumError::NonFinite { index: k + 1 });
+    }
+    let roots = characteristic_roots(m);
+    let max_imag = roots.iter().map(|z| z.1.abs()).fold(0.0, f64::max);
+    let mut values: Vec<f64> = roots.iter().map(|z| z.0).collect();
+    values.sort_by(f64::total_cmp);
+    let mut residual = moment_residual(&values, m);
+    if residual > 1e-9 {
+        // A cluster of k nearly equal eigenvalues splits into a ring of radius ~ε^(1/k);
+        // its real parts miss the moments by more than rounding. Polishing on the
+        // power-sum equations themselves recovers the real cluster when there is one.
+        let scale: Vec<f64> = (1..=n as i32)
+            .map(|k| 1.0 + roots.iter().map(|z| z.0.hypot(z.1).powi(k)).sum::<f64>() / n as f64)
+            .collect();
+        let (polished, _) = nearest_real_spectrum(m, &scale);
+        let polished_residual = moment_residual(&polished, m);
+        if polished_residual < residual {
+            values = polished;
+            residual = polished_residual;
+        }
+    }
+    if residual > 1e-9 {
+        return Err(SpectrumError::NoRealSpectrum { max_imag, residual });
+    }
+    Ok(values)
+}
+
+/// Roots `(re, im)` of the characteristic polynomial with power sums `n·m`.
+fn characteristic_roots(m: &[f64]) -> Vec<(f64, f64)> {
+    let n = m.len();
+    let e = elementary_from_moments(m);
+    // Monic polynomial t^n + Σ_{k=1..n} (−1)^k e_k t^{n−k}; companion matrix with the
+    // negated coefficients in its first row.
+    let mut companion = DMatrix::zeros(n, n);
+    for k in 1..=n {
+        let sign = if k % 2 == 1 { 1.0 } else { -1.0 };
+        companion[(0, k - 1)] = sign * e[k];
+    }
+    for i in 1..n {
+        companion[(i, i - 1)] = 1.0;
+    }
+    companion
+        .complex_eigenvalues()
+        .iter()
+        .map(|z| (z.re, z.im))
+        .collect()
+}
+
+/// Largest relative mismatch between the moments of `values` and `m`, each moment scaled
+/// by `1 + (1/n)Σ|λ_i|^k` so that large high-order moments are compared relatively.
+pub fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
+    let got = moments(values, m.len());
+    let abs: Vec<f64> = values.iter().map(|v| v.abs()).collect();
+    let scale = moments(&abs, m.len());
+    got.iter()
+        .zip(m)
+        .zip(&scale)
+        .map(|((g, t), s)| (g - t).abs() / (1.0 + s))
+        .fold(0.0, f64::max)
+}
+
+/// The real spectrum of `n = m.len()` values whose moments come closest to `m` in the
+/// weighted least-squares sense `Σ_k ((m_k(λ) − m_k)/w_k)²`.
+///
+/// Used when the moments are known only to a rounding tolerance `w_k`: rounding can push
+/// exact power sums off the real-rooted set, yet a real spectrum within the tolerance may
+/// still exist. Levenberg–Marquardt from the real parts of the characteristic roots.
+/// Returns the spectrum (ascending) and the largest `|m_k(λ) − m_k| / w_k`.
+///
+/// ```
+/// use spectral_design::spectrum::nearest_real_spectrum;
+/// let (l, worst) = nearest_real_spectrum(&[0.0, 1.0], &[1e-3, 1e-3]);
+/// assert!(worst < 1e-6);
+/// assert!((l[0] + 1.0).abs() < 1e-6 && (l[1] - 1.0).abs() < 1e-6);
+/// ```
+pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
+    let roots = characteristic_roots(m);
+    // A conjugate pair a ± bi starts as two real values a ± t·b: equal starting values
+    // would move together forever, the Jacobian having two identical columns. The valley
+    // is flat for clustered spectra, so a few spreads are tried and the best kept.
+    let mut best: Option<(Vec<f64>, f64)> = None;
+    for spread in [1.0, 0.5, 0.1, 2.0, 0.0] {
+        let start: Vec<f64> = roots.iter().map(|z| z.0 + spread * z.1).collect();
+        let (l, worst) = levenberg_marquardt(m, w, start);
+        if best.as_ref().is_none_or(|b| worst < b.1) {
+            best = Some((l, worst));
+        }
+        if worst < 1e-12 {
+            break;
+        }
+    }
+    best.expect("at least one start")
+}
+
+/// Levenberg–Marquardt on the power-sum equations `(m_k(λ) − m_k)/w_k = 0`.
+fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64) {
+    let n = m.len();
+    l.sort_by(f64::total_cmp);
+    for i in 1..n {
+        if l[i] - l[i - 1] < 1e-6 {
+            l[i] = l[i - 1] + 1e-6;
+        }
+    }
+    let residuals = |l: &[f64]| -> DVector<f64> {
+        let got = moments(l, n);
+        DVector::from_iterator(n, (0..n).map(|k| (got[k] - m[k]) / w[k]))
+    };
+    let mut r = residuals(&l);
+    let mut mu = 1e-6;
+    for _ in 0..2000 {
+        let mut jac = DMatrix::zeros(n, n);
+        for (i, &li) in l.iter().enumerate() {
+            let mut p = 1.0;
+            for k in 0..n {
+                jac[(k, i)] = (k + 1) as f64 * p / n as f64 / w[k];
+                p *= li;
+            }
+        }
+        // Normal equations would square the Jacobian's condition number (a Vandermonde
+        // matrix, hopeless for clustered eigenvalues); an SVD of the column-scaled
+        // Jacobian keeps it.
+        let col: Vec<f64> = (0..n).map(|i| jac.column(i).norm().max(1e-300)).collect();
+        for (i, c) in col.iter().enumerate() {
+            jac.column_mut(i).scale_mut(1.0 / c);
+        }
+        let svd = jac.svd(true, true);
+        let (u, vt) = (svd.u.as_ref().unwrap(), svd.v_t.as_ref().unwrap());
+        let utr = u.transpose() * &r;
+        let mut improved = false;
+        for _ in 0..40 {
+            let mut z = DVector::zeros(n);
+            for i in 0..n {
+                let si = svd.singular_values[i];
+                z[i] = si / (si * si + mu) * utr[i];
+            }
+            let step = vt.transpose() * z;
+            let trial: Vec<f64> = (0..n).map(|i| l[i] - step[i] / col[i]).collect();
+            let rt = residuals(&trial);
+            if rt.norm() < r.norm() {
+                l = trial;
+                r = rt;
+                mu = (mu / 10.0).max(1e-30);
+                improved = true;
+                break;
+            }
+            mu = (mu * 10.0).max(1e-16);
+        }
+        if !improved || r.amax() < 1e-13 {
+            break;
+        }
+    }
+    l.sort_by(f64::total_cmp);
+    (l, r.amax())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spectrum_is_sorted_with_matching_vectors() {
+        let a = DMatrix::from_row_slice(3, 3, &[0.0, 0.9, 0.1, 0.9, 0.0, 0.4, 0.1, 0.4, 0.0]);
+        let s = Spectrum::of(&a);
+        assert!(s.values.as_slice().windows(2).all(|w| w[0] <= w[1]));
+        for i in 0..3 {
+            let v = s.vectors.column(i);
+            let av = &a * v;
+            assert!((av - v * s.values[i]).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn matrix_and_eigenvalue_moments_agree() {
+        let a = DMatrix::from_row_slice(3, 3, &[0.0, 0.9, 0.1, 0.9, 0.0, 0.4, 0.1, 0.4, 0.0]);
+        let from_eigs = Spectrum::of(&a).moments(6);
+        let from_matrix = moments_of_matrix(&a, 6);
+        for (p, q) in from_eigs.iter().zip(&from_matrix) {
+            assert!((p - q).abs() < 1e-13, "{p} vs {q}");
+        }
+    }
+
+    #[test]
+    fn complex_moments_are_rejected() {
+        // Power sums of {i, -i}: m_1 = 0, m_2 = -1.
+        match moments_to_eigenvalues(&[0.0, -1.0]) {
+            Err(SpectrumError::NoRealSpectrum { max_imag, .. }) => {
+                assert!((max_imag - 1.0).abs() < 1e-12)
+            }
+            other => panic!("expected NoRealSpectrum, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn double_root_is_recovered() {
+        let l = [-0.4095, -0.4095, 0.0556, 0.0556, 0.7078];
+        let back = moments_to_eigenvalues(&moments(&l, 5)).unwrap();
+        for (a, b) in back.iter().zip(&l) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+}

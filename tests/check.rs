@@ -1,0 +1,254 @@
+//! The realizability check (`spectral-design check`) on every target file and on bad
+//! input.
+
+mod common;
+
+use common::*;
+use spectral_design::Target;
+use spectral_design::design::{Verdict, check};
+
+#[test]
+fn every_target_file_checks_in_text_and_json() {
+    for file in target_files() {
+        let path = file.to_string_lossy();
+        let text = run(&["check", &path]);
+        assert!(
+            text.status.success(),
+            "{path}: {}",
+            String::from_utf8_lossy(&text.stderr)
+        );
+        let stdout = String::from_utf8_lossy(&text.stdout);
+        assert!(stdout.contains("verdict: "), "{path}: {stdout}");
+
+        let out = run(&["check", "--json", &path]);
+        assert!(out.status.success(), "{path}");
+        let v = json(&out);
+        let verdict = v["verdict"].as_str().unwrap();
+        assert!(["realizable", "unrealizable", "unknown"].contains(&verdict));
+        // The shipped targets are all realizable in truth, so none may be rejected.
+        assert_ne!(verdict, "unrealizable", "{path}: {v:#}");
+        for c in v["checks"].as_array().unwrap() {
+            assert!(c["name"].is_string() && c["passed"].is_boolean() && c["detail"].is_string());
+        }
+        assert!(v["moments"].is_array());
+        assert!(v["eigenvalues"].is_array() || v["eigenvalues"].is_null());
+    }
+}
+
+#[test]
+fn bare_form_runs_the_check() {
+    let out = run(&[&target("hex.json")]);
+    assert!(out.status.success());
+}
+
+#[test]
+fn hex_reproduces_the_papers_numbers() {
+    let out = run(&["check", "--json", &target("hex.json")]);
+    let v = json(&out);
+    assert_eq!(v["verdict"], "realizable");
+    let eig: Vec<f64> = serde_json::from_value(v["eigenvalues"].clone()).unwrap();
+    let mom: Vec<f64> = serde_json::from_value(v["moments"].clone()).unwrap();
+    let paper_eig = [-0.51, -0.47, -0.40, -0.40, 0.05, 0.05, 1.70];
+    let paper_mom = [0.0, 0.53, 0.64, 1.22, 2.02, 3.47, 5.90];
+    for (got, want) in eig.iter().zip(paper_eig) {
+        assert!((truncate2(*got) - want).abs() < 1e-9, "{got} vs {want}");
+    }
+    for (got, want) in mom.iter().zip(paper_mom) {
+        assert!((truncate2(*got) - want).abs() < 1e-9, "{got} vs {want}");
+    }
+    // And the four-decimal values the issue states.
+    let four = [-0.5173, -0.4771, -0.4095, -0.4095, 0.0556, 0.0556, 1.7020];
+    for (got, want) in eig.iter().zip(four) {
+        assert!((got - want).abs() < 5e-5, "{got} vs {want}");
+    }
+    let three = [0.0, 0.533, 0.650, 1.225, 2.028, 3.479, 5.908];
+    for (got, want) in mom.iter().zip(three) {
+        assert!((got - want).abs() < 5e-4, "{got} vs {want}");
+    }
+}
+
+#[test]
+fn paper_printed_values_are_not_rejected() {
+    for json in [
+        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7,
+            "moments": [0, 0.53, 0.65, 1.23, 2.04, 3.50, 5.95]}"#,
+        r#"{"dim": 2, "c": 1, "metric": "l2",
+            "eigenvalues": [-0.52, -0.48, -0.42, -0.40, 0.02, 0.10, 1.70]}"#,
+        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 10, "moments": [0, 3.11, 13.45, 71.60]}"#,
+    ] {
+        let r = check(&Target::from_json(json).unwrap());
+        assert_ne!(r.verdict, Verdict::Unrealizable, "{json}: {:#?}", r.checks);
+    }
+}
+
+#[test]
+fn an_impossible_spectrum_is_unrealizable_with_exit_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad-spectrum.json");
+    std::fs::write(
+        &p,
+        r#"{"dim": 2, "c": 1, "metric": "l2", "eigenvalues": [-1.5, 0.5, 1.0]}"#,
+    )
+    .unwrap();
+    let out = run(&["check", "--json", &p.to_string_lossy()]);
+    assert_eq!(out.status.code(), Some(0));
+    let v = json(&out);
+    assert_eq!(v["verdict"], "unrealizable");
+    let failed: Vec<&str> = v["checks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["passed"] == false)
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert!(failed.contains(&"I + A positive definite"), "{failed:?}");
+}
+
+#[test]
+fn bad_input_exits_2_with_one_line_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = r#""dim": 2, "c": 1, "metric": "l2""#;
+    let cases: Vec<(&str, String, &str)> = vec![
+        (
+            "truncated.json",
+            format!("{{{base}, \"eigenvalues\": [1, "),
+            "EOF",
+        ),
+        ("malformed.json", "{dim: 2}".into(), "key must be a string"),
+        ("empty.json", "".into(), "empty"),
+        (
+            "missing.json",
+            r#"{"dim": 2, "c": 1, "eigenvalues": [1, -1]}"#.into(),
+            "missing field `metric`",
+        ),
+        (
+            "extra.json",
+            format!("{{{base}, \"eigenvalues\": [1, -1], \"colour\": 1}}"),
+            "unknown field `colour`",
+        ),
+        (
+            "type.json",
+            format!("{{{base}, \"eigenvalues\": [\"a\", 1]}}"),
+            "invalid type",
+        ),
+        ("none.json", format!("{{{base}}}"), "exactly one of"),
+        (
+            "two.json",
+            format!("{{{base}, \"eigenvalues\": [1, -1], \"moments\": [0], \"n\": 2}}"),
+            "exactly one of",
+        ),
+        (
+            "count.json",
+            format!("{{{base}, \"eigenvalues\": [1, -1], \"n\": 3}}"),
+            "disagrees",
+        ),
+        (
+            "ragged.json",
+            format!("{{{base}, \"formation\": [[0, 0], [1]]}}"),
+            "robot 1 has 1 coordinates",
+        ),
+        (
+            "huge.json",
+            format!("{{{base}, \"eigenvalues\": [1e999, -1]}}"),
+            "number out of range",
+        ),
+        (
+            "c0.json",
+            r#"{"dim": 2, "c": 0, "metric": "l2", "eigenvalues": [1, -1]}"#.into(),
+            "c must be",
+        ),
+        (
+            "cneg.json",
+            r#"{"dim": 2, "c": -1, "metric": "l2", "eigenvalues": [1, -1]}"#.into(),
+            "c must be",
+        ),
+        (
+            "dim.json",
+            r#"{"dim": 0, "c": 1, "metric": "l2", "eigenvalues": [1, -1]}"#.into(),
+            "dim must be",
+        ),
+        (
+            "dim4.json",
+            r#"{"dim": 4, "c": 1, "metric": "l2", "eigenvalues": [1, -1]}"#.into(),
+            "dim must be",
+        ),
+        (
+            "n1.json",
+            format!("{{{base}, \"eigenvalues\": [0]}}"),
+            "at least 2",
+        ),
+        (
+            "n1f.json",
+            format!("{{{base}, \"formation\": [[0, 0]]}}"),
+            "at least 2 robots",
+        ),
+        (
+            "dup.json",
+            format!("{{{base}, \"formation\": [[0, 0], [1, 1], [0, 0]]}}"),
+            "same position",
+        ),
+        (
+            "s0.json",
+            format!("{{{base}, \"eigenvalues\": [1, -1], \"moments_to_match\": 0}}"),
+            "outside 1..=2",
+        ),
+        (
+            "s3.json",
+            format!("{{{base}, \"eigenvalues\": [1, -1], \"moments_to_match\": 3}}"),
+            "outside 1..=2",
+        ),
+        (
+            "spacing.json",
+            format!("{{{base}, \"eigenvalues\": [1, -1], \"spacing\": -0.1}}"),
+            "spacing",
+        ),
+        (
+            "inverted.json",
+            format!(
+                "{{{base}, \"eigenvalues\": [1, -1], \"workspace\": {{\"min\": [0, 1], \"max\": [1, 0]}}}}"
+            ),
+            "inverted",
+        ),
+        (
+            "wsdim.json",
+            format!(
+                "{{{base}, \"eigenvalues\": [1, -1], \"workspace\": {{\"min\": [0], \"max\": [1]}}}}"
+            ),
+            "expected dim",
+        ),
+        (
+            "moments-n.json",
+            format!("{{{base}, \"moments\": [0, 1]}}"),
+            "needs `n`",
+        ),
+        (
+            "moments-long.json",
+            format!("{{{base}, \"moments\": [0, 1, 0], \"n\": 2}}"),
+            "at most n",
+        ),
+        (
+            "negative-n.json",
+            format!("{{{base}, \"moments\": [0, 1], \"n\": -2}}"),
+            "invalid value",
+        ),
+    ];
+    for (name, contents, needle) in cases {
+        let p = dir.path().join(name);
+        std::fs::write(&p, contents).unwrap();
+        let path = p.to_string_lossy();
+        assert_bad_input(&run(&["check", &path]), name, needle);
+        // The bare form reports the same way.
+        assert_bad_input(&run(&[&path]), name, needle);
+    }
+    let missing = dir.path().join("does-not-exist.json");
+    assert_bad_input(
+        &run(&["check", &missing.to_string_lossy()]),
+        "does-not-exist.json",
+        "cannot read",
+    );
+    assert_bad_input(
+        &run(&["check", &dir.path().to_string_lossy()]),
+        "",
+        "is a directory",
+    );
+}

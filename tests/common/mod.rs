@@ -1,0 +1,72 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The built `spectral-design` binary.
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_spectral-design"))
+}
+
+/// Run the binary with arguments.
+pub fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("binary runs")
+}
+
+/// Every file in targets/.
+pub fn target_files() -> Vec<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("targets");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 7, "targets/ should hold at least 7 files");
+    files
+}
+
+/// A path inside targets/.
+pub fn target(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("targets")
+        .join(name)
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// Parse stdout as JSON.
+pub fn json(out: &Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "stdout is not JSON ({e}): {}\nstderr: {}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+/// Assert a bad-input failure: exit 2, one line on stderr naming `file` and containing
+/// `needle`, no panic.
+pub fn assert_bad_input(out: &Output, file: &str, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "exit code for {file}: stderr {err}"
+    );
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "one line expected: {err}"
+    );
+    assert!(err.contains(file), "error should name {file}: {err}");
+    assert!(err.contains(needle), "error should say `{needle}`: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+/// Truncate toward zero to two decimals, as the paper prints its numbers.
+pub fn truncate2(x: f64) -> f64 {
+    (x * 100.0).trunc() / 100.0
+}
