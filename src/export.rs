@@ -116,3 +116,196 @@ fn write_value(value: &serde_json::Value, indent: usize, out: &mut String) {
         other => out.push_str(&other.to_string()),
     }
 }
+
+/// Check that `dir` can take output files before any work is done: create it and write
+/// and remove a probe file. Fails with an error naming the directory.
+pub fn prepare_dir(dir: &Path) -> Result<(), ExportError> {
+    ensure_dir(dir)?;
+    let probe = dir.join(format!(".spectral-design-probe.{}", std::process::id()));
+    write_atomic(&probe, b"").map_err(|e| ExportError {
+        path: dir.to_path_buf(),
+        source: e.source,
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// A trajectory as CSV: one row per recorded time and robot, `t,robot,x[,y[,z]]`.
+///
+/// ```
+/// let csv = spectral_design::export::trajectory_csv(&[0.0, 1.0], &[vec![0.0, 1.0], vec![0.5, 1.5]], 1);
+/// assert_eq!(csv.lines().next(), Some("t,robot,x"));
+/// assert_eq!(csv.lines().count(), 5);
+/// ```
+pub fn trajectory_csv(times: &[f64], states: &[Vec<f64>], dim: usize) -> String {
+    let axes = ["x", "y", "z"];
+    let mut s = format!("t,robot,{}\n", axes[..dim].join(","));
+    for (t, x) in times.iter().zip(states) {
+        for (i, p) in x.chunks(dim).enumerate() {
+            let coords: Vec<String> = p.iter().map(|v| format!("{v}")).collect();
+            s.push_str(&format!("{t},{i},{}\n", coords.join(",")));
+        }
+    }
+    s
+}
+
+/// Positions as CSV, `robot,x[,y[,z]]`.
+///
+/// ```
+/// let csv = spectral_design::export::positions_csv(&[0.0, 1.0, 2.0, 3.0], 2);
+/// assert_eq!(csv, "robot,x,y\n0,0,1\n1,2,3\n");
+/// ```
+pub fn positions_csv(x: &[f64], dim: usize) -> String {
+    let axes = ["x", "y", "z"];
+    let mut s = format!("robot,{}\n", axes[..dim].join(","));
+    for (i, p) in x.chunks(dim).enumerate() {
+        let coords: Vec<String> = p.iter().map(|v| format!("{v}")).collect();
+        s.push_str(&format!("{i},{}\n", coords.join(",")));
+    }
+    s
+}
+
+/// Write several files into `dir`, each atomically. Files are first written under
+/// temporary names and renamed only when every one has been written, so a failure leaves
+/// no partial set behind.
+pub fn write_all(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>, ExportError> {
+    let staged: Vec<(PathBuf, PathBuf)> = files
+        .iter()
+        .map(|(name, _)| {
+            (
+                dir.join(format!(".{name}.{}.part", std::process::id())),
+                dir.join(name),
+            )
+        })
+        .collect();
+    let cleanup = |upto: usize| {
+        for (tmp, _) in &staged[..upto] {
+            let _ = std::fs::remove_file(tmp);
+        }
+    };
+    for (k, ((_, contents), (tmp, _))) in files.iter().zip(&staged).enumerate() {
+        let written = (|| {
+            let mut f = std::fs::File::create(tmp)?;
+            f.write_all(contents)?;
+            f.sync_all()
+        })();
+        if let Err(source) = written {
+            cleanup(k + 1);
+            return Err(ExportError {
+                path: tmp.clone(),
+                source,
+            });
+        }
+    }
+    for (k, (tmp, dst)) in staged.iter().enumerate() {
+        if let Err(source) = std::fs::rename(tmp, dst) {
+            for (t, _) in &staged[k..] {
+                let _ = std::fs::remove_file(t);
+            }
+            return Err(ExportError {
+                path: dst.clone(),
+                source,
+            });
+        }
+    }
+    Ok(staged.into_iter().map(|(_, d)| d).collect())
+}
+
+/// The files `flow --out` writes: the trajectory CSV, the final formation as a target
+/// file, the moments m_2..m_4 against time (the paper's Fig. 3 and 5) and the final
+/// formation with weighted edges (its Fig. 4).
+pub fn flow_files(
+    target: &crate::Target,
+    flow: &crate::control::Flow,
+    prefix: &str,
+) -> Vec<(String, Vec<u8>)> {
+    use crate::plot::{Chart, Series, formation_svg};
+    let model = &target.model;
+    let d = model.dim;
+    let r = &flow.report;
+    let final_x: Vec<f64> = r.final_formation.concat();
+    let formation = crate::Formation::new(d, final_x.clone()).expect("flow keeps the shape");
+    let json = to_json_pretty(&target.formation_json(
+        &formation,
+        &format!(
+            "{} — final formation of the gradient flow",
+            target.display_name()
+        ),
+    ));
+
+    // Thin the path to at most ~1500 points for the moment chart; each needs an
+    // eigendecomposition.
+    let stride = flow.times.len().div_ceil(1500).max(1);
+    let mut series: Vec<Series> = Vec::new();
+    let picked: Vec<usize> = (0..flow.times.len())
+        .step_by(stride)
+        .chain(std::iter::once(flow.times.len() - 1))
+        .collect();
+    let mut per_k: Vec<Vec<(f64, f64)>> = vec![Vec::new(); 3];
+    for &k in &picked {
+        let m = crate::spectrum::moments(
+            &crate::spectrum::eigenvalues(&model.adjacency(&flow.states[k])),
+            4,
+        );
+        for (j, pts) in per_k.iter_mut().enumerate() {
+            pts.push((flow.times[k], m[j + 1]));
+        }
+    }
+    let t_end = *flow.times.last().unwrap();
+    let t_first = flow.times.iter().copied().find(|t| *t > 0.0).unwrap_or(1.0);
+    for (j, pts) in per_k.into_iter().enumerate() {
+        let k = j + 2;
+        series.push(Series {
+            name: format!("m_{k}"),
+            points: pts,
+            markers: false,
+            dashed: false,
+            colour: j,
+        });
+        if let Some(target_m) = r.target_moments.get(k - 1) {
+            series.push(Series {
+                name: format!("m*_{k}"),
+                points: vec![(t_first, *target_m), (t_end, *target_m)],
+                markers: false,
+                dashed: true,
+                colour: j,
+            });
+        }
+    }
+    let chart = series
+        .into_iter()
+        .fold(
+            Chart::new(
+                &format!(
+                    "Spectral moments along the flow — {}",
+                    target.display_name()
+                ),
+                "t (log scale)",
+                "moment",
+            ),
+            Chart::series,
+        )
+        .log_x()
+        .to_svg();
+    let ws = target
+        .constraints
+        .workspace
+        .as_ref()
+        .map(|w| (w.min.as_slice(), w.max.as_slice()));
+    let picture = formation_svg(
+        "Final formation (edge width ∝ weight)",
+        d,
+        &final_x,
+        &model.adjacency(&final_x),
+        ws,
+    );
+    vec![
+        (
+            format!("{prefix}trajectory.csv"),
+            trajectory_csv(&flow.times, &flow.states, d).into_bytes(),
+        ),
+        (format!("{prefix}final_formation.json"), json.into_bytes()),
+        (format!("{prefix}moments.svg"), chart.into_bytes()),
+        (format!("{prefix}formation.svg"), picture.into_bytes()),
+    ]
+}

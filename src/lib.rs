@@ -22,10 +22,13 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod control;
+pub mod costs;
 pub mod design;
 pub mod error;
 pub mod export;
 pub mod network;
+pub mod plot;
 pub mod spectrum;
 pub mod target;
 

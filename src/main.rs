@@ -9,7 +9,10 @@ use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 
 use spectral_design::Target;
-use spectral_design::design::{self, CheckReport};
+use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
+use spectral_design::design::{self, CheckReport, TargetSpectrum};
+use spectral_design::export;
+use spectral_design::target::load_formation;
 
 mod report;
 
@@ -38,12 +41,51 @@ struct Output {
     json: bool,
 }
 
+#[derive(Args, Clone)]
+struct FlowArgs {
+    /// Start formation (array of rows, or an object with `formation`); default: random.
+    #[arg(long, value_name = "START.json")]
+    from: Option<PathBuf>,
+    /// Seed of the random start, uniform in the unit square/cube as in the paper.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Number of moments matched, 1..=n (default: the target's `moments_to_match`).
+    #[arg(long, value_name = "S")]
+    moments: Option<usize>,
+    /// Cost descended: the paper's moments, relative (weighted) moments, or eigenvalues.
+    #[arg(long, value_enum, default_value_t = CostArg::Moments)]
+    cost: CostArg,
+    /// Time horizon of the flow [default: 2000].
+    #[arg(long, value_name = "T", allow_negative_numbers = true)]
+    horizon: Option<f64>,
+    /// Barrier constant ε of the moment costs [default: 1e-12].
+    #[arg(long, allow_negative_numbers = true)]
+    epsilon: Option<f64>,
+    /// Write the trajectory, final formation and plots into this directory.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy)]
+enum CostArg {
+    Moments,
+    Weighted,
+    Eigen,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Check whether a target spectrum can be realized by any formation.
     Check {
         /// Target file (schema: docs/targets.md).
         target: PathBuf,
+    },
+    /// Drive robots to the target spectrum with the paper's gradient controller.
+    Flow {
+        /// Target file.
+        target: PathBuf,
+        #[command(flatten)]
+        args: FlowArgs,
     },
 }
 
@@ -74,10 +116,82 @@ fn run_check(path: &std::path::Path, out: Output) -> Result<()> {
     Ok(())
 }
 
+fn bad(path: &std::path::Path, e: impl std::fmt::Display) -> anyhow::Error {
+    BadInput(format!("{}: {e}", path.display())).into()
+}
+
+fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> {
+    let target = load(path)?;
+    let spectrum = TargetSpectrum::of(&target);
+    if let Some(why) = &spectrum.failure {
+        return Err(bad(path, why));
+    }
+    let cost = match args.cost {
+        CostArg::Moments => CostKind::Moments,
+        CostArg::Weighted => CostKind::Weighted,
+        CostArg::Eigen => CostKind::Eigen,
+    };
+    let mut settings = FlowSettings::default().with_cost(cost);
+    if let Some(h) = args.horizon {
+        settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
+    }
+    if let Some(e) = args.epsilon {
+        settings = settings.with_epsilon(e).map_err(|e| bad(path, e))?;
+    }
+    if let Some(s) = args.moments {
+        if s > target.n {
+            return Err(bad(
+                path,
+                format!("--moments {s} is outside 1..={}", target.n),
+            ));
+        }
+        settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
+    }
+    let controller = Controller::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
+    let start = match &args.from {
+        Some(p) => {
+            let f = load_formation(p).map_err(|e| BadInput(e.to_string()))?;
+            if f.n() != target.n || f.dim() != target.model.dim {
+                return Err(bad(
+                    p,
+                    format!(
+                        "start formation has {} robots in {} dimensions, the target has {} in {}",
+                        f.n(),
+                        f.dim(),
+                        target.n,
+                        target.model.dim
+                    ),
+                ));
+            }
+            f
+        }
+        None => random_start(target.n, target.model.dim, args.seed),
+    };
+    if let Some(dir) = &args.out {
+        export::prepare_dir(dir).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+    }
+    let flow = controller.flow(&start).map_err(|e| bad(path, e))?;
+    if let Some(dir) = &args.out {
+        let files = export::flow_files(&target, &flow, "");
+        let written = export::write_all(dir, &files)
+            .map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+        for p in written {
+            eprintln!("wrote {}", p.display());
+        }
+    }
+    if out.json {
+        println!("{}", serde_json::to_string_pretty(&flow.report)?);
+    } else {
+        print!("{}", report::flow_table(&target, &flow.report));
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match (&cli.command, &cli.target) {
         (Some(Command::Check { target }), _) => run_check(target, cli.output),
+        (Some(Command::Flow { target, args }), _) => run_flow(target, args, cli.output),
         (None, Some(target)) => run_check(target, cli.output),
         (None, None) => unreachable!("clap requires a target or a subcommand"),
     };

@@ -50,3 +50,81 @@ pub fn check_table(r: &CheckReport) -> String {
     let _ = writeln!(s, "verdict: {}", r.verdict.name());
     s
 }
+
+/// A flow's summary as text.
+pub fn flow_table(
+    target: &spectral_design::Target,
+    r: &spectral_design::control::FlowReport,
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "gradient flow: {} (n = {})",
+        target.display_name(),
+        target.n
+    );
+    let barrier = r
+        .barrier_epsilon
+        .map_or("no barrier".to_string(), |e| format!("barrier ε = {e:e}"));
+    let _ = writeln!(
+        s,
+        "cost: {}, s = {} moments, {barrier}, moment scale σ = {}",
+        r.cost.name(),
+        r.moments_matched,
+        r.moment_scale
+    );
+    if let Some(remedy) = &r.start.remedy {
+        let _ = writeln!(s, "start: {remedy}");
+    } else {
+        let _ = writeln!(s, "start: inside the barrier's set F");
+    }
+    let _ = writeln!(s);
+    let _ = writeln!(s, "final formation:");
+    for (i, row) in r.final_formation.iter().enumerate() {
+        let _ = writeln!(s, "  {i:>3}  {}", numbers(row, 6));
+    }
+    if let Some(t) = &r.target_eigenvalues {
+        let _ = writeln!(s, "target eigenvalues: {}", numbers(t, 4));
+    }
+    let _ = writeln!(
+        s,
+        "final eigenvalues:  {}",
+        numbers(&r.final_eigenvalues, 4)
+    );
+    let _ = writeln!(s, "target moments:     {}", numbers(&r.target_moments, 4));
+    let _ = writeln!(
+        s,
+        "final moments:      {}",
+        numbers(&r.final_moments[..r.target_moments.len()], 4)
+    );
+    if let Some(e) = r.max_eigenvalue_error {
+        let _ = writeln!(s, "max eigenvalue error: {e:.4}");
+    }
+    let worst = r.moment_errors.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let _ = writeln!(s, "max moment error:     {worst:.3e}");
+    let _ = writeln!(s, "min distance along path: {:.4}", r.min_distance);
+    let total: f64 = r.path_length.iter().sum();
+    let max = r.path_length.iter().fold(0.0f64, |a, b| a.max(*b));
+    let _ = writeln!(
+        s,
+        "path length per robot:   {} (total {total:.4}, max {max:.4})",
+        numbers(&r.path_length, 3)
+    );
+    let _ = writeln!(
+        s,
+        "stopped at t = {:.4}: {} ({})",
+        r.t_final,
+        r.stop_reason,
+        if r.converged {
+            "converged"
+        } else {
+            "not converged"
+        }
+    );
+    let _ = writeln!(
+        s,
+        "compute: {:.3} s, {} steps, {} right-hand-side evaluations",
+        r.time_s, r.steps, r.rhs_evaluations
+    );
+    s
+}

@@ -1,0 +1,684 @@
+//! The control stage: the paper's closed loop `ẋ = u = −∇_x(f_s + b_s)` (its eq. (8)),
+//! integrated with an adaptive, error-controlled Dormand–Prince 5(4) method.
+//!
+//! The problem (which cost, which target) is kept apart from the integration loop: a
+//! [`Controller`] holds the model and the cost, [`Controller::flow`] runs it.
+
+use std::cell::{Cell, RefCell};
+use std::time::Instant;
+
+use ode_solvers::{DVector, Dopri5, System};
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::costs::{
+    Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
+};
+use crate::design::TargetSpectrum;
+use crate::network::{Formation, NetworkModel};
+use crate::spectrum::moments;
+use crate::target::Target;
+
+/// Which spectral cost the controller descends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CostKind {
+    /// The paper's `f_s = Σ_{k≤s} (1/4k)(m_k − m*_k)²`, with its barrier `b_s`.
+    Moments,
+    /// Relative moment errors `Σ (1/4k)((m_k − m*_k)/m*_k)²`, with the barrier.
+    Weighted,
+    /// Eigenvalue matching `½ Σ (λ_i − λ*_i)²` (no barrier: it has no moment boundary).
+    Eigen,
+}
+
+impl CostKind {
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            CostKind::Moments => "moments",
+            CostKind::Weighted => "weighted",
+            CostKind::Eigen => "eigen",
+        }
+    }
+}
+
+/// A flow that could not be set up or did not produce a usable result.
+#[derive(Debug, Error)]
+pub enum FlowError {
+    /// The start does not fit the target.
+    #[error("start formation has {got_n} robots in {got_d} dimensions, the target has {n} in {d}")]
+    StartShape {
+        /// Robots in the start.
+        got_n: usize,
+        /// Dimension of the start.
+        got_d: usize,
+        /// Robots in the target.
+        n: usize,
+        /// Dimension of the target.
+        d: usize,
+    },
+    /// Two robots of the start coincide.
+    #[error("start formation has robots {0} and {1} at the same position")]
+    Coincident(usize, usize),
+    /// A setting is out of range.
+    #[error("{0}")]
+    Setting(String),
+    /// The eigenvalue cost needs a full spectrum.
+    #[error("the eigenvalue cost needs the full target spectrum, but {0}")]
+    NoSpectrum(String),
+    /// The integration produced NaN or infinity.
+    #[error("the flow produced non-finite values at t = {t}; no result is reported")]
+    NonFinite {
+        /// Time of the first non-finite state.
+        t: f64,
+    },
+}
+
+/// Settings of a flow, validated by their `with_*` builders.
+///
+/// ```
+/// use spectral_design::control::{CostKind, FlowSettings};
+/// let s = FlowSettings::default().with_horizon(500.0).unwrap();
+/// assert_eq!(s.horizon(), 500.0);
+/// assert!(FlowSettings::default().with_horizon(0.0).is_err());
+/// assert!(FlowSettings::default().with_epsilon(-1.0).is_err());
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlowSettings {
+    cost: CostKind,
+    moments: Option<usize>,
+    epsilon: f64,
+    horizon: f64,
+    cost_tolerance: f64,
+    gradient_tolerance: f64,
+    rtol: f64,
+    atol: f64,
+    max_steps: u32,
+}
+
+impl Default for FlowSettings {
+    fn default() -> Self {
+        FlowSettings {
+            cost: CostKind::Moments,
+            moments: None,
+            epsilon: 1e-12,
+            horizon: 2000.0,
+            cost_tolerance: 1e-14,
+            gradient_tolerance: 1e-9,
+            rtol: 1e-6,
+            atol: 1e-8,
+            max_steps: 1_000_000,
+        }
+    }
+}
+
+impl FlowSettings {
+    /// The cost to descend (default: the paper's moments).
+    pub fn with_cost(mut self, cost: CostKind) -> Self {
+        self.cost = cost;
+        self
+    }
+
+    /// Number of moments `s` matched (default: the target's `moments_to_match`). Checked
+    /// against `n` when the flow starts.
+    pub fn with_moments(mut self, s: usize) -> Result<Self, FlowError> {
+        if s == 0 {
+            return Err(FlowError::Setting("--moments must be at least 1".into()));
+        }
+        self.moments = Some(s);
+        Ok(self)
+    }
+
+    /// Barrier constant `ε > 0` (default `1e-12`, so moments settle about
+    /// `ε^{1/4} = 0.001` above target).
+    pub fn with_epsilon(mut self, epsilon: f64) -> Result<Self, FlowError> {
+        if !(epsilon.is_finite() && epsilon > 0.0) {
+            return Err(FlowError::Setting(format!(
+                "barrier constant must be finite and > 0, got {epsilon}"
+            )));
+        }
+        self.epsilon = epsilon;
+        Ok(self)
+    }
+
+    /// Time horizon `T > 0`.
+    pub fn with_horizon(mut self, horizon: f64) -> Result<Self, FlowError> {
+        if !(horizon.is_finite() && horizon > 0.0) {
+            return Err(FlowError::Setting(format!(
+                "the horizon must be a finite number > 0, got {horizon}"
+            )));
+        }
+        self.horizon = horizon;
+        Ok(self)
+    }
+
+    /// Stop when the cost falls below `cost` or the gradient norm below `gradient`.
+    pub fn with_tolerances(mut self, cost: f64, gradient: f64) -> Result<Self, FlowError> {
+        if !(cost >= 0.0 && gradient >= 0.0 && cost.is_finite() && gradient.is_finite()) {
+            return Err(FlowError::Setting(
+                "tolerances must be finite and ≥ 0".into(),
+            ));
+        }
+        self.cost_tolerance = cost;
+        self.gradient_tolerance = gradient;
+        Ok(self)
+    }
+
+    /// Relative and absolute error tolerances of the integrator (default `1e-6`, `1e-8`).
+    pub fn with_integrator_tolerances(mut self, rtol: f64, atol: f64) -> Result<Self, FlowError> {
+        if !(rtol > 0.0 && atol > 0.0 && rtol.is_finite() && atol.is_finite()) {
+            return Err(FlowError::Setting(
+                "integrator tolerances must be finite and > 0".into(),
+            ));
+        }
+        self.rtol = rtol;
+        self.atol = atol;
+        Ok(self)
+    }
+
+    /// Largest number of accepted integration steps (default 1 000 000).
+    pub fn with_max_steps(mut self, steps: u32) -> Result<Self, FlowError> {
+        if steps == 0 {
+            return Err(FlowError::Setting(
+                "the step limit must be at least 1".into(),
+            ));
+        }
+        self.max_steps = steps;
+        Ok(self)
+    }
+
+    /// The horizon.
+    pub fn horizon(&self) -> f64 {
+        self.horizon
+    }
+
+    /// The cost kind.
+    pub fn cost(&self) -> CostKind {
+        self.cost
+    }
+}
+
+/// The closed-loop system for one target: the model and the cost to descend.
+pub struct Controller {
+    model: NetworkModel,
+    n: usize,
+    cost: Box<dyn SpectralCost>,
+    /// The cost without its barrier, for starts that cannot be brought into `F`.
+    unbarred: Box<dyn SpectralCost>,
+    barrier: Option<Barrier>,
+    target_moments: Vec<f64>,
+    target_eigenvalues: Option<Vec<f64>>,
+    s: usize,
+    settings: FlowSettings,
+}
+
+/// Where the start stood relative to the barrier's set `F = {x : m_k(x) > m*_k, k = 2..s}`,
+/// and what was done about it.
+#[derive(Debug, Clone, Serialize)]
+pub struct StartReport {
+    /// Whether the given start lies in `F` (always true for the eigenvalue cost, which has
+    /// no barrier).
+    pub in_feasible_set: bool,
+    /// The remedy applied, if any.
+    pub remedy: Option<String>,
+    /// Whether the barrier acts in this run.
+    pub barrier_active: bool,
+}
+
+/// What a flow did.
+#[derive(Debug, Clone, Serialize)]
+pub struct FlowReport {
+    /// Cost descended.
+    pub cost: CostKind,
+    /// Moments matched.
+    pub moments_matched: usize,
+    /// Barrier constant, when a barrier was used.
+    pub barrier_epsilon: Option<f64>,
+    /// Scale `σ` of the moments (1 = the paper's unscaled moments).
+    pub moment_scale: f64,
+    /// The start formation (after any remedy).
+    pub start: StartReport,
+    /// Final positions, one row per robot.
+    pub final_formation: Vec<Vec<f64>>,
+    /// Final eigenvalues, ascending.
+    pub final_eigenvalues: Vec<f64>,
+    /// Final moments `m_1..m_n`.
+    pub final_moments: Vec<f64>,
+    /// Target eigenvalues, when known.
+    pub target_eigenvalues: Option<Vec<f64>>,
+    /// Target moments.
+    pub target_moments: Vec<f64>,
+    /// `max_i |λ_i − λ*_i|` over sorted eigenvalues, when the target spectrum is known.
+    pub max_eigenvalue_error: Option<f64>,
+    /// `m_k − m*_k` for the target's moments.
+    pub moment_errors: Vec<f64>,
+    /// Smallest distance between two robots along the recorded path (target metric).
+    pub min_distance: f64,
+    /// Euclidean path length of each robot.
+    pub path_length: Vec<f64>,
+    /// Final value of the descended cost (with barrier).
+    pub final_cost: f64,
+    /// Final gradient norm.
+    pub final_gradient_norm: f64,
+    /// Controller time reached.
+    pub t_final: f64,
+    /// Why the integration stopped.
+    pub stop_reason: String,
+    /// Whether a stopping tolerance was met (rather than the horizon or step limit).
+    pub converged: bool,
+    /// Accepted integration steps.
+    pub steps: u32,
+    /// Evaluations of the right-hand side (one gradient each).
+    pub rhs_evaluations: u64,
+    /// Wall-clock compute time.
+    pub time_s: f64,
+}
+
+/// A flow's report and its recorded trajectory.
+#[derive(Debug, Clone)]
+pub struct Flow {
+    /// The summary.
+    pub report: FlowReport,
+    /// Times of the recorded states.
+    pub times: Vec<f64>,
+    /// Recorded stacked positions, one per time.
+    pub states: Vec<Vec<f64>>,
+}
+
+/// The velocity reported for a stage outside `F`; see [`ClosedLoop::system`].
+const OUTSIDE_F_VELOCITY: f64 = 1e30;
+
+struct ClosedLoop<'a> {
+    controller: &'a Controller,
+    cost: &'a dyn SpectralCost,
+    evaluations: &'a Cell<u64>,
+    last: RefCell<(Vec<f64>, f64)>,
+    stop: &'a RefCell<Option<String>>,
+}
+
+impl System<f64, DVector<f64>> for ClosedLoop<'_> {
+    fn system(&self, _t: f64, y: &DVector<f64>, dy: &mut DVector<f64>) {
+        self.evaluations.set(self.evaluations.get() + 1);
+        let e = evaluate(&self.controller.model, y.as_slice(), self.cost);
+        if e.value == f64::INFINITY {
+            // A stage outside the barrier's set F: report an enormous (finite) velocity,
+            // so the error estimate rejects the step and the integrator retries a
+            // shorter one. Accepted states therefore never leave F.
+            dy.fill(OUTSIDE_F_VELOCITY);
+        } else {
+            for (d, g) in dy.iter_mut().zip(&e.gradient) {
+                *d = -g;
+            }
+        }
+        *self.last.borrow_mut() = (y.as_slice().to_vec(), e.value);
+    }
+
+    fn solout(&mut self, t: f64, y: &DVector<f64>, dy: &DVector<f64>) -> bool {
+        if !y.iter().chain(dy.iter()).all(|v| v.is_finite()) {
+            *self.stop.borrow_mut() = Some(format!("non-finite state at t = {t}"));
+            return true;
+        }
+        let settings = &self.controller.settings;
+        let grad = dy.norm();
+        let last = self.last.borrow();
+        // The last right-hand side evaluated is the one at the accepted point (FSAL).
+        if last.0.as_slice() == y.as_slice() && last.1 < settings.cost_tolerance {
+            *self.stop.borrow_mut() = Some(format!("cost {:.3e} below tolerance", last.1));
+            return true;
+        }
+        if grad < settings.gradient_tolerance {
+            *self.stop.borrow_mut() = Some(format!("gradient norm {grad:.3e} below tolerance"));
+            return true;
+        }
+        false
+    }
+}
+
+impl Controller {
+    /// A controller for a target's resolved spectrum.
+    pub fn new(
+        target: &Target,
+        spectrum: &TargetSpectrum,
+        settings: FlowSettings,
+    ) -> Result<Controller, FlowError> {
+        let n = target.n;
+        let s = settings.moments.unwrap_or(target.moments_to_match);
+        let available = spectrum.moments.len();
+        if s < 1 || s > available {
+            return Err(FlowError::Setting(format!(
+                "--moments {s} is outside 1..={available} (n = {n})"
+            )));
+        }
+        let target_moments: Vec<f64> = spectrum.moments[..s].to_vec();
+        let sigma = moment_scale(n, s);
+        let (cost, unbarred, barrier): (
+            Box<dyn SpectralCost>,
+            Box<dyn SpectralCost>,
+            Option<Barrier>,
+        ) = match settings.cost {
+            CostKind::Eigen => {
+                let l = spectrum.eigenvalues.clone().ok_or_else(|| {
+                    FlowError::NoSpectrum("the target gives only truncated moments".into())
+                })?;
+                (
+                    Box::new(EigenvalueCost::new(l.clone())),
+                    Box::new(EigenvalueCost::new(l)),
+                    None,
+                )
+            }
+            kind => {
+                let base = match kind {
+                    CostKind::Weighted => MomentCost::relative(target_moments.clone()),
+                    _ => MomentCost::paper(target_moments.clone()),
+                }
+                .with_scale(sigma)
+                .map_err(FlowError::Setting)?;
+                let barrier = (s >= 2)
+                    .then(|| {
+                        Barrier::new(target_moments.clone(), settings.epsilon)
+                            .and_then(|b| b.with_scale(sigma))
+                    })
+                    .transpose()
+                    .map_err(FlowError::Setting)?;
+                let cost: Box<dyn SpectralCost> = match &barrier {
+                    Some(b) => {
+                        Box::new(Sum::new(vec![Box::new(base.clone()), Box::new(b.clone())]))
+                    }
+                    None => Box::new(base.clone()),
+                };
+                (cost, Box::new(base), barrier)
+            }
+        };
+        Ok(Controller {
+            model: target.model,
+            n,
+            cost,
+            unbarred,
+            barrier,
+            target_moments,
+            target_eigenvalues: spectrum.eigenvalues.clone(),
+            s,
+            settings,
+        })
+    }
+
+    /// The descended cost and its gradient at stacked positions `x`.
+    pub fn evaluate(&self, x: &[f64]) -> crate::costs::Evaluation {
+        evaluate(&self.model, x, self.cost.as_ref())
+    }
+
+    /// Whether `x` lies in the barrier's set `F` (every `m_k(x) > m*_k`, `k = 2..s`).
+    pub fn in_feasible_set(&self, x: &[f64]) -> bool {
+        let a = self.model.adjacency(x);
+        let m = crate::spectrum::moments_of_matrix(&a, self.s);
+        (2..=self.s).all(|k| m[k - 1] > self.target_moments[k - 1])
+    }
+
+    /// Run the flow from `start`.
+    pub fn flow(&self, start: &Formation) -> Result<Flow, FlowError> {
+        let clock = Instant::now();
+        if start.dim() != self.model.dim || start.n() != self.n {
+            return Err(FlowError::StartShape {
+                got_n: start.n(),
+                got_d: start.dim(),
+                n: self.n,
+                d: self.model.dim,
+            });
+        }
+        if let Some((i, j)) = start.coincident_pair() {
+            return Err(FlowError::Coincident(i, j));
+        }
+        let mut times = vec![0.0];
+        let mut states = vec![start.coords().to_vec()];
+        let start_report = self.enter_feasible_set(start, &mut times, &mut states);
+        let t0 = *times.last().unwrap();
+        let y0 = DVector::from_column_slice(states.last().unwrap());
+
+        let evaluations = Cell::new(0);
+        let stop = RefCell::new(None);
+        // A start that no contraction brings into F runs without the barrier, which would
+        // be infinite along its whole path.
+        let cost: &dyn SpectralCost = if start_report.barrier_active || self.barrier.is_none() {
+            self.cost.as_ref()
+        } else {
+            self.unbarred.as_ref()
+        };
+        let system = ClosedLoop {
+            controller: self,
+            cost,
+            evaluations: &evaluations,
+            last: RefCell::new((Vec::new(), f64::INFINITY)),
+            stop: &stop,
+        };
+        let settings = &self.settings;
+        let horizon = t0 + settings.horizon;
+        let (stepper_result, recorded_t, recorded_y) = {
+            let mut stepper = Dopri5::from_param(
+                system,
+                t0,
+                horizon,
+                0.0,
+                y0,
+                settings.rtol,
+                settings.atol,
+                0.9,
+                0.04,
+                0.2,
+                10.0,
+                settings.horizon,
+                0.0,
+                settings.max_steps,
+                // Stiffness detection would abort the run; near the barrier's equilibrium
+                // the flow is mildly stiff by nature, so the step limit governs instead.
+                u32::MAX,
+                ode_solvers::OutputType::Sparse,
+            );
+            let result = stepper.integrate();
+            (result, stepper.x_out().clone(), stepper.y_out().clone())
+        };
+        let evaluations = evaluations.get();
+        let stop = stop.borrow().clone();
+        for (t, y) in recorded_t.iter().zip(&recorded_y).skip(1) {
+            if !y.iter().all(|v| v.is_finite()) {
+                return Err(FlowError::NonFinite { t: *t });
+            }
+            times.push(*t);
+            states.push(y.as_slice().to_vec());
+        }
+        let (stop_reason, converged, steps) = match (&stepper_result, stop) {
+            (_, Some(reason)) if reason.starts_with("non-finite") => {
+                return Err(FlowError::NonFinite {
+                    t: *times.last().unwrap(),
+                });
+            }
+            (Ok(stats), Some(reason)) => (reason, true, stats.accepted_steps),
+            (Ok(stats), None) => ("horizon reached".to_string(), false, stats.accepted_steps),
+            (Err(e), _) => (
+                format!("integrator stopped: {e}"),
+                false,
+                recorded_t.len() as u32,
+            ),
+        };
+        let x_final = states.last().unwrap().clone();
+        let final_eval = self.evaluate(&x_final);
+        if !final_eval.value.is_finite() || final_eval.gradient.iter().any(|g| !g.is_finite()) {
+            return Err(FlowError::NonFinite {
+                t: *times.last().unwrap(),
+            });
+        }
+        let report = self.report(
+            &times,
+            &states,
+            final_eval,
+            start_report,
+            stop_reason,
+            converged,
+            steps,
+            evaluations,
+            clock.elapsed().as_secs_f64(),
+        );
+        Ok(Flow {
+            report,
+            times,
+            states,
+        })
+    }
+
+    /// The barrier needs a start in `F`. Every `m_k`, `k ≥ 2`, increases strictly with
+    /// every weight (closed walks have positive weight), and contracting a formation about
+    /// its centroid increases every weight, towards the complete graph whose moments
+    /// exceed any realizable target's. So contracting far enough always enters `F`. The
+    /// robots make that contraction as a straight-line motion over `t ∈ [0, 1]`, recorded
+    /// in the trajectory, before the flow starts.
+    fn enter_feasible_set(
+        &self,
+        start: &Formation,
+        times: &mut Vec<f64>,
+        states: &mut Vec<Vec<f64>>,
+    ) -> StartReport {
+        let x0 = start.coords();
+        if self.barrier.is_none() || self.in_feasible_set(x0) {
+            return StartReport {
+                in_feasible_set: true,
+                remedy: None,
+                barrier_active: self.barrier.is_some(),
+            };
+        }
+        let d = self.model.dim;
+        let n = self.n;
+        let mut centroid = vec![0.0; d];
+        for i in 0..n {
+            for r in 0..d {
+                centroid[r] += x0[i * d + r] / n as f64;
+            }
+        }
+        let scaled = |phi: f64| -> Vec<f64> {
+            x0.iter()
+                .enumerate()
+                .map(|(k, v)| centroid[k % d] + phi * (v - centroid[k % d]))
+                .collect()
+        };
+        let mut phi = 1.0;
+        for _ in 0..400 {
+            phi *= 0.95;
+            if self.in_feasible_set(&scaled(phi)) {
+                for step in 1..=10 {
+                    let u = step as f64 / 10.0;
+                    times.push(u);
+                    states.push(scaled(1.0 + u * (phi - 1.0)));
+                }
+                return StartReport {
+                    in_feasible_set: false,
+                    remedy: Some(format!(
+                        "the start is outside F = {{m_k > m*_k, k = 2..{}}}; the robots first \
+                         contract about their centroid by a factor {phi:.4} over t ∈ [0, 1], \
+                         which enters F",
+                        self.s
+                    )),
+                    barrier_active: true,
+                };
+            }
+        }
+        StartReport {
+            in_feasible_set: false,
+            remedy: Some(format!(
+                "the start is outside F = {{m_k > m*_k, k = 2..{}}} and no contraction enters \
+                 it (the target moments are at least the complete graph's); the flow runs \
+                 from the given start without the barrier",
+                self.s
+            )),
+            barrier_active: false,
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn report(
+        &self,
+        times: &[f64],
+        states: &[Vec<f64>],
+        final_eval: crate::costs::Evaluation,
+        start: StartReport,
+        stop_reason: String,
+        converged: bool,
+        steps: u32,
+        rhs_evaluations: u64,
+        time_s: f64,
+    ) -> FlowReport {
+        let d = self.model.dim;
+        let n = self.n;
+        let x = states.last().unwrap();
+        let l = crate::spectrum::eigenvalues(&self.model.adjacency(x));
+        let m = moments(&l, n);
+        let mut min_distance = f64::INFINITY;
+        let mut path_length = vec![0.0; n];
+        for (k, state) in states.iter().enumerate() {
+            let f = Formation::new(d, state.clone()).expect("states keep their shape");
+            min_distance = min_distance.min(f.min_distance(self.model.metric).0);
+            if k > 0 {
+                let prev = &states[k - 1];
+                for (i, len) in path_length.iter_mut().enumerate() {
+                    let seg = &state[i * d..(i + 1) * d];
+                    *len += crate::network::Metric::L2.distance(seg, &prev[i * d..(i + 1) * d]);
+                }
+            }
+        }
+        let _ = times;
+        let max_eigenvalue_error = self.target_eigenvalues.as_ref().map(|t| {
+            t.iter()
+                .zip(&l)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        });
+        let moment_errors = self
+            .target_moments
+            .iter()
+            .zip(&m)
+            .map(|(t, v)| v - t)
+            .collect();
+        FlowReport {
+            cost: self.settings.cost,
+            moments_matched: self.s,
+            barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
+            moment_scale: moment_scale(n, self.s),
+            start,
+            final_formation: x.chunks(d).map(<[f64]>::to_vec).collect(),
+            final_eigenvalues: l,
+            final_moments: m,
+            target_eigenvalues: self.target_eigenvalues.clone(),
+            target_moments: self.target_moments.clone(),
+            max_eigenvalue_error,
+            moment_errors,
+            min_distance,
+            path_length,
+            final_cost: final_eval.value,
+            final_gradient_norm: final_eval
+                .gradient
+                .iter()
+                .map(|g| g * g)
+                .sum::<f64>()
+                .sqrt(),
+            t_final: *times.last().unwrap(),
+            stop_reason,
+            converged,
+            steps,
+            rhs_evaluations,
+            time_s,
+        }
+    }
+}
+
+/// A random start as in the paper: `n` robots uniform in the unit square (cube, segment),
+/// reproducible from `seed`.
+///
+/// ```
+/// use spectral_design::control::random_start;
+/// let a = random_start(7, 2, 42);
+/// assert_eq!(a, random_start(7, 2, 42));
+/// assert!(a.coords().iter().all(|v| (0.0..1.0).contains(v)));
+/// ```
+pub fn random_start(n: usize, dim: usize, seed: u64) -> Formation {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let coords = (0..n * dim).map(|_| rng.random::<f64>()).collect();
+    Formation::new(dim, coords).expect("n ≥ 2 and 1 ≤ dim ≤ 3 are the caller's to ensure")
+}

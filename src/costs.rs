@@ -1,0 +1,514 @@
+//! Spectral costs and their analytic gradients with respect to robot positions.
+//!
+//! Every cost here is a function `F(λ)` of the sorted adjacency eigenvalues. That one fact
+//! gives one gradient routine for all of them ([`evaluate`]):
+//!
+//! 1. `∂F/∂A = V diag(∂F/∂λ_i) Vᵀ` (for simple eigenvalues `∂λ_i/∂A = v_i v_iᵀ`);
+//! 2. the chain rule through `a_ij(x)` ([`NetworkModel::pull_back`]).
+//!
+//! For the paper's moment cost this is exactly its Lemma 3,
+//! `∂f/∂a_ij = (1/n) Σ_k (m_k − m*_k)[A^{k−1}]_ij`, because
+//! `Σ_k w_k A^{k−1} = V diag(Σ_k w_k λ^{k−1}) Vᵀ`: one symmetric eigendecomposition,
+//! `O(n³)` whatever the number of moments `s`, where forming the powers `A^{k−1}` would
+//! cost `O(s·n³)`. The derivations are in `docs/controller.md`.
+
+use nalgebra::DMatrix;
+
+use crate::network::NetworkModel;
+use crate::spectrum::Spectrum;
+
+/// A cost that depends on a formation only through its sorted adjacency eigenvalues.
+///
+/// Implementors give the value and the derivative with respect to each eigenvalue;
+/// [`evaluate`] turns that into the gradient with respect to positions.
+///
+/// ```
+/// use spectral_design::costs::{EigenvalueCost, SpectralCost};
+/// let cost = EigenvalueCost::new(vec![-0.5, 0.5]);
+/// let mut d = vec![0.0; 2];
+/// let f = cost.value_and_derivative(&[-0.4, 0.4], &mut d);
+/// assert!((f - 0.01).abs() < 1e-15);
+/// assert!((d[0] - 0.1).abs() < 1e-15 && (d[1] + 0.1).abs() < 1e-15);
+/// ```
+pub trait SpectralCost: Send + Sync {
+    /// `F(λ)` for ascending `eigenvalues`, writing `∂F/∂λ_i` into `derivative`.
+    fn value_and_derivative(&self, eigenvalues: &[f64], derivative: &mut [f64]) -> f64;
+
+    /// `Some(s)` when the cost depends on the spectrum only through the unscaled moments
+    /// `m_1..m_s`; then [`SpectralCost::value_and_moment_derivative`] is available and a
+    /// few matrix powers can replace the eigendecomposition.
+    fn moment_order(&self) -> Option<usize> {
+        None
+    }
+
+    /// `F` from the unscaled moments `m_1..m_s` (`s` = [`SpectralCost::moment_order`]),
+    /// writing `∂F/∂m_k` into `derivative[k-1]`. Only called when `moment_order` is
+    /// `Some`.
+    fn value_and_moment_derivative(&self, moments: &[f64], derivative: &mut [f64]) -> f64 {
+        let _ = (moments, derivative);
+        unreachable!("value_and_moment_derivative called on a cost without a moment form")
+    }
+}
+
+/// The moments `m_1..m_s` of a spectrum scaled by `1/σ`: `m̃_k = m_k / σ^k`, computed
+/// without ever forming `λ^k` unscaled, so they do not overflow for large `n`.
+fn scaled_moments(eigenvalues: &[f64], s: usize, sigma: f64) -> Vec<f64> {
+    let n = eigenvalues.len() as f64;
+    let mut m = vec![0.0; s];
+    for &l in eigenvalues {
+        let t = l / sigma;
+        let mut p = 1.0;
+        for mk in m.iter_mut() {
+            p *= t;
+            *mk += p;
+        }
+    }
+    m.iter_mut().for_each(|v| *v /= n);
+    m
+}
+
+/// Adds `Σ_k c_k ∂m̃_k/∂λ_i = Σ_k c_k (k/(nσ)) (λ_i/σ)^{k−1}` to `derivative`.
+fn add_moment_derivative(eigenvalues: &[f64], c: &[f64], sigma: f64, derivative: &mut [f64]) {
+    let n = eigenvalues.len() as f64;
+    for (d, &l) in derivative.iter_mut().zip(eigenvalues) {
+        let t = l / sigma;
+        let mut p = 1.0;
+        let mut acc = 0.0;
+        for (k, ck) in c.iter().enumerate() {
+            acc += ck * (k + 1) as f64 * p;
+            p *= t;
+        }
+        *d += acc / (n * sigma);
+    }
+}
+
+/// The scale `σ` that keeps the moments of an `n`-robot network finite: 1 (the paper's
+/// unscaled moments) when no moment up to order `s` can overflow, else `n − 1`, the bound
+/// every `|λ_i|` obeys (`a_ij < 1`).
+///
+/// ```
+/// use spectral_design::costs::moment_scale;
+/// assert_eq!(moment_scale(7, 7), 1.0);
+/// assert_eq!(moment_scale(1000, 1000), 999.0);
+/// ```
+pub fn moment_scale(n: usize, s: usize) -> f64 {
+    let bound = (n.max(2) - 1) as f64;
+    if s as f64 * bound.log10() <= 100.0 {
+        1.0
+    } else {
+        bound
+    }
+}
+
+/// The paper's moment cost `f_s = Σ_{k≤s} w_k (m̃_k − m̃*_k)²`, with `w_k = 1/(4k)` and
+/// `σ = 1` by default (its eq. (3) and (6)); other weights give the weighted-moments
+/// variant.
+///
+/// ```
+/// use spectral_design::costs::{MomentCost, SpectralCost};
+/// let cost = MomentCost::paper(vec![0.0, 0.25]);
+/// let mut d = vec![0.0; 2];
+/// // Eigenvalues ±0.6: m_2 = 0.36, f = (1/8)(0.36 − 0.25)².
+/// let f = cost.value_and_derivative(&[-0.6, 0.6], &mut d);
+/// assert!((f - 0.11f64.powi(2) / 8.0).abs() < 1e-15);
+/// assert!(MomentCost::paper(vec![0.0, 0.25]).with_weights(vec![1.0]).is_err());
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct MomentCost {
+    target: Vec<f64>,
+    weights: Vec<f64>,
+    sigma: f64,
+}
+
+impl MomentCost {
+    /// The paper's cost on the target moments `m*_1..m*_s` (unscaled).
+    pub fn paper(target: Vec<f64>) -> MomentCost {
+        let weights = (1..=target.len()).map(|k| 1.0 / (4.0 * k as f64)).collect();
+        MomentCost {
+            target,
+            weights,
+            sigma: 1.0,
+        }
+    }
+
+    /// Relative moment errors, `w_k = 1/(4k m*_k²)` (`w_1 = 0`, as `m_1 ≡ 0`): the high
+    /// moments, dominated by `λ_max^k`, no longer drown the low ones, which carry the small
+    /// eigenvalues. The paper's suggested remedy for its neglect of small eigenvalues.
+    pub fn relative(target: Vec<f64>) -> MomentCost {
+        let weights = target
+            .iter()
+            .enumerate()
+            .map(|(i, m)| {
+                if i == 0 || *m == 0.0 {
+                    0.0
+                } else {
+                    1.0 / (4.0 * (i + 1) as f64 * m * m)
+                }
+            })
+            .collect();
+        MomentCost {
+            target,
+            weights,
+            sigma: 1.0,
+        }
+    }
+
+    /// Replace the weights; one finite, non-negative weight per target moment.
+    pub fn with_weights(mut self, weights: Vec<f64>) -> Result<MomentCost, String> {
+        if weights.len() != self.target.len() {
+            return Err(format!(
+                "{} weights for {} moments",
+                weights.len(),
+                self.target.len()
+            ));
+        }
+        if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+            return Err("weights must be finite and ≥ 0".into());
+        }
+        self.weights = weights;
+        Ok(self)
+    }
+
+    /// Match the moments of `A/σ` instead of `A` (see [`moment_scale`]); `σ > 0`. The
+    /// target moments stay unscaled: they are rescaled here.
+    pub fn with_scale(mut self, sigma: f64) -> Result<MomentCost, String> {
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(format!("scale must be finite and > 0, got {sigma}"));
+        }
+        self.sigma = sigma;
+        Ok(self)
+    }
+
+    /// Number of moments matched.
+    pub fn order(&self) -> usize {
+        self.target.len()
+    }
+
+    /// The scale `σ`.
+    pub fn scale(&self) -> f64 {
+        self.sigma
+    }
+
+    fn scaled_target(&self) -> impl Iterator<Item = f64> + '_ {
+        self.target
+            .iter()
+            .enumerate()
+            .map(|(k, m)| m / self.sigma.powi(k as i32 + 1))
+    }
+}
+
+impl SpectralCost for MomentCost {
+    fn value_and_derivative(&self, eigenvalues: &[f64], derivative: &mut [f64]) -> f64 {
+        let s = self.order();
+        let m = scaled_moments(eigenvalues, s, self.sigma);
+        let mut c = vec![0.0; s];
+        let mut f = 0.0;
+        for (k, target) in self.scaled_target().enumerate() {
+            let e = m[k] - target;
+            f += self.weights[k] * e * e;
+            c[k] = 2.0 * self.weights[k] * e;
+        }
+        derivative.iter_mut().for_each(|d| *d = 0.0);
+        add_moment_derivative(eigenvalues, &c, self.sigma, derivative);
+        f
+    }
+
+    fn moment_order(&self) -> Option<usize> {
+        Some(self.order())
+    }
+
+    fn value_and_moment_derivative(&self, moments: &[f64], derivative: &mut [f64]) -> f64 {
+        let mut f = 0.0;
+        let mut scale = 1.0;
+        for (k, target) in self.target.iter().enumerate() {
+            scale /= self.sigma;
+            let e = (moments[k] - target) * scale;
+            f += self.weights[k] * e * e;
+            derivative[k] = 2.0 * self.weights[k] * e * scale;
+        }
+        f
+    }
+}
+
+/// The paper's barrier `b_s = Σ_{k=2..s} (ε_k/4k)(m̃_k − m̃*_k)^{−2}` (its eq. (7)), which
+/// keeps the flow in `F = {x : m_k(x) > m*_k}`. `k = 1` is left out: `m_1 ≡ 0 = m*_1` for
+/// every formation, so its term would be `1/0`.
+///
+/// Along one moment, `f + b` is smallest where `(m_k − m*_k)⁴ = ε_k`, so the flow settles
+/// about `ε^{1/4}` above each target moment: the paper's "slightly on the larger side".
+///
+/// Outside `F` (some `m_k ≤ m*_k`) the value is `+∞` with a zero derivative: the formula
+/// `1/e²` is symmetric in `e`, and its mirror image would let a finite step tunnel through
+/// the wall.
+///
+/// ```
+/// use spectral_design::costs::{Barrier, SpectralCost};
+/// let b = Barrier::new(vec![0.0, 0.25], 1e-8).unwrap();
+/// let mut d = vec![0.0; 2];
+/// let v = b.value_and_derivative(&[-0.6, 0.6], &mut d);
+/// assert!((v - 1e-8 / 8.0 / 0.11f64.powi(2)).abs() < 1e-20);
+/// assert!(Barrier::new(vec![0.0, 0.25], 0.0).is_err());
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct Barrier {
+    target: Vec<f64>,
+    epsilon: f64,
+    sigma: f64,
+}
+
+impl Barrier {
+    /// A barrier on the target moments `m*_1..m*_s` with one constant `ε > 0` for every
+    /// order.
+    pub fn new(target: Vec<f64>, epsilon: f64) -> Result<Barrier, String> {
+        if !(epsilon.is_finite() && epsilon > 0.0) {
+            return Err(format!(
+                "barrier constant must be finite and > 0, got {epsilon}"
+            ));
+        }
+        Ok(Barrier {
+            target,
+            epsilon,
+            sigma: 1.0,
+        })
+    }
+
+    /// Use the moments of `A/σ`, as [`MomentCost::with_scale`].
+    pub fn with_scale(mut self, sigma: f64) -> Result<Barrier, String> {
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(format!("scale must be finite and > 0, got {sigma}"));
+        }
+        self.sigma = sigma;
+        Ok(self)
+    }
+
+    /// The barrier constant `ε`.
+    pub fn epsilon(&self) -> f64 {
+        self.epsilon
+    }
+}
+
+impl SpectralCost for Barrier {
+    fn value_and_derivative(&self, eigenvalues: &[f64], derivative: &mut [f64]) -> f64 {
+        let s = self.target.len();
+        let m = scaled_moments(eigenvalues, s, self.sigma);
+        let mut c = vec![0.0; s];
+        let mut b = 0.0;
+        for k in 2..=s {
+            let target = self.target[k - 1] / self.sigma.powi(k as i32);
+            let e = m[k - 1] - target;
+            if e <= 0.0 {
+                // Outside F the barrier is +∞; its mirror image 1/e² is not a barrier.
+                derivative.iter_mut().for_each(|d| *d = 0.0);
+                return f64::INFINITY;
+            }
+            let w = self.epsilon / (4.0 * k as f64);
+            b += w / (e * e);
+            c[k - 1] = -2.0 * w / (e * e * e);
+        }
+        derivative.iter_mut().for_each(|d| *d = 0.0);
+        add_moment_derivative(eigenvalues, &c, self.sigma, derivative);
+        b
+    }
+
+    fn moment_order(&self) -> Option<usize> {
+        Some(self.target.len())
+    }
+
+    fn value_and_moment_derivative(&self, moments: &[f64], derivative: &mut [f64]) -> f64 {
+        let mut b = 0.0;
+        let mut scale = 1.0;
+        for (k, target) in self.target.iter().enumerate() {
+            scale /= self.sigma;
+            derivative[k] = 0.0;
+            if k == 0 {
+                continue;
+            }
+            let e = (moments[k] - target) * scale;
+            if e <= 0.0 {
+                derivative.iter_mut().for_each(|d| *d = 0.0);
+                return f64::INFINITY;
+            }
+            let w = self.epsilon / (4.0 * (k + 1) as f64);
+            b += w / (e * e);
+            derivative[k] = -2.0 * w / (e * e * e) * scale;
+        }
+        b
+    }
+}
+
+/// Eigenvalue matching, `½ Σ_i (λ_i − λ*_i)²` over sorted eigenvalues: every eigenvalue
+/// counts alike, where the moments favour the large ones.
+///
+/// ```
+/// use spectral_design::costs::{EigenvalueCost, SpectralCost};
+/// let mut d = vec![0.0; 2];
+/// assert_eq!(EigenvalueCost::new(vec![0.5, -0.5]).value_and_derivative(&[-0.5, 0.5], &mut d), 0.0);
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct EigenvalueCost {
+    target: Vec<f64>,
+}
+
+impl EigenvalueCost {
+    /// Match the target eigenvalues (sorted here).
+    pub fn new(mut target: Vec<f64>) -> EigenvalueCost {
+        target.sort_by(f64::total_cmp);
+        EigenvalueCost { target }
+    }
+}
+
+impl SpectralCost for EigenvalueCost {
+    fn value_and_derivative(&self, eigenvalues: &[f64], derivative: &mut [f64]) -> f64 {
+        let mut f = 0.0;
+        for ((d, l), t) in derivative.iter_mut().zip(eigenvalues).zip(&self.target) {
+            let e = l - t;
+            f += 0.5 * e * e;
+            *d = e;
+        }
+        f
+    }
+}
+
+/// The sum of several costs, such as the paper's `f_s + b_s`.
+///
+/// ```
+/// use spectral_design::costs::{Barrier, MomentCost, SpectralCost, Sum};
+/// let m = vec![0.0, 0.25];
+/// let total = Sum::new(vec![
+///     Box::new(MomentCost::paper(m.clone())),
+///     Box::new(Barrier::new(m, 1e-8).unwrap()),
+/// ]);
+/// let mut d = vec![0.0; 2];
+/// assert!(total.value_and_derivative(&[-0.6, 0.6], &mut d) > 0.0);
+/// ```
+pub struct Sum {
+    parts: Vec<Box<dyn SpectralCost>>,
+}
+
+impl Sum {
+    /// The sum of `parts`.
+    pub fn new(parts: Vec<Box<dyn SpectralCost>>) -> Sum {
+        Sum { parts }
+    }
+}
+
+impl SpectralCost for Sum {
+    fn value_and_derivative(&self, eigenvalues: &[f64], derivative: &mut [f64]) -> f64 {
+        let mut part = vec![0.0; derivative.len()];
+        derivative.iter_mut().for_each(|d| *d = 0.0);
+        let mut total = 0.0;
+        for p in &self.parts {
+            total += p.value_and_derivative(eigenvalues, &mut part);
+            derivative.iter_mut().zip(&part).for_each(|(d, q)| *d += q);
+        }
+        total
+    }
+
+    fn moment_order(&self) -> Option<usize> {
+        self.parts
+            .iter()
+            .map(|p| p.moment_order())
+            .try_fold(0, |acc, s| s.map(|s| acc.max(s)))
+    }
+
+    fn value_and_moment_derivative(&self, moments: &[f64], derivative: &mut [f64]) -> f64 {
+        derivative.iter_mut().for_each(|d| *d = 0.0);
+        let mut total = 0.0;
+        for p in &self.parts {
+            let s = p.moment_order().expect("every part has a moment form");
+            let mut part = vec![0.0; s];
+            total += p.value_and_moment_derivative(&moments[..s], &mut part);
+            derivative.iter_mut().zip(&part).for_each(|(d, q)| *d += q);
+        }
+        total
+    }
+}
+
+/// A cost evaluated at a formation.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// The cost.
+    pub value: f64,
+    /// `∇_x F`, stacked like the positions.
+    pub gradient: Vec<f64>,
+}
+
+/// Moment costs of order up to this use matrix powers instead of an eigendecomposition:
+/// `s − 2` products of `n × n` matrices against one symmetric eigendecomposition and one
+/// product `V diag(h) Vᵀ`. Chosen by measurement (docs/performance.md).
+pub const POWERS_UP_TO: usize = 8;
+
+/// The cost and its gradient with respect to the stacked positions `x`.
+///
+/// Two routes give the same numbers:
+/// - *eigen*: one symmetric eigendecomposition `A = V Λ Vᵀ`, `∂F/∂A = V diag(∂F/∂λ) Vᵀ`;
+///   `O(n³)` for every cost and every `s`;
+/// - *powers*, for moment costs with `s ≤` [`POWERS_UP_TO`]: `A², …, A^{s−1}`, the moments
+///   as traces and `∂F/∂A = Σ_k (∂F/∂m_k)(k/n) A^{k−1}` (the paper's Lemma 3), which is
+///   cheaper than the eigendecomposition for so few powers.
+///
+/// Both end in the same chain rule ([`NetworkModel::pull_back`]).
+///
+/// ```
+/// use spectral_design::costs::{evaluate, EigenvalueCost};
+/// use spectral_design::{Metric, NetworkModel};
+/// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+/// let e = evaluate(&model, &[0.0, 1.0], &EigenvalueCost::new(vec![-0.5, 0.5]));
+/// // Pulling the robots apart lowers the weight towards 0.5: the gradient points inward.
+/// assert!(e.gradient[0] > 0.0 && e.gradient[1] < 0.0);
+/// ```
+pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Evaluation {
+    let a = model.adjacency(x);
+    let (value, g) = match cost.moment_order() {
+        Some(s) if s <= POWERS_UP_TO => by_powers(&a, s, cost),
+        _ => by_eigendecomposition(&a, cost),
+    };
+    Evaluation {
+        value,
+        gradient: model.pull_back(x, &a, &g),
+    }
+}
+
+/// `(F, ∂F/∂A)` through one symmetric eigendecomposition.
+pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
+    let spectrum = Spectrum::of(a);
+    let mut h = vec![0.0; a.nrows()];
+    let value = cost.value_and_derivative(spectrum.values.as_slice(), &mut h);
+    (value, weighted_outer(&spectrum.vectors, &h))
+}
+
+/// `(F, ∂F/∂A)` for a moment cost through the powers `A^0..A^{s−1}`.
+pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
+    let n = a.nrows();
+    let nf = n as f64;
+    // powers[j] = A^(j+1) for j + 1 ≤ s − 1; m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n.
+    let mut powers: Vec<DMatrix<f64>> = vec![a.clone()];
+    while powers.len() + 1 < s {
+        let next = powers.last().unwrap() * a;
+        powers.push(next);
+    }
+    let mut m = vec![0.0; s];
+    for (k, mk) in m.iter_mut().enumerate() {
+        *mk = match k {
+            0 => 0.0,
+            _ => powers[k - 1].dot(a) / nf,
+        };
+    }
+    let mut dm = vec![0.0; s];
+    let value = cost.value_and_moment_derivative(&m, &mut dm);
+    let mut g = DMatrix::identity(n, n) * (dm[0] / nf);
+    for k in 2..=s {
+        let coefficient = dm[k - 1] * k as f64 / nf;
+        g.zip_apply(&powers[k - 2], |gij, pij| *gij += coefficient * pij);
+    }
+    (value, g)
+}
+
+/// `V diag(h) Vᵀ`.
+fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
+    let mut vh = v.clone();
+    for (j, hj) in h.iter().enumerate() {
+        vh.column_mut(j).scale_mut(*hj);
+    }
+    vh * v.transpose()
+}

@@ -1,0 +1,388 @@
+//! Small self-contained SVG charts: lines against time, formations with weighted edges,
+//! and target-against-achieved markers. Plain SVG text, so no font or system library is
+//! needed and the files open in any browser.
+
+use std::fmt::Write;
+
+const WIDTH: f64 = 720.0;
+const HEIGHT: f64 = 440.0;
+const MARGIN_L: f64 = 70.0;
+const MARGIN_R: f64 = 150.0;
+const MARGIN_T: f64 = 40.0;
+const MARGIN_B: f64 = 55.0;
+
+/// Colours for successive series.
+pub const PALETTE: [&str; 8] = [
+    "#1f77b4", "#2ca02c", "#d62728", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+];
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// Round-number ticks covering `[lo, hi]`.
+fn ticks(lo: f64, hi: f64, count: usize) -> Vec<f64> {
+    let span = (hi - lo).max(1e-300);
+    let raw = span / count as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|s| span / s <= count as f64)
+        .unwrap_or(10.0 * mag);
+    let mut t = (lo / step).ceil() * step;
+    let mut out = Vec::new();
+    while t <= hi + 1e-9 * step {
+        out.push(if t.abs() < 1e-12 * step { 0.0 } else { t });
+        t += step;
+    }
+    out
+}
+
+fn label(v: f64) -> String {
+    if v == 0.0 {
+        "0".into()
+    } else if v.abs() >= 1e4 || v.abs() < 1e-3 {
+        format!("{v:.0e}")
+    } else {
+        let s = format!("{v:.4}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    }
+}
+
+/// One series of a [`Chart`].
+#[derive(Debug, Clone)]
+pub struct Series {
+    /// Legend entry.
+    pub name: String,
+    /// Points `(x, y)`.
+    pub points: Vec<(f64, f64)>,
+    /// Draw markers instead of a line.
+    pub markers: bool,
+    /// Dashed line (used for targets).
+    pub dashed: bool,
+    /// Colour index into [`PALETTE`].
+    pub colour: usize,
+}
+
+/// A 2-D chart of line or marker series, optionally with a logarithmic y axis.
+///
+/// ```
+/// use spectral_design::plot::{Chart, Series};
+/// let svg = Chart::new("m_2", "t", "moment")
+///     .series(Series { name: "m_2".into(), points: vec![(0.0, 1.0), (1.0, 0.5)],
+///                      markers: false, dashed: false, colour: 0 })
+///     .to_svg();
+/// assert!(svg.starts_with("<svg") && svg.contains("m_2"));
+/// ```
+#[derive(Debug, Clone)]
+pub struct Chart {
+    title: String,
+    x_label: String,
+    y_label: String,
+    series: Vec<Series>,
+    log_x: bool,
+    log_y: bool,
+}
+
+impl Chart {
+    /// An empty chart.
+    pub fn new(title: &str, x_label: &str, y_label: &str) -> Chart {
+        Chart {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: y_label.into(),
+            series: Vec::new(),
+            log_x: false,
+            log_y: false,
+        }
+    }
+
+    /// Add a series.
+    pub fn series(mut self, s: Series) -> Chart {
+        self.series.push(s);
+        self
+    }
+
+    /// Use a logarithmic x axis (non-positive values are dropped): a flow's fast transient
+    /// and slow tail then both show.
+    pub fn log_x(mut self) -> Chart {
+        self.log_x = true;
+        self
+    }
+
+    /// Use a logarithmic y axis (non-positive values are dropped).
+    pub fn log_y(mut self) -> Chart {
+        self.log_y = true;
+        self
+    }
+
+    /// Render.
+    pub fn to_svg(&self) -> String {
+        let ty = |y: f64| if self.log_y { y.log10() } else { y };
+        let tx = |x: f64| if self.log_x { x.log10() } else { x };
+        let keep = |x: f64, y: f64| {
+            x.is_finite() && y.is_finite() && (!self.log_y || y > 0.0) && (!self.log_x || x > 0.0)
+        };
+        let pts: Vec<(f64, f64)> = self
+            .series
+            .iter()
+            .flat_map(|s| s.points.iter().copied())
+            .filter(|(x, y)| keep(*x, *y))
+            .map(|(x, y)| (tx(x), ty(y)))
+            .collect();
+        let (mut x0, mut x1, mut y0, mut y1) = pts.iter().fold(
+            (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ),
+            |(a, b, c, d), (x, y)| (a.min(*x), b.max(*x), c.min(*y), d.max(*y)),
+        );
+        if !x0.is_finite() {
+            (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+        }
+        if x1 - x0 < 1e-12 {
+            x1 = x0 + 1.0;
+        }
+        let pad = ((y1 - y0) * 0.05).max(1e-9 * y1.abs().max(1.0));
+        if y1 - y0 < 1e-12 {
+            y0 -= 0.5;
+            y1 += 0.5;
+        } else {
+            y0 -= pad;
+            y1 += pad;
+        }
+        let pw = WIDTH - MARGIN_L - MARGIN_R;
+        let ph = HEIGHT - MARGIN_T - MARGIN_B;
+        let sx = |x: f64| MARGIN_L + (x - x0) / (x1 - x0) * pw;
+        let sy = |y: f64| MARGIN_T + (1.0 - (y - y0) / (y1 - y0)) * ph;
+        let mut s = String::new();
+        let _ = write!(
+            s,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">"#
+        );
+        let _ = write!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        let _ = write!(
+            s,
+            r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
+            MARGIN_L + pw / 2.0,
+            escape(&self.title)
+        );
+        let _ = write!(
+            s,
+            r##"<rect x="{MARGIN_L}" y="{MARGIN_T}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##
+        );
+        let xt = if self.log_x {
+            (x0.ceil() as i32..=x1.floor() as i32)
+                .map(f64::from)
+                .collect()
+        } else {
+            ticks(x0, x1, 6)
+        };
+        for t in xt {
+            let x = sx(t);
+            let _ = write!(
+                s,
+                r##"<line x1="{x:.1}" y1="{}" x2="{x:.1}" y2="{}" stroke="#ddd"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##,
+                MARGIN_T,
+                MARGIN_T + ph,
+                MARGIN_T + ph + 16.0,
+                if self.log_x {
+                    format!("1e{t}")
+                } else {
+                    label(t)
+                }
+            );
+        }
+        let yt = if self.log_y {
+            (y0.ceil() as i32..=y1.floor() as i32)
+                .map(f64::from)
+                .collect()
+        } else {
+            ticks(y0, y1, 6)
+        };
+        for t in yt {
+            let y = sy(t);
+            let text = if self.log_y {
+                format!("1e{t}")
+            } else {
+                label(t)
+            };
+            let _ = write!(
+                s,
+                r##"<line x1="{MARGIN_L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{text}</text>"##,
+                MARGIN_L + pw,
+                MARGIN_L - 6.0,
+                y + 4.0
+            );
+        }
+        let _ = write!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
+            MARGIN_L + pw / 2.0,
+            HEIGHT - 14.0,
+            escape(&self.x_label)
+        );
+        let _ = write!(
+            s,
+            r#"<text transform="translate(18 {}) rotate(-90)" text-anchor="middle">{}</text>"#,
+            MARGIN_T + ph / 2.0,
+            escape(&self.y_label)
+        );
+        for (k, series) in self.series.iter().enumerate() {
+            let colour = PALETTE[series.colour % PALETTE.len()];
+            let visible: Vec<(f64, f64)> = series
+                .points
+                .iter()
+                .filter(|(x, y)| keep(*x, *y))
+                .map(|(x, y)| (sx(tx(*x)), sy(ty(*y))))
+                .collect();
+            if series.markers {
+                for (x, y) in &visible {
+                    let _ = write!(
+                        s,
+                        r#"<circle cx="{x:.1}" cy="{y:.1}" r="4" fill="{colour}" fill-opacity="0.8"/>"#
+                    );
+                }
+            } else if !visible.is_empty() {
+                let path: Vec<String> = visible
+                    .iter()
+                    .map(|(x, y)| format!("{x:.2},{y:.2}"))
+                    .collect();
+                let dash = if series.dashed {
+                    r#" stroke-dasharray="6 4""#
+                } else {
+                    ""
+                };
+                let _ = write!(
+                    s,
+                    r#"<polyline points="{}" fill="none" stroke="{colour}" stroke-width="1.8"{dash}/>"#,
+                    path.join(" ")
+                );
+            }
+            let ly = MARGIN_T + 14.0 + 18.0 * k as f64;
+            let lx = MARGIN_L + pw + 12.0;
+            let dash = if series.dashed {
+                r#" stroke-dasharray="4 3""#
+            } else {
+                ""
+            };
+            let _ = write!(
+                s,
+                r#"<line x1="{lx}" y1="{ly}" x2="{}" y2="{ly}" stroke="{colour}" stroke-width="3"{dash}/><text x="{}" y="{}">{}</text>"#,
+                lx + 18.0,
+                lx + 24.0,
+                ly + 4.0,
+                escape(&series.name)
+            );
+        }
+        s.push_str("</svg>\n");
+        s
+    }
+}
+
+/// A formation drawn in the plane (the first two coordinates; `d = 1` on a line), with
+/// every edge's width proportional to its weight, as the paper's Fig. 4.
+///
+/// ```
+/// let svg = spectral_design::plot::formation_svg("pair", 2, &[0.0, 0.0, 1.0, 0.0],
+///     &nalgebra::DMatrix::from_row_slice(2, 2, &[0.0, 0.4, 0.4, 0.0]), None);
+/// assert!(svg.contains("<line") && svg.contains("<circle"));
+/// ```
+pub fn formation_svg(
+    title: &str,
+    dim: usize,
+    x: &[f64],
+    weights: &nalgebra::DMatrix<f64>,
+    workspace: Option<(&[f64], &[f64])>,
+) -> String {
+    let n = x.len() / dim;
+    let xy = |i: usize| -> (f64, f64) {
+        let p = &x[i * dim..(i + 1) * dim];
+        (p[0], if dim > 1 { p[1] } else { 0.0 })
+    };
+    let mut pts: Vec<(f64, f64)> = (0..n).map(xy).collect();
+    if let Some((lo, hi)) = workspace {
+        pts.push((lo[0], if dim > 1 { lo[1] } else { 0.0 }));
+        pts.push((hi[0], if dim > 1 { hi[1] } else { 0.0 }));
+    }
+    let (x0, x1, y0, y1) = pts.iter().fold(
+        (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ),
+        |(a, b, c, d), (px, py)| (a.min(*px), b.max(*px), c.min(*py), d.max(*py)),
+    );
+    let span = (x1 - x0).max(y1 - y0).max(1e-9);
+    let size = 520.0;
+    let pad = 40.0;
+    let scale = (size - 2.0 * pad) / span;
+    let cx = (x0 + x1) / 2.0;
+    let cy = (y0 + y1) / 2.0;
+    let sx = |v: f64| size / 2.0 + (v - cx) * scale;
+    let sy = |v: f64| size / 2.0 + 12.0 - (v - cy) * scale;
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{size}" height="{}" viewBox="0 0 {size} {}" font-family="sans-serif" font-size="11"><rect width="100%" height="100%" fill="white"/>"#,
+        size + 24.0,
+        size + 24.0
+    );
+    let note = if dim == 3 {
+        " (projected on x–y)"
+    } else {
+        ""
+    };
+    let _ = write!(
+        s,
+        r#"<text x="{}" y="18" text-anchor="middle" font-size="14">{}{note}</text>"#,
+        size / 2.0,
+        escape(title)
+    );
+    if let Some((lo, hi)) = workspace {
+        let (ax, ay) = (sx(lo[0]), sy(if dim > 1 { hi[1] } else { 0.0 }));
+        let (bx, by) = (sx(hi[0]), sy(if dim > 1 { lo[1] } else { 0.0 }));
+        let _ = write!(
+            s,
+            r##"<rect x="{ax:.1}" y="{ay:.1}" width="{:.1}" height="{:.1}" fill="none" stroke="#999" stroke-dasharray="4 3"/>"##,
+            bx - ax,
+            (by - ay).max(1.0)
+        );
+    }
+    let wmax = weights.iter().fold(0.0f64, |a, b| a.max(*b)).max(1e-300);
+    for i in 0..n {
+        for j in (i + 1)..n {
+            let w = weights[(i, j)] / wmax;
+            let (a, b) = (xy(i), xy(j));
+            let _ = write!(
+                s,
+                r##"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#1f77b4" stroke-opacity="{:.2}" stroke-width="{:.2}"/>"##,
+                sx(a.0),
+                sy(a.1),
+                sx(b.0),
+                sy(b.1),
+                0.25 + 0.6 * w,
+                0.3 + 6.0 * w
+            );
+        }
+    }
+    for i in 0..n {
+        let (px, py) = xy(i);
+        let _ = write!(
+            s,
+            r##"<circle cx="{:.1}" cy="{:.1}" r="7" fill="#d62728"/><text x="{:.1}" y="{:.1}" text-anchor="middle" fill="white" font-size="9">{i}</text>"##,
+            sx(px),
+            sy(py),
+            sx(px),
+            sy(py) + 3.0
+        );
+    }
+    s.push_str("</svg>\n");
+    s
+}

@@ -1,0 +1,295 @@
+//! The paper's gradient controller: reproduction of its hexagon example, monotone cost,
+//! the `flow` command and its bad input.
+
+mod common;
+
+use common::*;
+use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
+use spectral_design::design::TargetSpectrum;
+use spectral_design::{Formation, Target};
+
+fn hex() -> (Target, TargetSpectrum) {
+    let t = Target::load(target("hex.json").as_ref()).unwrap();
+    let s = TargetSpectrum::of(&t);
+    (t, s)
+}
+
+/// The paper's setting: random starts in [0, 1]², the barrier, and the final
+/// eigenvalues within about 0.15 of the hexagon's (its truncated run: 0.146).
+fn reproduce(s: usize, horizon: f64, seeds: std::ops::RangeInclusive<u64>) {
+    let (t, ts) = hex();
+    let target_m = &ts.moments;
+    for seed in seeds {
+        let settings = FlowSettings::default()
+            .with_moments(s)
+            .unwrap()
+            .with_horizon(horizon)
+            .unwrap();
+        let flow = Controller::new(&t, &ts, settings)
+            .unwrap()
+            .flow(&random_start(7, 2, seed))
+            .unwrap();
+        let r = &flow.report;
+        let err = r.max_eigenvalue_error.unwrap();
+        assert!(
+            err <= 0.15,
+            "s = {s}, seed {seed}: max eigenvalue error {err:.4}"
+        );
+        for k in 2..=s {
+            // The barrier keeps every moment just above its target ("slightly on the
+            // larger side", as the paper observes).
+            let e = r.final_moments[k - 1] - target_m[k - 1];
+            assert!(
+                e > 0.0 && e < 0.02,
+                "s = {s}, seed {seed}: m_{k} error {e:.4}"
+            );
+        }
+        assert!(r.start.in_feasible_set, "a unit-square start lies in F");
+    }
+}
+
+#[test]
+fn reproduces_the_truncated_hexagon_run() {
+    reproduce(4, 2000.0, 1..=6);
+}
+
+#[test]
+fn reproduces_the_full_hexagon_run() {
+    // The full cost is stiff near its barrier (docs/controller.md); a shorter horizon
+    // keeps the test to seconds.
+    reproduce(7, 500.0, 1..=4);
+}
+
+#[test]
+fn cost_never_increases_along_the_flow() {
+    let (t, ts) = hex();
+    for (cost, s) in [
+        (CostKind::Moments, 4),
+        (CostKind::Moments, 7),
+        (CostKind::Eigen, 7),
+        (CostKind::Weighted, 5),
+    ] {
+        let settings = FlowSettings::default()
+            .with_cost(cost)
+            .with_moments(s)
+            .unwrap()
+            .with_horizon(50.0)
+            .unwrap();
+        let c = Controller::new(&t, &ts, settings).unwrap();
+        let flow = c.flow(&random_start(7, 2, 3)).unwrap();
+        let values: Vec<f64> = flow.states.iter().map(|x| c.evaluate(x).value).collect();
+        assert!(values.len() > 10);
+        for (k, w) in values.windows(2).enumerate() {
+            // The integrator's relative tolerance is 1e-6 per step.
+            assert!(
+                w[1] <= w[0] + 1e-6 * w[0].abs().max(1e-12),
+                "{cost:?} s = {s}: step {k}: {} → {}",
+                w[0],
+                w[1]
+            );
+        }
+        assert!(values.last().unwrap() < &values[0]);
+    }
+}
+
+#[test]
+fn a_start_outside_the_barrier_set_is_contracted_into_it() {
+    let (t, ts) = hex();
+    // Robots 3 apart: every weight tiny, every moment far below the hexagon's.
+    let spread: Vec<f64> = random_start(7, 2, 5)
+        .coords()
+        .iter()
+        .map(|v| v * 12.0)
+        .collect();
+    let start = Formation::new(2, spread).unwrap();
+    let settings = FlowSettings::default()
+        .with_moments(4)
+        .unwrap()
+        .with_horizon(200.0)
+        .unwrap();
+    let c = Controller::new(&t, &ts, settings).unwrap();
+    assert!(!c.in_feasible_set(start.coords()));
+    let flow = c.flow(&start).unwrap();
+    assert!(!flow.report.start.in_feasible_set);
+    assert!(
+        flow.report
+            .start
+            .remedy
+            .as_deref()
+            .unwrap()
+            .contains("contract")
+    );
+    // After the contraction phase (t ≤ 1) the flow never leaves F.
+    for (time, x) in flow.times.iter().zip(&flow.states) {
+        if *time >= 1.0 {
+            assert!(c.in_feasible_set(x), "left F at t = {time}");
+        }
+    }
+}
+
+#[test]
+fn flow_command_reports_json_and_writes_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("out");
+    let out = run(&[
+        "flow",
+        &target("hex.json"),
+        "--moments",
+        "4",
+        "--horizon",
+        "100",
+        "--seed",
+        "3",
+        "--json",
+        "--out",
+        &out_dir.to_string_lossy(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    for key in [
+        "final_formation",
+        "final_eigenvalues",
+        "final_moments",
+        "max_eigenvalue_error",
+        "min_distance",
+        "time_s",
+        "rhs_evaluations",
+        "converged",
+    ] {
+        assert!(!v[key].is_null(), "missing {key}");
+    }
+    assert_eq!(v["final_formation"].as_array().unwrap().len(), 7);
+    for f in [
+        "trajectory.csv",
+        "final_formation.json",
+        "moments.svg",
+        "formation.svg",
+    ] {
+        let p = out_dir.join(f);
+        assert!(p.metadata().unwrap().len() > 100, "{f}");
+    }
+    let csv = std::fs::read_to_string(out_dir.join("trajectory.csv")).unwrap();
+    assert!(csv.starts_with("t,robot,x,y\n"));
+    // The exported formation is a target `check` accepts, and it is its own certificate.
+    let check = run(&[
+        "check",
+        "--json",
+        &out_dir.join("final_formation.json").to_string_lossy(),
+    ]);
+    assert_eq!(json(&check)["verdict"], "realizable");
+    // Same seed, same result.
+    let again = run(&[
+        "flow",
+        &target("hex.json"),
+        "--moments",
+        "4",
+        "--horizon",
+        "100",
+        "--seed",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(json(&again)["final_formation"], v["final_formation"]);
+    // --from takes a formation file.
+    let start = dir.path().join("start.json");
+    std::fs::write(
+        &start,
+        "[[0,0],[0.5,0],[1,0],[0,0.5],[0.5,0.5],[1,0.5],[0.2,0.9]]",
+    )
+    .unwrap();
+    let from = run(&[
+        "flow",
+        &target("hex.json"),
+        "--from",
+        &start.to_string_lossy(),
+        "--horizon",
+        "20",
+        "--cost",
+        "eigen",
+    ]);
+    assert!(
+        from.status.success(),
+        "{}",
+        String::from_utf8_lossy(&from.stderr)
+    );
+    assert!(String::from_utf8_lossy(&from.stdout).contains("max eigenvalue error"));
+}
+
+#[test]
+fn flow_bad_input_exits_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let hex = target("hex.json");
+    let write = |name: &str, text: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_string_lossy().into_owned()
+    };
+    let wrong_n = write("wrong-n.json", "[[0,0],[1,0],[0,1]]");
+    assert_bad_input(
+        &run(&["flow", &hex, "--from", &wrong_n]),
+        "wrong-n.json",
+        "3 robots",
+    );
+    let wrong_d = write("wrong-d.json", "[[0],[1],[2],[3],[4],[5],[6]]");
+    assert_bad_input(
+        &run(&["flow", &hex, "--from", &wrong_d]),
+        "wrong-d.json",
+        "1 dimensions",
+    );
+    let same = write(
+        "same.json",
+        r#"{"formation": [[0,0],[1,0],[0,1],[1,1],[2,2],[0,0],[3,3]]}"#,
+    );
+    assert_bad_input(
+        &run(&["flow", &hex, "--from", &same]),
+        "same.json",
+        "same position",
+    );
+    let ragged = write("ragged.json", "[[0,0],[1]]");
+    assert_bad_input(
+        &run(&["flow", &hex, "--from", &ragged]),
+        "ragged.json",
+        "robot 1",
+    );
+    assert_bad_input(
+        &run(&["flow", &hex, "--moments", "8"]),
+        "hex.json",
+        "outside 1..=7",
+    );
+    assert_bad_input(
+        &run(&["flow", &hex, "--moments", "0"]),
+        "hex.json",
+        "at least 1",
+    );
+    assert_bad_input(
+        &run(&["flow", &hex, "--horizon", "0"]),
+        "hex.json",
+        "horizon",
+    );
+    assert_bad_input(
+        &run(&["flow", &hex, "--horizon", "-5"]),
+        "hex.json",
+        "horizon",
+    );
+    assert_bad_input(
+        &run(&["flow", &hex, "--epsilon", "-1"]),
+        "hex.json",
+        "barrier constant",
+    );
+    let truncated = target("hex-moments4.json");
+    assert_bad_input(
+        &run(&["flow", &truncated, "--cost", "eigen"]),
+        "hex-moments4.json",
+        "full target spectrum",
+    );
+    let missing = dir.path().join("nope.json");
+    assert_bad_input(
+        &run(&["flow", &hex, "--from", &missing.to_string_lossy()]),
+        "nope.json",
+        "cannot read",
+    );
+}
