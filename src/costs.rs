@@ -454,8 +454,8 @@ pub const POWERS_UP_TO: usize = 8;
 /// use spectral_design::{Metric, NetworkModel};
 /// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
 /// let e = evaluate(&model, &[0.0, 1.0], &EigenvalueCost::new(vec![-0.5, 0.5]));
-/// // Pulling the robots apart lowers the weight towards 0.5: the gradient points inward.
-/// assert!(e.gradient[0] > 0.0 && e.gradient[1] < 0.0);
+/// // The weight e^-1 is below the wanted 0.5, so descent (−gradient) pulls them together.
+/// assert!(e.gradient[0] < 0.0 && e.gradient[1] > 0.0);
 /// ```
 pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Evaluation {
     let a = model.adjacency(x);
@@ -484,7 +484,7 @@ pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, D
     // powers[j] = A^(j+1) for j + 1 ≤ s − 1; m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n.
     let mut powers: Vec<DMatrix<f64>> = vec![a.clone()];
     while powers.len() + 1 < s {
-        let next = powers.last().unwrap() * a;
+        let next = crate::spectrum::product(powers.last().unwrap(), a);
         powers.push(next);
     }
     let mut m = vec![0.0; s];
@@ -510,5 +510,5 @@ fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
     for (j, hj) in h.iter().enumerate() {
         vh.column_mut(j).scale_mut(*hj);
     }
-    vh * v.transpose()
+    crate::spectrum::product_transposed(&vh, v)
 }

@@ -10,7 +10,9 @@
 //! |---|---|
 //! | target files | [`target`] |
 //! | design: eigenvalues ↔ moments, realizability | [`design`] |
-//! | shared mathematics: network, spectrum | [`network`], [`spectrum`] |
+//! | control: the paper's gradient flow | [`control`] |
+//! | shared mathematics: network, spectrum, costs and gradients | [`network`], [`spectrum`], [`costs`] |
+//! | SVG plots | [`plot`] |
 //! | output files, written atomically | [`export`] |
 //!
 //! ```

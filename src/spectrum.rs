@@ -31,19 +31,70 @@ pub struct Spectrum {
     pub vectors: DMatrix<f64>,
 }
 
+/// From this size on, faer's self-adjoint eigendecomposition (divide and conquer) and
+/// matrix product replace nalgebra's, which are faster only for small matrices
+/// (docs/performance.md has the measurements).
+pub const FAER_FROM: usize = 32;
+
 impl Spectrum {
     /// Decompose a symmetric matrix.
     pub fn of(a: &DMatrix<f64>) -> Self {
-        let eig = a.clone().symmetric_eigen();
-        let n = eig.eigenvalues.len();
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by(|&p, &q| eig.eigenvalues[p].total_cmp(&eig.eigenvalues[q]));
-        let values = DVector::from_iterator(n, order.iter().map(|&i| eig.eigenvalues[i]));
-        let mut vectors = DMatrix::zeros(n, n);
-        for (dst, &src) in order.iter().enumerate() {
-            vectors.set_column(dst, &eig.eigenvectors.column(src));
+        if a.nrows() >= FAER_FROM {
+            return Self::of_faer(a);
         }
-        Spectrum { values, vectors }
+        let eig = a.clone().symmetric_eigen();
+        Self::sorted(eig.eigenvalues, eig.eigenvectors)
+    }
+
+    fn sorted(values: DVector<f64>, vectors: DMatrix<f64>) -> Self {
+        let n = values.len();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&p, &q| values[p].total_cmp(&values[q]));
+        let sorted_values = DVector::from_iterator(n, order.iter().map(|&i| values[i]));
+        let mut sorted_vectors = DMatrix::zeros(n, n);
+        for (dst, &src) in order.iter().enumerate() {
+            sorted_vectors.set_column(dst, &vectors.column(src));
+        }
+        Spectrum {
+            values: sorted_values,
+            vectors: sorted_vectors,
+        }
+    }
+
+    /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
+    /// writes the eigenvectors straight into a nalgebra matrix; its eigenvalues come
+    /// sorted ascending.
+    fn of_faer(a: &DMatrix<f64>) -> Self {
+        use faer::dyn_stack::{MemBuffer, MemStack};
+        use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd, self_adjoint_evd_scratch};
+        use faer::{MatMut, MatRef, Par, diag::DiagMut};
+        let n = a.nrows();
+        let mut w = vec![0.0; n];
+        let mut v = DMatrix::<f64>::zeros(n, n);
+        let par = Par::Seq;
+        let mut mem = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
+            n,
+            ComputeEigenvectors::Yes,
+            par,
+            Default::default(),
+        ));
+        let converged = self_adjoint_evd(
+            MatRef::from_column_major_slice(a.as_slice(), n, n),
+            DiagMut::from_slice_mut(&mut w),
+            Some(MatMut::from_column_major_slice_mut(v.as_mut_slice(), n, n)),
+            par,
+            MemStack::new(&mut mem),
+            Default::default(),
+        );
+        if converged.is_err() {
+            // Never seen on these matrices; nalgebra's QR is the fallback, not a panic.
+            let eig = a.clone().symmetric_eigen();
+            return Self::sorted(eig.eigenvalues, eig.eigenvectors);
+        }
+        Spectrum {
+            values: DVector::from_vec(w),
+            vectors: v,
+        }
     }
 
     /// The first `s` spectral moments.
@@ -60,6 +111,9 @@ impl Spectrum {
 /// assert_eq!(spectral_design::spectrum::eigenvalues(&a), vec![-2.0, 2.0]);
 /// ```
 pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
+    if a.nrows() >= FAER_FROM {
+        return Spectrum::of_faer(a).values.as_slice().to_vec();
+    }
     let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
     v.sort_by(f64::total_cmp);
     v
@@ -351,5 +405,71 @@ mod tests {
         for (a, b) in back.iter().zip(&l) {
             assert!((a - b).abs() < 1e-6, "{a} vs {b}");
         }
+    }
+}
+
+/// `p · q` for square matrices, through faer from [`FAER_FROM`] on.
+pub fn product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
+    product_impl(p, q, false)
+}
+
+/// `p · qᵀ` without forming the transpose.
+pub fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
+    product_impl(p, q, true)
+}
+
+fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatrix<f64> {
+    let n = p.nrows();
+    if n < FAER_FROM {
+        return if transpose_q {
+            p * q.transpose()
+        } else {
+            p * q
+        };
+    }
+    use faer::linalg::matmul::matmul;
+    use faer::{Accum, MatMut, MatRef, Par};
+    let qf = MatRef::from_column_major_slice(q.as_slice(), q.nrows(), q.ncols());
+    let qf = if transpose_q { qf.transpose() } else { qf };
+    let mut out = DMatrix::<f64>::zeros(n, qf.ncols());
+    matmul(
+        MatMut::from_column_major_slice_mut(out.as_mut_slice(), n, qf.ncols()),
+        Accum::Replace,
+        MatRef::from_column_major_slice(p.as_slice(), n, p.ncols()),
+        qf,
+        1.0,
+        Par::Seq,
+    );
+    out
+}
+
+#[cfg(test)]
+mod faer_tests {
+    use super::*;
+
+    #[test]
+    fn faer_and_nalgebra_agree_above_the_threshold() {
+        let n = FAER_FROM + 9;
+        let a = DMatrix::from_fn(n, n, |i, j| {
+            if i == j {
+                0.0
+            } else {
+                (-((i as f64 - j as f64).abs() * 0.37 + ((i * j) % 7) as f64 * 0.1)).exp()
+            }
+        });
+        let fast = Spectrum::of(&a);
+        let mut reference: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
+        reference.sort_by(f64::total_cmp);
+        for (p, q) in fast.values.iter().zip(&reference) {
+            assert!((p - q).abs() < 1e-12);
+        }
+        for i in 0..n {
+            let v = fast.vectors.column(i);
+            assert!((&a * v - v * fast.values[i]).norm() < 1e-12);
+        }
+        let p = product(&a, &a);
+        assert!((p - &a * &a).norm() < 1e-12);
+        let b = DMatrix::from_fn(n, n, |i, j| (i as f64 - 2.0 * j as f64).sin());
+        assert!((product_transposed(&a, &b) - &a * b.transpose()).norm() < 1e-12);
     }
 }

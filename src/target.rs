@@ -324,6 +324,48 @@ impl Target {
     }
 }
 
+/// Load a start formation: either a bare array of rows, or an object with a `formation`
+/// field (a target file with a formation qualifies).
+///
+/// ```
+/// let dir = tempfile::tempdir().unwrap();
+/// let p = dir.path().join("start.json");
+/// std::fs::write(&p, "[[0, 0], [1, 0]]").unwrap();
+/// let f = spectral_design::target::load_formation(&p).unwrap();
+/// assert_eq!(f.n(), 2);
+/// ```
+pub fn load_formation(path: &Path) -> Result<Formation, TargetError> {
+    let wrap = |problem| TargetError {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let text = read_json_file(path)?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| wrap(TargetProblem::Json(e)))?;
+    let rows = match &value {
+        serde_json::Value::Array(_) => value,
+        serde_json::Value::Object(map) => map.get("formation").cloned().ok_or_else(|| {
+            wrap(TargetProblem::Invalid(
+                "expected an array of rows or an object with a `formation` field".into(),
+            ))
+        })?,
+        _ => {
+            return Err(wrap(TargetProblem::Invalid(
+                "expected an array of rows or an object with a `formation` field".into(),
+            )));
+        }
+    };
+    let rows: Vec<Vec<f64>> = serde_json::from_value(rows)
+        .map_err(|e| wrap(TargetProblem::Invalid(format!("`formation`: {e}"))))?;
+    let f = Formation::from_rows(&rows).map_err(|e| wrap(TargetProblem::Model(e)))?;
+    if let Some((i, j)) = f.coincident_pair() {
+        return Err(wrap(TargetProblem::Invalid(format!(
+            "robots {i} and {j} are at the same position"
+        ))));
+    }
+    Ok(f)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -407,46 +449,4 @@ mod tests {
         assert_eq!(again.constraints, t.constraints);
         assert_eq!(again.model, t.model);
     }
-}
-
-/// Load a start formation: either a bare array of rows, or an object with a `formation`
-/// field (a target file with a formation qualifies).
-///
-/// ```
-/// let dir = tempfile::tempdir().unwrap();
-/// let p = dir.path().join("start.json");
-/// std::fs::write(&p, "[[0, 0], [1, 0]]").unwrap();
-/// let f = spectral_design::target::load_formation(&p).unwrap();
-/// assert_eq!(f.n(), 2);
-/// ```
-pub fn load_formation(path: &Path) -> Result<Formation, TargetError> {
-    let wrap = |problem| TargetError {
-        path: path.to_path_buf(),
-        problem,
-    };
-    let text = read_json_file(path)?;
-    let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| wrap(TargetProblem::Json(e)))?;
-    let rows = match &value {
-        serde_json::Value::Array(_) => value,
-        serde_json::Value::Object(map) => map.get("formation").cloned().ok_or_else(|| {
-            wrap(TargetProblem::Invalid(
-                "expected an array of rows or an object with a `formation` field".into(),
-            ))
-        })?,
-        _ => {
-            return Err(wrap(TargetProblem::Invalid(
-                "expected an array of rows or an object with a `formation` field".into(),
-            )));
-        }
-    };
-    let rows: Vec<Vec<f64>> = serde_json::from_value(rows)
-        .map_err(|e| wrap(TargetProblem::Invalid(format!("`formation`: {e}"))))?;
-    let f = Formation::from_rows(&rows).map_err(|e| wrap(TargetProblem::Model(e)))?;
-    if let Some((i, j)) = f.coincident_pair() {
-        return Err(wrap(TargetProblem::Invalid(format!(
-            "robots {i} and {j} are at the same position"
-        ))));
-    }
-    Ok(f)
 }
