@@ -309,3 +309,78 @@ pub fn flow_files(
         (format!("{prefix}formation.svg"), picture.into_bytes()),
     ]
 }
+
+/// The files `optimize --out` writes: the best formation as a target file, its positions
+/// as CSV, a picture with weighted edges, target against achieved eigenvalues, and each
+/// further distinct solution as `solution-K.json` / `.csv`.
+pub fn design_files(
+    target: &crate::Target,
+    report: &crate::optimize::DesignReport,
+) -> Vec<(String, Vec<u8>)> {
+    use crate::plot::{Chart, Series, formation_svg};
+    let d = target.model.dim;
+    let mut files = Vec::new();
+    for (k, rows) in report.solutions.iter().enumerate() {
+        let x: Vec<f64> = rows.concat();
+        let f = crate::Formation::new(d, x.clone()).expect("solutions keep the shape");
+        let stem = if k == 0 {
+            "formation".to_string()
+        } else {
+            format!("solution-{}", k + 1)
+        };
+        let name = format!("{} — designed formation {}", target.display_name(), k + 1);
+        files.push((
+            format!("{stem}.json"),
+            to_json_pretty(&target.formation_json(&f, &name)).into_bytes(),
+        ));
+        files.push((format!("{stem}.csv"), positions_csv(&x, d).into_bytes()));
+        if k == 0 {
+            let ws = target
+                .constraints
+                .workspace
+                .as_ref()
+                .map(|w| (w.min.as_slice(), w.max.as_slice()));
+            let svg = formation_svg(
+                "Designed formation (edge width ∝ weight)",
+                d,
+                &x,
+                &target.model.adjacency(&x),
+                ws,
+            );
+            files.push(("formation.svg".into(), svg.into_bytes()));
+        }
+    }
+    let achieved: Vec<(f64, f64)> = report
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .map(|(i, v)| ((i + 1) as f64, *v))
+        .collect();
+    let mut chart = Chart::new(
+        "Target and achieved eigenvalues",
+        "index (ascending)",
+        "eigenvalue",
+    );
+    if let Some(t) = &report.target_eigenvalues {
+        chart = chart.series(Series {
+            name: "target".into(),
+            points: t
+                .iter()
+                .enumerate()
+                .map(|(i, v)| ((i + 1) as f64, *v))
+                .collect(),
+            markers: true,
+            dashed: false,
+            colour: 2,
+        });
+    }
+    chart = chart.series(Series {
+        name: "achieved".into(),
+        points: achieved,
+        markers: true,
+        dashed: false,
+        colour: 0,
+    });
+    files.push(("eigenvalues.svg".into(), chart.to_svg().into_bytes()));
+    files
+}

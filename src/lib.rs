@@ -10,6 +10,7 @@
 //! |---|---|
 //! | target files | [`target`] |
 //! | design: eigenvalues ↔ moments, realizability | [`design`] |
+//! | optimize: offline multi-start designer | [`optimize`] |
 //! | control: the paper's gradient flow | [`control`] |
 //! | shared mathematics: network, spectrum, costs and gradients | [`network`], [`spectrum`], [`costs`] |
 //! | SVG plots | [`plot`] |
@@ -30,6 +31,7 @@ pub mod design;
 pub mod error;
 pub mod export;
 pub mod network;
+pub mod optimize;
 pub mod plot;
 pub mod spectrum;
 pub mod target;

@@ -12,6 +12,7 @@ use spectral_design::Target;
 use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
 use spectral_design::design::{self, CheckReport, TargetSpectrum};
 use spectral_design::export;
+use spectral_design::optimize::{DesignSettings, Designer, SearchCost};
 use spectral_design::target::load_formation;
 
 mod report;
@@ -73,12 +74,47 @@ enum CostArg {
     Eigen,
 }
 
+#[derive(Args, Clone)]
+struct OptimizeArgs {
+    /// Number of random starts (run in parallel).
+    #[arg(long, default_value_t = 16)]
+    starts: usize,
+    /// Seed of the random starts.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Export up to K distinct solutions (no rigid motion or relabelling maps one onto
+    /// another).
+    #[arg(long, default_value_t = 1)]
+    keep: usize,
+    /// Search cost: eigenvalues (default when the spectrum is known), moments, weighted.
+    #[arg(long, value_enum)]
+    cost: Option<SearchArg>,
+    /// Write the formation(s), CSV and plots into this directory.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy)]
+enum SearchArg {
+    Eigen,
+    Moments,
+    Weighted,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Check whether a target spectrum can be realized by any formation.
     Check {
         /// Target file (schema: docs/targets.md).
         target: PathBuf,
+    },
+    /// Find feasible formations with the target spectrum (multi-start L-BFGS, Clarabel
+    /// projections for spacing and workspace).
+    Optimize {
+        /// Target file.
+        target: PathBuf,
+        #[command(flatten)]
+        args: OptimizeArgs,
     },
     /// Drive robots to the target spectrum with the paper's gradient controller.
     Flow {
@@ -187,11 +223,52 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     Ok(())
 }
 
+fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Result<()> {
+    let target = load(path)?;
+    let spectrum = TargetSpectrum::of(&target);
+    let mut settings = DesignSettings::default()
+        .with_starts(args.starts)
+        .and_then(|s| s.with_keep(args.keep))
+        .map_err(|e| bad(path, e))?
+        .with_seed(args.seed);
+    if let Some(c) = args.cost {
+        settings = settings.with_cost(match c {
+            SearchArg::Eigen => SearchCost::Eigen,
+            SearchArg::Moments => SearchCost::Moments,
+            SearchArg::Weighted => SearchCost::Weighted,
+        });
+    }
+    let check = design::check_spectrum(&target, &spectrum);
+    if spectrum.failure.is_some() {
+        return Err(bad(path, spectrum.failure.as_deref().unwrap_or_default()));
+    }
+    let designer = Designer::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
+    if let Some(dir) = &args.out {
+        export::prepare_dir(dir).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+    }
+    let report = designer.run(&check);
+    if let Some(dir) = &args.out {
+        let files = export::design_files(&target, &report);
+        let written = export::write_all(dir, &files)
+            .map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+        for p in written {
+            eprintln!("wrote {}", p.display());
+        }
+    }
+    if out.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report::design_table(&target, &report));
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match (&cli.command, &cli.target) {
         (Some(Command::Check { target }), _) => run_check(target, cli.output),
         (Some(Command::Flow { target, args }), _) => run_flow(target, args, cli.output),
+        (Some(Command::Optimize { target, args }), _) => run_optimize(target, args, cli.output),
         (None, Some(target)) => run_check(target, cli.output),
         (None, None) => unreachable!("clap requires a target or a subcommand"),
     };

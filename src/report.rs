@@ -128,3 +128,50 @@ pub fn flow_table(
     );
     s
 }
+
+/// An optimizer run as text.
+pub fn design_table(
+    target: &spectral_design::Target,
+    r: &spectral_design::optimize::DesignReport,
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "offline design: {} (n = {})",
+        target.display_name(),
+        target.n
+    );
+    let _ = writeln!(
+        s,
+        "cost: {:?}, {} starts, {} reached error ≤ 1e-8 with every constraint met",
+        r.cost, r.starts, r.successes
+    );
+    let _ = writeln!(s);
+    let _ = writeln!(s, "best formation:");
+    for (i, row) in r.formation.iter().enumerate() {
+        let _ = writeln!(s, "  {i:>3}  {}", numbers(row, 6));
+    }
+    if let Some(t) = &r.target_eigenvalues {
+        let _ = writeln!(s, "target eigenvalues:   {}", numbers(t, 6));
+    }
+    let _ = writeln!(s, "achieved eigenvalues: {}", numbers(&r.eigenvalues, 6));
+    let _ = writeln!(s, "max eigenvalue error: {:.3e}", r.max_eigenvalue_error);
+    let spacing = target.constraints.spacing;
+    let _ = writeln!(
+        s,
+        "min distance: {:.6}{}; constraint violation {:.1e}",
+        r.min_distance,
+        if spacing > 0.0 {
+            format!(" (spacing {spacing})")
+        } else {
+            String::new()
+        },
+        r.violation
+    );
+    if r.solutions.len() > 1 {
+        let _ = writeln!(s, "distinct solutions kept: {}", r.solutions.len());
+    }
+    let _ = writeln!(s, "compute: {:.3} s", r.time_s);
+    let _ = writeln!(s, "verdict: {}", r.verdict.name());
+    s
+}

@@ -1,0 +1,858 @@
+//! The optimize stage: find formations whose spectrum matches the target while every pair
+//! of robots keeps the target's spacing and every robot stays in its workspace.
+//!
+//! The problem ([`FormationProblem`]: spectral cost plus an augmented-Lagrangian term for
+//! the constraints) is kept apart from the solver (argmin's L-BFGS with a More–Thuente line
+//! search) and from the loop that runs it ([`Designer`]: multi-start, multiplier updates,
+//! and Clarabel projections that make each iterate exactly feasible). docs/optimizer.md
+//! explains the method and why it was chosen.
+
+use std::cell::{Cell, RefCell};
+use std::time::Instant;
+
+use argmin::core::{CostFunction, Executor, Gradient, State, TerminationReason, TerminationStatus};
+use argmin::solver::linesearch::MoreThuenteLineSearch;
+use argmin::solver::quasinewton::LBFGS;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
+};
+use nalgebra::DVector;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::costs::{EigenvalueCost, MomentCost, SpectralCost, evaluate};
+use crate::design::{TargetSpectrum, packing_condition};
+use crate::network::{Formation, Metric, NetworkModel};
+use crate::spectrum;
+use crate::target::{Constraints, Target};
+
+/// Spectral error at or below which a formation counts as matching the target.
+pub const SUCCESS_TOLERANCE: f64 = 1e-8;
+
+/// Spectral error below which the Gauss–Newton polish takes over from L-BFGS.
+pub const POLISH_FROM: f64 = 3e-2;
+
+/// Constraint violation at or below which a formation counts as feasible.
+pub const FEASIBILITY_TOLERANCE: f64 = 1e-9;
+
+/// Why the designer cannot run.
+#[derive(Debug, Error)]
+pub enum DesignError {
+    /// The spacing and workspace cannot hold together.
+    #[error("infeasible constraints: {0}")]
+    Infeasible(String),
+    /// A setting is out of range.
+    #[error("{0}")]
+    Setting(String),
+    /// The cost needs what the target does not give.
+    #[error("{0}")]
+    Cost(String),
+}
+
+/// Which cost the spectral search minimises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SearchCost {
+    /// `½ Σ (λ_i − λ*_i)²` (default when the spectrum is known).
+    Eigen,
+    /// The paper's moment cost on `m_1..m_s`.
+    Moments,
+    /// Relative moment errors.
+    Weighted,
+}
+
+/// Settings of a design run, validated by their `with_*` builders.
+///
+/// ```
+/// use spectral_design::optimize::DesignSettings;
+/// assert!(DesignSettings::default().with_starts(0).is_err());
+/// assert!(DesignSettings::default().with_keep(0).is_err());
+/// assert_eq!(DesignSettings::default().with_starts(4).unwrap().starts(), 4);
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct DesignSettings {
+    starts: usize,
+    seed: u64,
+    keep: usize,
+    cost: Option<SearchCost>,
+    max_iters: u64,
+    outer_rounds: usize,
+}
+
+impl Default for DesignSettings {
+    fn default() -> Self {
+        DesignSettings {
+            starts: 16,
+            seed: 1,
+            keep: 1,
+            cost: None,
+            max_iters: 400,
+            outer_rounds: 6,
+        }
+    }
+}
+
+impl DesignSettings {
+    /// Number of random starts (≥ 1).
+    pub fn with_starts(mut self, starts: usize) -> Result<Self, DesignError> {
+        if starts == 0 {
+            return Err(DesignError::Setting("--starts must be at least 1".into()));
+        }
+        self.starts = starts;
+        Ok(self)
+    }
+
+    /// Seed of the random starts.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+
+    /// Number of distinct solutions to keep (≥ 1).
+    pub fn with_keep(mut self, keep: usize) -> Result<Self, DesignError> {
+        if keep == 0 {
+            return Err(DesignError::Setting("--keep must be at least 1".into()));
+        }
+        self.keep = keep;
+        Ok(self)
+    }
+
+    /// The search cost (default: eigenvalues when known, else moments).
+    pub fn with_cost(mut self, cost: SearchCost) -> Self {
+        self.cost = Some(cost);
+        self
+    }
+
+    /// Number of starts.
+    pub fn starts(&self) -> usize {
+        self.starts
+    }
+}
+
+/// The constraints as smooth functions `g_j(x) ≤ 0`: `r − ‖x_i − x_j‖` for every pair and
+/// the box faces.
+struct ConstraintSet<'a> {
+    constraints: &'a Constraints,
+    metric: Metric,
+    dim: usize,
+    n: usize,
+}
+
+impl ConstraintSet<'_> {
+    fn count(&self) -> usize {
+        let pairs = if self.constraints.spacing > 0.0 {
+            self.n * (self.n - 1) / 2
+        } else {
+            0
+        };
+        let faces = if self.constraints.workspace.is_some() {
+            2 * self.n * self.dim
+        } else {
+            0
+        };
+        pairs + faces
+    }
+
+    /// Calls `visit(j, g_j, ∇g_j as sparse (index, value) pairs)` for every constraint.
+    fn for_each(&self, x: &[f64], mut visit: impl FnMut(usize, f64, &[(usize, f64)])) {
+        let (d, n) = (self.dim, self.n);
+        let mut j = 0;
+        let mut grad: Vec<(usize, f64)> = Vec::with_capacity(2 * d);
+        let r = self.constraints.spacing;
+        if r > 0.0 {
+            for p in 0..n {
+                for q in (p + 1)..n {
+                    let (xp, xq) = (&x[p * d..(p + 1) * d], &x[q * d..(q + 1) * d]);
+                    let dist = self.metric.distance(xp, xq);
+                    grad.clear();
+                    for k in 0..d {
+                        let diff = xp[k] - xq[k];
+                        let dk = match self.metric {
+                            Metric::L1 => diff.signum() * f64::from(diff != 0.0),
+                            Metric::L2 if dist > 0.0 => diff / dist,
+                            Metric::L2 => 0.0,
+                        };
+                        grad.push((p * d + k, -dk));
+                        grad.push((q * d + k, dk));
+                    }
+                    visit(j, r - dist, &grad);
+                    j += 1;
+                }
+            }
+        }
+        if let Some(w) = &self.constraints.workspace {
+            for i in 0..n {
+                for k in 0..d {
+                    let idx = i * d + k;
+                    visit(j, w.min[k] - x[idx], &[(idx, -1.0)]);
+                    visit(j + 1, x[idx] - w.max[k], &[(idx, 1.0)]);
+                    j += 2;
+                }
+            }
+        }
+    }
+
+    fn violation(&self, x: &[f64]) -> f64 {
+        let mut worst: f64 = 0.0;
+        self.for_each(x, |_, g, _| worst = worst.max(g));
+        worst
+    }
+}
+
+/// The spectral cost plus the augmented-Lagrangian term
+/// `(μ/2) Σ_j max(0, g_j + λ_j/μ)²` of the constraints, as an argmin problem.
+pub struct FormationProblem<'a> {
+    model: NetworkModel,
+    cost: &'a dyn SpectralCost,
+    constraints: ConstraintSet<'a>,
+    multipliers: Vec<f64>,
+    mu: f64,
+    evaluations: &'a Cell<u64>,
+    budget: u64,
+    best: &'a RefCell<(f64, Vec<f64>)>,
+    cache: RefCell<Option<Evaluated>>,
+}
+
+/// A point with its value and gradient.
+type Evaluated = (Vec<f64>, f64, Vec<f64>);
+
+impl FormationProblem<'_> {
+    /// Value and gradient at `x`, computed once per point: argmin asks for the cost and
+    /// the gradient separately, and both need the same eigendecomposition.
+    fn value_and_gradient(&self, x: &[f64]) -> Result<(f64, Vec<f64>), argmin::core::Error> {
+        if let Some((cx, v, g)) = self.cache.borrow().as_ref()
+            && cx.as_slice() == x
+        {
+            return Ok((*v, g.clone()));
+        }
+        // argmin runs its line search without an iteration limit; near machine precision
+        // a More–Thuente search can cycle, so each L-BFGS run has an evaluation budget.
+        if self.evaluations.get() >= self.budget {
+            return Err(argmin::core::Error::msg("evaluation budget exhausted"));
+        }
+        self.evaluations.set(self.evaluations.get() + 1);
+        let e = evaluate(&self.model, x, self.cost);
+        let (mut value, mut grad) = (e.value, e.gradient);
+        if !self.multipliers.is_empty() {
+            let mu = self.mu;
+            self.constraints.for_each(x, |j, g, dg| {
+                let shifted = g + self.multipliers[j] / mu;
+                if shifted > 0.0 {
+                    value += 0.5 * mu * shifted * shifted;
+                    for &(k, v) in dg {
+                        grad[k] += mu * shifted * v;
+                    }
+                }
+            });
+        }
+        *self.cache.borrow_mut() = Some((x.to_vec(), value, grad.clone()));
+        let mut best = self.best.borrow_mut();
+        if value < best.0 {
+            *best = (value, x.to_vec());
+        }
+        Ok((value, grad))
+    }
+}
+
+impl CostFunction for FormationProblem<'_> {
+    type Param = DVector<f64>;
+    type Output = f64;
+
+    fn cost(&self, x: &Self::Param) -> Result<f64, argmin::core::Error> {
+        Ok(self.value_and_gradient(x.as_slice())?.0)
+    }
+}
+
+impl Gradient for FormationProblem<'_> {
+    type Param = DVector<f64>;
+    type Gradient = DVector<f64>;
+
+    fn gradient(&self, x: &Self::Param) -> Result<DVector<f64>, argmin::core::Error> {
+        Ok(DVector::from_vec(self.value_and_gradient(x.as_slice())?.1))
+    }
+}
+
+/// The result of one start.
+#[derive(Debug, Clone, Serialize)]
+pub struct StartResult {
+    /// Index of the start.
+    pub start: usize,
+    /// Final formation, stacked.
+    #[serde(skip)]
+    pub x: Vec<f64>,
+    /// Largest eigenvalue error (or moment error for a truncated-moment target).
+    pub error: f64,
+    /// Worst constraint violation.
+    pub violation: f64,
+    /// Whether error and violation are within [`SUCCESS_TOLERANCE`] and
+    /// [`FEASIBILITY_TOLERANCE`].
+    pub success: bool,
+    /// Cost evaluations (each one eigendecomposition or a few matrix products).
+    pub evaluations: u64,
+    /// L-BFGS runs that ended in a failed line search (argmin reports these as `Ok`).
+    pub line_search_failures: usize,
+    /// Wall-clock time of the start.
+    pub time_s: f64,
+}
+
+/// The outcome of a design run.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignReport {
+    /// The check's verdict, upgraded to `realizable` by a certificate.
+    pub verdict: crate::design::Verdict,
+    /// Best formation, one row per robot.
+    pub formation: Vec<Vec<f64>>,
+    /// Its eigenvalues, ascending.
+    pub eigenvalues: Vec<f64>,
+    /// Target eigenvalues, when known.
+    pub target_eigenvalues: Option<Vec<f64>>,
+    /// Largest eigenvalue error of the best formation (moment error for truncated targets).
+    pub max_eigenvalue_error: f64,
+    /// Its moments `m_1..m_n`.
+    pub moments: Vec<f64>,
+    /// Smallest distance between two robots (target metric).
+    pub min_distance: f64,
+    /// Worst constraint violation.
+    pub violation: f64,
+    /// Number of starts.
+    pub starts: usize,
+    /// Starts that reached the tolerance with every constraint met.
+    pub successes: usize,
+    /// Cost searched.
+    pub cost: SearchCost,
+    /// Distinct solutions kept (the best first), one row per robot each.
+    pub solutions: Vec<Vec<Vec<f64>>>,
+    /// Every start.
+    pub runs: Vec<StartResult>,
+    /// Wall-clock time of the whole run.
+    pub time_s: f64,
+}
+
+/// Runs the multi-start design for one target.
+pub struct Designer<'a> {
+    target: &'a Target,
+    spectrum: &'a TargetSpectrum,
+    settings: DesignSettings,
+    cost: Box<dyn SpectralCost>,
+    kind: SearchCost,
+}
+
+impl<'a> Designer<'a> {
+    /// A designer for a target. Fails on infeasible constraints (a spacing that does not
+    /// fit in the workspace) and on a cost the target cannot support.
+    pub fn new(
+        target: &'a Target,
+        spectrum: &'a TargetSpectrum,
+        settings: DesignSettings,
+    ) -> Result<Designer<'a>, DesignError> {
+        let c = &target.constraints;
+        if let (Some(w), true) = (&c.workspace, c.spacing > 0.0) {
+            let cond = packing_condition(target.n, c.spacing, &w.sides(), target.model.metric);
+            if !cond.passed {
+                return Err(DesignError::Infeasible(format!(
+                    "{} robots at spacing {} do not fit in the workspace ({})",
+                    target.n, c.spacing, cond.detail
+                )));
+            }
+        }
+        let kind = settings.cost.unwrap_or(if spectrum.eigenvalues.is_some() {
+            SearchCost::Eigen
+        } else {
+            SearchCost::Moments
+        });
+        let s = target.moments_to_match.min(spectrum.moments.len());
+        let moments = spectrum.moments[..s].to_vec();
+        let sigma = crate::costs::moment_scale(target.n, s);
+        let cost: Box<dyn SpectralCost> = match kind {
+            SearchCost::Eigen => Box::new(EigenvalueCost::new(
+                spectrum.eigenvalues.clone().ok_or_else(|| {
+                    DesignError::Cost(
+                        "the eigenvalue cost needs the full target spectrum, but the target \
+                         gives only truncated moments"
+                            .into(),
+                    )
+                })?,
+            )),
+            SearchCost::Moments => Box::new(
+                MomentCost::paper(moments)
+                    .with_scale(sigma)
+                    .map_err(DesignError::Setting)?,
+            ),
+            SearchCost::Weighted => Box::new(
+                MomentCost::relative(moments)
+                    .with_scale(sigma)
+                    .map_err(DesignError::Setting)?,
+            ),
+        };
+        Ok(Designer {
+            target,
+            spectrum,
+            settings,
+            cost,
+            kind,
+        })
+    }
+
+    fn constraint_set(&self) -> ConstraintSet<'a> {
+        ConstraintSet {
+            constraints: &self.target.constraints,
+            metric: self.target.model.metric,
+            dim: self.target.model.dim,
+            n: self.target.n,
+        }
+    }
+
+    /// The spectral error of a formation: eigenvalues when the target spectrum is known,
+    /// else the truncated moments.
+    pub fn error(&self, x: &[f64]) -> f64 {
+        let l = spectrum::eigenvalues(&self.target.model.adjacency(x));
+        match &self.spectrum.eigenvalues {
+            Some(t) => l
+                .iter()
+                .zip(t)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max),
+            None => spectrum::moments(&l, self.spectrum.moments.len())
+                .iter()
+                .zip(&self.spectrum.moments)
+                .skip(1)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max),
+        }
+    }
+
+    /// The side of the box random starts are drawn from: the typical distance at which
+    /// the weight matches the target's root-mean-square weight `√(m_2/(n−1))`, times 1.5.
+    fn start_side(&self) -> f64 {
+        let n = self.target.n;
+        let m2 = self.spectrum.moments.get(1).copied().unwrap_or(0.5);
+        let rms = (m2 / (n - 1) as f64).sqrt().clamp(1e-6, 0.99);
+        1.5 * (-rms.ln() / self.target.model.c).max(0.1)
+    }
+
+    /// A random start: uniform in the workspace when there is one, else in a box of side
+    /// [`Designer::start_side`].
+    fn random_start(&self, index: usize) -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed);
+        rng.set_stream(index as u64);
+        let (n, d) = (self.target.n, self.target.model.dim);
+        match &self.target.constraints.workspace {
+            Some(w) => (0..n * d)
+                .map(|k| w.min[k % d] + rng.random::<f64>() * (w.max[k % d] - w.min[k % d]))
+                .collect(),
+            None => {
+                let side = self.start_side();
+                (0..n * d).map(|_| rng.random::<f64>() * side).collect()
+            }
+        }
+    }
+
+    /// One start: a feasible random start, then rounds of L-BFGS on the augmented
+    /// Lagrangian with multiplier updates, each round ended by a Clarabel projection onto
+    /// the constraints.
+    pub fn run_start(&self, index: usize) -> StartResult {
+        let clock = Instant::now();
+        let cs = self.constraint_set();
+        let constrained = cs.count() > 0;
+        let mut x = self.random_start(index);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed ^ 0x5eed);
+        rng.set_stream(index as u64);
+        if constrained {
+            x = project(&cs, &x).unwrap_or(x);
+        }
+        let mut multipliers = vec![0.0; cs.count()];
+        let mut mu = 10.0;
+        let mut evaluations = 0;
+        let mut line_search_failures = 0;
+        let mut best = (f64::INFINITY, f64::INFINITY, x.clone());
+        for _ in 0..self.settings.outer_rounds.max(1) {
+            let (xn, failed, used) = self.minimise(self.cost.as_ref(), &x, &multipliers, mu);
+            evaluations += used;
+            line_search_failures += usize::from(failed);
+            let xn = if self.error(&xn) <= POLISH_FROM {
+                let (polished, used) = self.polish(&xn);
+                evaluations += used;
+                polished
+            } else {
+                xn
+            };
+            x = xn;
+            if constrained {
+                // First-order multiplier update, then exact feasibility by projection.
+                cs.for_each(&x, |j, g, _| {
+                    multipliers[j] = (multipliers[j] + mu * g).max(0.0);
+                });
+                if let Some(p) = project(&cs, &x) {
+                    x = p;
+                }
+                mu = (mu * 4.0).min(1e8);
+            }
+            let error = self.error(&x);
+            let violation = cs.violation(&x);
+            // Feasible beats infeasible; then the smaller error.
+            if (violation > FEASIBILITY_TOLERANCE, error) < (best.1 > FEASIBILITY_TOLERANCE, best.0)
+            {
+                best = (error, violation, x.clone());
+            }
+            if error <= SUCCESS_TOLERANCE && violation <= FEASIBILITY_TOLERANCE {
+                break;
+            }
+            if error > POLISH_FROM || (failed && error > SUCCESS_TOLERANCE) {
+                // A local minimum (or a kink where two sorted eigenvalues cross, on which
+                // the line search gives up): hop to a nearby basin with a random kick of a
+                // quarter of the start box, from the best point found so far.
+                let scale = 0.25 * self.start_side();
+                x = best.2.clone();
+                for v in x.iter_mut() {
+                    *v += scale * (rng.random::<f64>() - 0.5);
+                }
+            } else if !constrained {
+                break;
+            }
+        }
+        let (error, violation, x) = best;
+        StartResult {
+            start: index,
+            x,
+            error,
+            violation,
+            success: error <= SUCCESS_TOLERANCE && violation <= FEASIBILITY_TOLERANCE,
+            evaluations,
+            line_search_failures,
+            time_s: clock.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// One L-BFGS run of `cost` (plus the augmented-Lagrangian term) from `x`: the best
+    /// point, whether the line search failed, and the evaluations used.
+    fn minimise(
+        &self,
+        cost: &dyn SpectralCost,
+        x: &[f64],
+        multipliers: &[f64],
+        mu: f64,
+    ) -> (Vec<f64>, bool, u64) {
+        let evaluations = Cell::new(0);
+        let best_seen = RefCell::new((f64::INFINITY, x.to_vec()));
+        let problem = FormationProblem {
+            model: self.target.model,
+            cost,
+            constraints: self.constraint_set(),
+            multipliers: multipliers.to_vec(),
+            mu,
+            evaluations: &evaluations,
+            budget: 4 * self.settings.max_iters,
+            best: &best_seen,
+            cache: RefCell::new(None),
+        };
+        let (xn, failed) = lbfgs(problem, x, self.settings.max_iters);
+        // A run cut short by its budget still leaves its best point behind.
+        let xn = xn.unwrap_or_else(|| best_seen.borrow().1.clone());
+        (xn, failed, evaluations.get())
+    }
+
+    /// Gauss–Newton on the eigenvalue residuals `r_i = λ_i(x) − λ*_i`, for the last digits
+    /// L-BFGS approaches only linearly. Row `i` of the Jacobian is the chain rule applied
+    /// to `∂λ_i/∂A = v_i v_iᵀ`. Without constraints the step is the minimum-norm
+    /// least-squares solution by SVD (rigid motions make the Jacobian rank-deficient); with
+    /// them it is a Clarabel QP, the same least squares subject to the linearised spacing
+    /// and box rows ([`constrained_step`]). Steps are halved until the largest residual
+    /// drops without adding violation. Returns the polished point (never worse) and the
+    /// evaluations used.
+    fn polish(&self, x: &[f64]) -> (Vec<f64>, u64) {
+        let Some(target) = &self.spectrum.eigenvalues else {
+            return (x.to_vec(), 0);
+        };
+        let model = self.target.model;
+        let n = self.target.n;
+        let residuals = |x: &[f64]| -> (Vec<f64>, crate::Spectrum, nalgebra::DMatrix<f64>) {
+            let a = model.adjacency(x);
+            let s = crate::Spectrum::of(&a);
+            let r = s.values.iter().zip(target).map(|(l, t)| l - t).collect();
+            (r, s, a)
+        };
+        let worst = |r: &[f64]| r.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let cs = self.constraint_set();
+        let constrained = cs.count() > 0;
+        let mut x = x.to_vec();
+        let (mut r, mut spec, mut a) = residuals(&x);
+        let mut used = 1;
+        for _ in 0..12 {
+            if worst(&r) <= 1e-14 {
+                break;
+            }
+            let mut jac = nalgebra::DMatrix::zeros(n, x.len());
+            for i in 0..n {
+                let v = spec.vectors.column(i);
+                let g = v * v.transpose();
+                for (k, value) in model.pull_back(&x, &a, &g).into_iter().enumerate() {
+                    jac[(i, k)] = value;
+                }
+            }
+            let step = if constrained {
+                match constrained_step(&cs, &x, &jac, &r) {
+                    Some(step) => step,
+                    None => break,
+                }
+            } else {
+                let svd = jac.svd(true, true);
+                let cutoff = 1e-10 * svd.singular_values.max();
+                match svd.solve(&nalgebra::DVector::from_column_slice(&r), cutoff) {
+                    Ok(step) => step,
+                    Err(_) => break,
+                }
+            };
+            let mut t = 1.0;
+            let mut improved = false;
+            for _ in 0..6 {
+                let trial: Vec<f64> = x.iter().zip(step.iter()).map(|(p, s)| p - t * s).collect();
+                let (rt, st, at) = residuals(&trial);
+                used += 1;
+                if worst(&rt) < worst(&r)
+                    && cs.violation(&trial) <= cs.violation(&x).max(FEASIBILITY_TOLERANCE)
+                {
+                    (x, r, spec, a) = (trial, rt, st, at);
+                    improved = true;
+                    break;
+                }
+                t *= 0.5;
+            }
+            if !improved {
+                break;
+            }
+        }
+        (x, used)
+    }
+
+    /// Run every start (in parallel) and collect the report.
+    pub fn run(&self, check: &crate::design::CheckReport) -> DesignReport {
+        let clock = Instant::now();
+        let mut runs: Vec<StartResult> = (0..self.settings.starts)
+            .into_par_iter()
+            .map(|i| self.run_start(i))
+            .collect();
+        runs.sort_by_key(|r| r.start);
+        let mut order: Vec<usize> = (0..runs.len()).collect();
+        order.sort_by(|&a, &b| {
+            let (ra, rb) = (&runs[a], &runs[b]);
+            (ra.violation > FEASIBILITY_TOLERANCE)
+                .cmp(&(rb.violation > FEASIBILITY_TOLERANCE))
+                .then(ra.error.total_cmp(&rb.error))
+                .then(ra.start.cmp(&rb.start))
+        });
+        let best = &runs[order[0]];
+        let model = self.target.model;
+        let d = model.dim;
+        let eigenvalues = spectrum::eigenvalues(&model.adjacency(&best.x));
+        let formation = Formation::new(d, best.x.clone()).expect("starts keep the shape");
+        let successes = runs.iter().filter(|r| r.success).count();
+        let mut verdict = check.verdict;
+        if verdict == crate::design::Verdict::Unknown && best.success {
+            verdict = crate::design::Verdict::Realizable;
+        }
+        let mut solutions: Vec<Vec<f64>> = Vec::new();
+        for &k in &order {
+            if solutions.len() >= self.settings.keep {
+                break;
+            }
+            let r = &runs[k];
+            if !(r.success || solutions.is_empty()) {
+                continue;
+            }
+            if solutions.iter().all(|s| !congruent(s, &r.x, d)) {
+                solutions.push(r.x.clone());
+            }
+        }
+        DesignReport {
+            verdict,
+            formation: formation.rows(),
+            moments: spectrum::moments(&eigenvalues, self.target.n),
+            eigenvalues,
+            target_eigenvalues: self.spectrum.eigenvalues.clone(),
+            max_eigenvalue_error: best.error,
+            min_distance: formation.min_distance(model.metric).0,
+            violation: best.violation,
+            starts: runs.len(),
+            successes,
+            cost: self.kind,
+            solutions: solutions
+                .iter()
+                .map(|x| x.chunks(d).map(<[f64]>::to_vec).collect())
+                .collect(),
+            runs,
+            time_s: clock.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// L-BFGS (memory 10) with a More–Thuente line search from `x0`. Returns the best point
+/// (`None` when the run ended in an error) and whether the run ended in a line-search
+/// failure, which argmin reports as `Ok` with a `SolverExit` status: the status is read,
+/// never the `Ok` alone.
+fn lbfgs(problem: FormationProblem<'_>, x0: &[f64], max_iters: u64) -> (Option<Vec<f64>>, bool) {
+    let solver = LBFGS::new(MoreThuenteLineSearch::new(), 10)
+        .with_tolerance_grad(1e-14)
+        .and_then(|s| s.with_tolerance_cost(0.0))
+        .expect("constant tolerances are valid");
+    let start = DVector::from_column_slice(x0);
+    let result = Executor::new(problem, solver)
+        // ½Σ(λ − λ*)² < 1e-20 puts every eigenvalue within 1.5e-10: far inside the 1e-8
+        // success tolerance, and above the noise floor where line searches cycle.
+        .configure(|state| state.param(start).max_iters(max_iters).target_cost(1e-20))
+        .run();
+    match result {
+        Ok(res) => {
+            let failed = matches!(
+                res.state.get_termination_status(),
+                TerminationStatus::Terminated(TerminationReason::SolverExit(_))
+            );
+            let x = res.state.get_best_param().map(|p| p.as_slice().to_vec());
+            (x, failed)
+        }
+        Err(_) => (None, true),
+    }
+}
+
+/// The closest point to `x` that satisfies the constraints, by sequential convex
+/// programming: linearise each spacing constraint at the current iterate,
+/// `n_ijᵀ(x_i − x_j) ≥ r` with `n_ij` the (sub)gradient of the norm (conservative, since
+/// `‖z‖ ≥ n_ijᵀz`), add the box rows, and solve `min ½‖y − x‖²` with Clarabel. `None` when
+/// a QP is infeasible or fails.
+fn project(cs: &ConstraintSet<'_>, x: &[f64]) -> Option<Vec<f64>> {
+    if cs.violation(x) <= 0.0 {
+        return Some(x.to_vec());
+    }
+    let dim = x.len();
+    let mut y = x.to_vec();
+    // Coincident robots have no direction; nudge them apart deterministically.
+    let d = cs.dim;
+    for i in 0..cs.n {
+        for j in (i + 1)..cs.n {
+            if cs
+                .metric
+                .distance(&y[i * d..(i + 1) * d], &y[j * d..(j + 1) * d])
+                == 0.0
+            {
+                y[j * d] += 1e-6 * (1 + j) as f64;
+            }
+        }
+    }
+    for _ in 0..30 {
+        let (mut rows, mut cols, mut vals, mut b) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut m = 0;
+        cs.for_each(&y, |_, g, dg| {
+            // g(y) + ∇g·(z − y) ≤ 0  ⇔  ∇g·z ≤ ∇g·y − g(y).
+            let rhs: f64 = dg.iter().map(|&(k, v)| v * y[k]).sum::<f64>() - g;
+            for &(k, v) in dg {
+                rows.push(m);
+                cols.push(k);
+                vals.push(v);
+            }
+            b.push(rhs);
+            m += 1;
+        });
+        let a = CscMatrix::new_from_triplets(m, dim, rows, cols, vals);
+        let p = CscMatrix::identity(dim);
+        let q: Vec<f64> = x.iter().map(|v| -v).collect();
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .build()
+            .expect("valid settings");
+        let mut solver =
+            DefaultSolver::new(&p, &q, &a, &b, &[NonnegativeConeT(m)], settings).ok()?;
+        solver.solve();
+        match solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+            _ => return None,
+        }
+        y = solver.solution.x.clone();
+        if cs.violation(&y) <= FEASIBILITY_TOLERANCE * 1e-3 {
+            return Some(y);
+        }
+    }
+    (cs.violation(&y) <= FEASIBILITY_TOLERANCE).then_some(y)
+}
+
+/// The Gauss–Newton step `δ` (to subtract) that minimises `½‖r − Jδ‖² + (τ/2)‖δ‖²`
+/// subject to the constraints linearised at `x`, `g_j(x) + ∇g_j·(−δ) ≤ 0`, by Clarabel.
+/// `τ` is a small Levenberg damping for the rigid-motion null space.
+fn constrained_step(
+    cs: &ConstraintSet<'_>,
+    x: &[f64],
+    jac: &nalgebra::DMatrix<f64>,
+    r: &[f64],
+) -> Option<nalgebra::DVector<f64>> {
+    let dim = x.len();
+    let mut jtj = jac.transpose() * jac;
+    let tau = 1e-10 * jtj.diagonal().max().max(1e-300);
+    for i in 0..dim {
+        jtj[(i, i)] += tau;
+    }
+    let jtr = jac.transpose() * nalgebra::DVector::from_column_slice(r);
+    // Variable z = −δ: minimise ½ zᵀ(JᵀJ + τI)z + (Jᵀr)ᵀz; only the upper triangle of P
+    // is read by Clarabel.
+    let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
+    for j in 0..dim {
+        for i in 0..=j {
+            if jtj[(i, j)] != 0.0 {
+                pi.push(i);
+                pj.push(j);
+                pv.push(jtj[(i, j)]);
+            }
+        }
+    }
+    let p = CscMatrix::new_from_triplets(dim, dim, pi, pj, pv);
+    let q: Vec<f64> = jtr.iter().copied().collect();
+    let (mut rows, mut cols, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut m = 0;
+    cs.for_each(x, |_, g, dg| {
+        // g + ∇g·z ≤ 0
+        for &(k, v) in dg {
+            rows.push(m);
+            cols.push(k);
+            vals.push(v);
+        }
+        b.push(-g);
+        m += 1;
+    });
+    let a = CscMatrix::new_from_triplets(m, dim, rows, cols, vals);
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .build()
+        .expect("valid settings");
+    let mut solver = DefaultSolver::new(&p, &q, &a, &b, &[NonnegativeConeT(m)], settings).ok()?;
+    solver.solve();
+    match solver.solution.status {
+        SolverStatus::Solved | SolverStatus::AlmostSolved => Some(
+            nalgebra::DVector::from_iterator(dim, solver.solution.x.iter().map(|z| -z)),
+        ),
+        _ => None,
+    }
+}
+
+/// Whether two formations are the same up to a rigid motion and a relabelling, judged by
+/// their sorted pairwise Euclidean distances (equal to a relative 1e-6). Rigid motions of
+/// ℓ2 and the square's symmetries of ℓ1 preserve these; distinct formations with equal
+/// distance multisets (homometric sets) are rare and would be merged.
+pub fn congruent(a: &[f64], b: &[f64], dim: usize) -> bool {
+    let distances = |x: &[f64]| {
+        let n = x.len() / dim;
+        let mut v = Vec::with_capacity(n * (n - 1) / 2);
+        for i in 0..n {
+            for j in (i + 1)..n {
+                v.push(Metric::L2.distance(&x[i * dim..(i + 1) * dim], &x[j * dim..(j + 1) * dim]));
+            }
+        }
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let (da, db) = (distances(a), distances(b));
+    let scale = da.last().copied().unwrap_or(1.0).max(1e-12);
+    da.iter()
+        .zip(&db)
+        .all(|(p, q)| (p - q).abs() <= 1e-6 * scale)
+}
