@@ -100,6 +100,14 @@ pub fn moment_scale(n: usize, s: usize) -> f64 {
     }
 }
 
+fn valid_scale(sigma: f64) -> Result<f64, String> {
+    if sigma.is_finite() && sigma > 0.0 {
+        Ok(sigma)
+    } else {
+        Err(format!("scale must be finite and > 0, got {sigma}"))
+    }
+}
+
 /// The paper's moment cost `f_s = Σ_{k≤s} w_k (m̃_k − m̃*_k)²`, with `w_k = 1/(4k)` and
 /// `σ = 1` by default (its eq. (3) and (6)); other weights give the weighted-moments
 /// variant.
@@ -172,10 +180,7 @@ impl MomentCost {
     /// Match the moments of `A/σ` instead of `A` (see [`moment_scale`]); `σ > 0`. The
     /// target moments stay unscaled: they are rescaled here.
     pub fn with_scale(mut self, sigma: f64) -> Result<MomentCost, String> {
-        if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(format!("scale must be finite and > 0, got {sigma}"));
-        }
-        self.sigma = sigma;
+        self.sigma = valid_scale(sigma)?;
         Ok(self)
     }
 
@@ -274,10 +279,7 @@ impl Barrier {
 
     /// Use the moments of `A/σ`, as [`MomentCost::with_scale`].
     pub fn with_scale(mut self, sigma: f64) -> Result<Barrier, String> {
-        if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(format!("scale must be finite and > 0, got {sigma}"));
-        }
-        self.sigma = sigma;
+        self.sigma = valid_scale(sigma)?;
         Ok(self)
     }
 

@@ -211,6 +211,16 @@ pub fn write_all(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>
     Ok(staged.into_iter().map(|(_, d)| d).collect())
 }
 
+/// A formation of `target` drawn with its weighted edges and the target's workspace.
+fn formation_picture(target: &crate::Target, title: &str, x: &[f64]) -> String {
+    let ws = target
+        .constraints
+        .workspace
+        .as_ref()
+        .map(|w| (w.min.as_slice(), w.max.as_slice()));
+    crate::plot::formation_svg(title, target.model.dim, x, &target.model.adjacency(x), ws)
+}
+
 /// The files `flow --out` writes: the trajectory CSV, the final formation as a target
 /// file, the moments m_2..m_4 against time (the paper's Fig. 3 and 5) and the final
 /// formation with weighted edges (its Fig. 4).
@@ -219,7 +229,7 @@ pub fn flow_files(
     flow: &crate::control::Flow,
     prefix: &str,
 ) -> Vec<(String, Vec<u8>)> {
-    use crate::plot::{Chart, Series, formation_svg};
+    use crate::plot::{Chart, Series};
     let model = &target.model;
     let d = model.dim;
     let r = &flow.report;
@@ -287,18 +297,7 @@ pub fn flow_files(
         )
         .log_x()
         .to_svg();
-    let ws = target
-        .constraints
-        .workspace
-        .as_ref()
-        .map(|w| (w.min.as_slice(), w.max.as_slice()));
-    let picture = formation_svg(
-        "Final formation (edge width ∝ weight)",
-        d,
-        &final_x,
-        &model.adjacency(&final_x),
-        ws,
-    );
+    let picture = formation_picture(target, "Final formation (edge width ∝ weight)", &final_x);
     vec![
         (
             format!("{prefix}trajectory.csv"),
@@ -317,7 +316,7 @@ pub fn design_files(
     target: &crate::Target,
     report: &crate::optimize::DesignReport,
 ) -> Vec<(String, Vec<u8>)> {
-    use crate::plot::{Chart, Series, formation_svg};
+    use crate::plot::{Chart, Series};
     let d = target.model.dim;
     let mut files = Vec::new();
     for (k, rows) in report.solutions.iter().enumerate() {
@@ -335,18 +334,7 @@ pub fn design_files(
         ));
         files.push((format!("{stem}.csv"), positions_csv(&x, d).into_bytes()));
         if k == 0 {
-            let ws = target
-                .constraints
-                .workspace
-                .as_ref()
-                .map(|w| (w.min.as_slice(), w.max.as_slice()));
-            let svg = formation_svg(
-                "Designed formation (edge width ∝ weight)",
-                d,
-                &x,
-                &target.model.adjacency(&x),
-                ws,
-            );
+            let svg = formation_picture(target, "Designed formation (edge width ∝ weight)", &x);
             files.push(("formation.svg".into(), svg.into_bytes()));
         }
     }

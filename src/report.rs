@@ -10,6 +10,14 @@ pub fn numbers(v: &[f64], precision: usize) -> String {
     format!("[{}]", parts.join(", "))
 }
 
+/// A formation, one robot per line, under a heading.
+fn formation_rows(s: &mut String, heading: &str, rows: &[Vec<f64>]) {
+    let _ = writeln!(s, "{heading}");
+    for (i, row) in rows.iter().enumerate() {
+        let _ = writeln!(s, "  {i:>3}  {}", numbers(row, 6));
+    }
+}
+
 /// The realizability report as text.
 pub fn check_table(r: &CheckReport) -> String {
     let mut s = String::new();
@@ -79,10 +87,7 @@ pub fn flow_table(
         let _ = writeln!(s, "start: inside the barrier's set F");
     }
     let _ = writeln!(s);
-    let _ = writeln!(s, "final formation:");
-    for (i, row) in r.final_formation.iter().enumerate() {
-        let _ = writeln!(s, "  {i:>3}  {}", numbers(row, 6));
-    }
+    formation_rows(&mut s, "final formation:", &r.final_formation);
     if let Some(t) = &r.target_eigenvalues {
         let _ = writeln!(s, "target eigenvalues: {}", numbers(t, 4));
     }
@@ -147,10 +152,7 @@ pub fn design_table(
         r.cost, r.starts, r.successes
     );
     let _ = writeln!(s);
-    let _ = writeln!(s, "best formation:");
-    for (i, row) in r.formation.iter().enumerate() {
-        let _ = writeln!(s, "  {i:>3}  {}", numbers(row, 6));
-    }
+    formation_rows(&mut s, "best formation:", &r.formation);
     if let Some(t) = &r.target_eigenvalues {
         let _ = writeln!(s, "target eigenvalues:   {}", numbers(t, 6));
     }

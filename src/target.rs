@@ -343,18 +343,15 @@ pub fn load_formation(path: &Path) -> Result<Formation, TargetError> {
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| wrap(TargetProblem::Json(e)))?;
     let rows = match &value {
-        serde_json::Value::Array(_) => value,
-        serde_json::Value::Object(map) => map.get("formation").cloned().ok_or_else(|| {
-            wrap(TargetProblem::Invalid(
-                "expected an array of rows or an object with a `formation` field".into(),
-            ))
-        })?,
-        _ => {
-            return Err(wrap(TargetProblem::Invalid(
-                "expected an array of rows or an object with a `formation` field".into(),
-            )));
-        }
-    };
+        serde_json::Value::Array(_) => Some(value),
+        serde_json::Value::Object(map) => map.get("formation").cloned(),
+        _ => None,
+    }
+    .ok_or_else(|| {
+        wrap(TargetProblem::Invalid(
+            "expected an array of rows or an object with a `formation` field".into(),
+        ))
+    })?;
     let rows: Vec<Vec<f64>> = serde_json::from_value(rows)
         .map_err(|e| wrap(TargetProblem::Invalid(format!("`formation`: {e}"))))?;
     let f = Formation::from_rows(&rows).map_err(|e| wrap(TargetProblem::Model(e)))?;

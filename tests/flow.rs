@@ -275,31 +275,15 @@ fn flow_bad_input_exits_2() {
         "ragged.json",
         "robot 1",
     );
-    assert_bad_input(
-        &run(&["flow", &hex, "--moments", "8"]),
-        "hex.json",
-        "outside 1..=7",
-    );
-    assert_bad_input(
-        &run(&["flow", &hex, "--moments", "0"]),
-        "hex.json",
-        "at least 1",
-    );
-    assert_bad_input(
-        &run(&["flow", &hex, "--horizon", "0"]),
-        "hex.json",
-        "horizon",
-    );
-    assert_bad_input(
-        &run(&["flow", &hex, "--horizon", "-5"]),
-        "hex.json",
-        "horizon",
-    );
-    assert_bad_input(
-        &run(&["flow", &hex, "--epsilon", "-1"]),
-        "hex.json",
-        "barrier constant",
-    );
+    for (flag, value, needle) in [
+        ("--moments", "8", "outside 1..=7"),
+        ("--moments", "0", "at least 1"),
+        ("--horizon", "0", "horizon"),
+        ("--horizon", "-5", "horizon"),
+        ("--epsilon", "-1", "barrier constant"),
+    ] {
+        assert_bad_input(&run(&["flow", &hex, flag, value]), "hex.json", needle);
+    }
     let truncated = target("hex-moments4.json");
     assert_bad_input(
         &run(&["flow", &truncated, "--cost", "eigen"]),
