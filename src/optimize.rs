@@ -502,9 +502,9 @@ impl<'a> Designer<'a> {
             }
             if error > POLISH_FROM || (failed && error > SUCCESS_TOLERANCE) {
                 // A local minimum (or a kink where two sorted eigenvalues cross, on which
-                // the line search gives up): hop to a nearby basin with a random kick of a
-                // quarter of the start box, from the best point found so far.
-                let scale = 0.25 * self.start_side();
+                // the line search gives up): hop to a nearby basin with a random kick of up
+                // to a quarter of the start box per coordinate, from the best point so far.
+                let scale = 0.5 * self.start_side();
                 x = best.2.clone();
                 for v in x.iter_mut() {
                     *v += scale * (rng.random::<f64>() - 0.5);

@@ -76,9 +76,9 @@ fn random_realizable_targets_are_solved_by_16_starts() {
             ));
         }
     }
-    // Measured: every 2-D and 3-D target is solved; three of the eight 1-D targets with
-    // n ≥ 14 are not (best errors 1.5e-4 to 4.7e-4; docs/optimizer.md). The target was
-    // all 24.
+    // Measured: every 2-D and 3-D target is solved; three of the eight 1-D targets, all
+    // with n ≥ 18, are not (docs/optimizer.md). The target was all 24.
+    eprintln!("unsolved: {failures:#?}");
     assert!(failures.iter().all(|(d, _)| *d == 1), "{failures:#?}");
     assert!(failures.len() <= 3, "{failures:#?}");
 }
@@ -93,6 +93,18 @@ fn the_hexagon_spectrum_is_recovered() {
     for (a, b) in r.eigenvalues.iter().zip(&want) {
         assert!((a - b).abs() <= 1e-8);
     }
+}
+
+#[test]
+fn most_single_hexagon_starts_succeed() {
+    // Measured 193/200, 194/200 and 191/200 for seeds 1–3; the requirement is 90%.
+    let t = Target::load(target("hex.json").as_ref()).unwrap();
+    let r = design(&t, 100, 11);
+    assert!(
+        r.successes >= 90,
+        "{} of 100 starts reached 1e-8",
+        r.successes
+    );
 }
 
 #[test]
