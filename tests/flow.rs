@@ -248,33 +248,23 @@ fn flow_bad_input_exits_2() {
         std::fs::write(&p, text).unwrap();
         p.to_string_lossy().into_owned()
     };
-    let wrong_n = write("wrong-n.json", "[[0,0],[1,0],[0,1]]");
-    assert_bad_input(
-        &run(&["flow", &hex, "--from", &wrong_n]),
-        "wrong-n.json",
-        "3 robots",
-    );
-    let wrong_d = write("wrong-d.json", "[[0],[1],[2],[3],[4],[5],[6]]");
-    assert_bad_input(
-        &run(&["flow", &hex, "--from", &wrong_d]),
-        "wrong-d.json",
-        "1 dimensions",
-    );
-    let same = write(
-        "same.json",
-        r#"{"formation": [[0,0],[1,0],[0,1],[1,1],[2,2],[0,0],[3,3]]}"#,
-    );
-    assert_bad_input(
-        &run(&["flow", &hex, "--from", &same]),
-        "same.json",
-        "same position",
-    );
-    let ragged = write("ragged.json", "[[0,0],[1]]");
-    assert_bad_input(
-        &run(&["flow", &hex, "--from", &ragged]),
-        "ragged.json",
-        "robot 1",
-    );
+    for (name, contents, needle) in [
+        ("wrong-n.json", "[[0,0],[1,0],[0,1]]", "3 robots"),
+        (
+            "wrong-d.json",
+            "[[0],[1],[2],[3],[4],[5],[6]]",
+            "1 dimensions",
+        ),
+        (
+            "same.json",
+            r#"{"formation": [[0,0],[1,0],[0,1],[1,1],[2,2],[0,0],[3,3]]}"#,
+            "same position",
+        ),
+        ("ragged.json", "[[0,0],[1]]", "robot 1"),
+    ] {
+        let start = write(name, contents);
+        assert_bad_input(&run(&["flow", &hex, "--from", &start]), name, needle);
+    }
     for (flag, value, needle) in [
         ("--moments", "8", "outside 1..=7"),
         ("--moments", "0", "at least 1"),

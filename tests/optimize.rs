@@ -228,7 +228,7 @@ fn unrealizable_targets_are_never_reported_realizable() {
 
 #[test]
 fn a_fixed_seed_gives_identical_output() {
-    let a = run(&[
+    let args = [
         "optimize",
         "--json",
         "--seed",
@@ -236,16 +236,8 @@ fn a_fixed_seed_gives_identical_output() {
         "--starts",
         "6",
         &target("ring8.json"),
-    ]);
-    let b = run(&[
-        "optimize",
-        "--json",
-        "--seed",
-        "5",
-        "--starts",
-        "6",
-        &target("ring8.json"),
-    ]);
+    ];
+    let (a, b) = (run(&args), run(&args));
     let (mut va, mut vb) = (json(&a), json(&b));
     for v in [&mut va, &mut vb] {
         v["time_s"] = serde_json::Value::Null;
