@@ -414,9 +414,9 @@ impl Controller {
         (2..=self.s).all(|k| m[k - 1] > self.target_moments[k - 1])
     }
 
-    /// Run the flow from `start`.
-    pub fn flow(&self, start: &Formation) -> Result<Flow, FlowError> {
-        let clock = Instant::now();
+    /// Whether `start` can be flowed: the target's number of robots and dimension, and no
+    /// two robots at one position.
+    pub fn check_start(&self, start: &Formation) -> Result<(), FlowError> {
         if start.dim() != self.model.dim || start.n() != self.n {
             return Err(FlowError::StartShape {
                 got_n: start.n(),
@@ -428,6 +428,13 @@ impl Controller {
         if let Some((i, j)) = start.coincident_pair() {
             return Err(FlowError::Coincident(i, j));
         }
+        Ok(())
+    }
+
+    /// Run the flow from `start`.
+    pub fn flow(&self, start: &Formation) -> Result<Flow, FlowError> {
+        let clock = Instant::now();
+        self.check_start(start)?;
         let mut times = vec![0.0];
         let mut states = vec![start.coords().to_vec()];
         let start_report = self.enter_feasible_set(start, &mut times, &mut states);
@@ -622,7 +629,6 @@ impl Controller {
                 }
             }
         }
-        let _ = times;
         let max_eigenvalue_error = self.target_eigenvalues.as_ref().map(|t| {
             t.iter()
                 .zip(&l)

@@ -156,6 +156,24 @@ fn bad(path: &std::path::Path, e: impl std::fmt::Display) -> anyhow::Error {
     BadInput(format!("{}: {e}", path.display())).into()
 }
 
+/// Fail before any work when the output directory cannot be written.
+fn prepare_output(dir: Option<&std::path::Path>) -> Result<()> {
+    if let Some(dir) = dir {
+        export::prepare_dir(dir).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+    }
+    Ok(())
+}
+
+/// Write a command's output files together, listing them on stderr.
+fn write_output(dir: &std::path::Path, files: &[(String, Vec<u8>)]) -> Result<()> {
+    let written =
+        export::write_all(dir, files).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+    for p in written {
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
 fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> {
     let target = load(path)?;
     let spectrum = TargetSpectrum::of(&target);
@@ -175,45 +193,21 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         settings = settings.with_epsilon(e).map_err(|e| bad(path, e))?;
     }
     if let Some(s) = args.moments {
-        if s > target.n {
-            return Err(bad(
-                path,
-                format!("--moments {s} is outside 1..={}", target.n),
-            ));
-        }
         settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
     }
     let controller = Controller::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
     let start = match &args.from {
         Some(p) => {
             let f = load_formation(p).map_err(|e| BadInput(e.to_string()))?;
-            if f.n() != target.n || f.dim() != target.model.dim {
-                return Err(bad(
-                    p,
-                    format!(
-                        "start formation has {} robots in {} dimensions, the target has {} in {}",
-                        f.n(),
-                        f.dim(),
-                        target.n,
-                        target.model.dim
-                    ),
-                ));
-            }
+            controller.check_start(&f).map_err(|e| bad(p, e))?;
             f
         }
         None => random_start(target.n, target.model.dim, args.seed),
     };
-    if let Some(dir) = &args.out {
-        export::prepare_dir(dir).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
-    }
+    prepare_output(args.out.as_deref())?;
     let flow = controller.flow(&start).map_err(|e| bad(path, e))?;
     if let Some(dir) = &args.out {
-        let files = export::flow_files(&target, &flow, "");
-        let written = export::write_all(dir, &files)
-            .map_err(|e| BadInput(format!("cannot write output: {e}")))?;
-        for p in written {
-            eprintln!("wrote {}", p.display());
-        }
+        write_output(dir, &export::flow_files(&target, &flow, ""))?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&flow.report)?);
@@ -238,22 +232,15 @@ fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Res
             SearchArg::Weighted => SearchCost::Weighted,
         });
     }
+    if let Some(why) = &spectrum.failure {
+        return Err(bad(path, why));
+    }
     let check = design::check_spectrum(&target, &spectrum);
-    if spectrum.failure.is_some() {
-        return Err(bad(path, spectrum.failure.as_deref().unwrap_or_default()));
-    }
     let designer = Designer::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
-    if let Some(dir) = &args.out {
-        export::prepare_dir(dir).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
-    }
+    prepare_output(args.out.as_deref())?;
     let report = designer.run(&check);
     if let Some(dir) = &args.out {
-        let files = export::design_files(&target, &report);
-        let written = export::write_all(dir, &files)
-            .map_err(|e| BadInput(format!("cannot write output: {e}")))?;
-        for p in written {
-            eprintln!("wrote {}", p.display());
-        }
+        write_output(dir, &export::design_files(&target, &report))?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -40,7 +40,7 @@ impl Spectrum {
     /// Decompose a symmetric matrix.
     pub fn of(a: &DMatrix<f64>) -> Self {
         if a.nrows() >= FAER_FROM {
-            return Self::of_faer(a);
+            return Self::of_faer(a, true);
         }
         let eig = a.clone().symmetric_eigen();
         Self::sorted(eig.eigenvalues, eig.eigenvectors)
@@ -63,25 +63,32 @@ impl Spectrum {
 
     /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
     /// writes the eigenvectors straight into a nalgebra matrix; its eigenvalues come
-    /// sorted ascending.
-    fn of_faer(a: &DMatrix<f64>) -> Self {
+    /// sorted ascending. Without eigenvectors (`with_vectors = false`, `vectors` then
+    /// empty) it is about twice as fast.
+    fn of_faer(a: &DMatrix<f64>, with_vectors: bool) -> Self {
         use faer::dyn_stack::{MemBuffer, MemStack};
         use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd, self_adjoint_evd_scratch};
         use faer::{MatMut, MatRef, Par, diag::DiagMut};
         let n = a.nrows();
+        let m = if with_vectors { n } else { 0 };
         let mut w = vec![0.0; n];
-        let mut v = DMatrix::<f64>::zeros(n, n);
+        let mut v = DMatrix::<f64>::zeros(m, m);
         let par = Par::Seq;
+        let compute = if with_vectors {
+            ComputeEigenvectors::Yes
+        } else {
+            ComputeEigenvectors::No
+        };
         let mut mem = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
             n,
-            ComputeEigenvectors::Yes,
+            compute,
             par,
             Default::default(),
         ));
         let converged = self_adjoint_evd(
             MatRef::from_column_major_slice(a.as_slice(), n, n),
             DiagMut::from_slice_mut(&mut w),
-            Some(MatMut::from_column_major_slice_mut(v.as_mut_slice(), n, n)),
+            with_vectors.then(|| MatMut::from_column_major_slice_mut(v.as_mut_slice(), n, n)),
             par,
             MemStack::new(&mut mem),
             Default::default(),
@@ -112,7 +119,7 @@ impl Spectrum {
 /// ```
 pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
     if a.nrows() >= FAER_FROM {
-        return Spectrum::of_faer(a).values.as_slice().to_vec();
+        return Spectrum::of_faer(a, false).values.as_slice().to_vec();
     }
     let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
     v.sort_by(f64::total_cmp);
@@ -461,6 +468,9 @@ mod faer_tests {
         let mut reference: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
         reference.sort_by(f64::total_cmp);
         for (p, q) in fast.values.iter().zip(&reference) {
+            assert!((p - q).abs() < 1e-12);
+        }
+        for (p, q) in eigenvalues(&a).iter().zip(&reference) {
             assert!((p - q).abs() < 1e-12);
         }
         for i in 0..n {

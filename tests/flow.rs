@@ -151,7 +151,7 @@ fn a_start_outside_the_barrier_set_is_contracted_into_it() {
 fn flow_command_reports_json_and_writes_files() {
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("out");
-    let out = run(&[
+    let base = [
         "flow",
         &target("hex.json"),
         "--moments",
@@ -161,9 +161,9 @@ fn flow_command_reports_json_and_writes_files() {
         "--seed",
         "3",
         "--json",
-        "--out",
-        &out_dir.to_string_lossy(),
-    ]);
+    ];
+    let out_arg = out_dir.to_string_lossy();
+    let out = run(&[&base[..], &["--out", &out_arg]].concat());
     assert!(
         out.status.success(),
         "{}",
@@ -202,17 +202,7 @@ fn flow_command_reports_json_and_writes_files() {
     ]);
     assert_eq!(json(&check)["verdict"], "realizable");
     // Same seed, same result.
-    let again = run(&[
-        "flow",
-        &target("hex.json"),
-        "--moments",
-        "4",
-        "--horizon",
-        "100",
-        "--seed",
-        "3",
-        "--json",
-    ]);
+    let again = run(&base);
     assert_eq!(json(&again)["final_formation"], v["final_formation"]);
     // --from takes a formation file.
     let start = dir.path().join("start.json");
