@@ -4,10 +4,9 @@
 //! The problem (which cost, which target) is kept apart from the integration loop: a
 //! [`Controller`] holds the model and the cost, [`Controller::flow`] runs it.
 
-use std::cell::{Cell, RefCell};
+use std::cell::RefCell;
 use std::time::Instant;
 
-use ode_solvers::{DVector, Dopri5, System};
 use serde::Serialize;
 use thiserror::Error;
 
@@ -15,8 +14,11 @@ use crate::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
 };
 use crate::design::TargetSpectrum;
+use crate::motion::{
+    Integration, PathStats, SpectralOutcome, Velocity, VelocityField, integrate,
+};
+use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
 use crate::network::{Formation, NetworkModel};
-use crate::spectrum::moments;
 use crate::target::Target;
 
 /// Which spectral cost the controller descends.
@@ -63,6 +65,9 @@ pub enum FlowError {
     /// A setting is out of range.
     #[error("{0}")]
     Setting(String),
+    /// The start violates the safety radius.
+    #[error("start formation: {0}; the safety filter keeps safe robots safe but cannot repair an unsafe start")]
+    UnsafeStart(SafetyError),
     /// The eigenvalue cost needs a full spectrum.
     #[error("the eigenvalue cost needs the full target spectrum, but {0}")]
     NoSpectrum(String),
@@ -210,6 +215,7 @@ pub struct Controller {
     target_eigenvalues: Option<Vec<f64>>,
     s: usize,
     settings: FlowSettings,
+    safety: Option<SafetyFilter>,
 }
 
 /// Where the start stood relative to the barrier's set `F = {x : m_k(x) > m*_k, k = 2..s}`,
@@ -240,22 +246,18 @@ pub struct FlowReport {
     pub start: StartReport,
     /// Final positions, one row per robot.
     pub final_formation: Vec<Vec<f64>>,
-    /// Final eigenvalues, ascending.
-    pub final_eigenvalues: Vec<f64>,
-    /// Final moments `m_1..m_n`.
-    pub final_moments: Vec<f64>,
     /// Target eigenvalues, when known.
     pub target_eigenvalues: Option<Vec<f64>>,
     /// Target moments.
     pub target_moments: Vec<f64>,
-    /// `max_i |λ_i − λ*_i|` over sorted eigenvalues, when the target spectrum is known.
-    pub max_eigenvalue_error: Option<f64>,
-    /// `m_k − m*_k` for the target's moments.
-    pub moment_errors: Vec<f64>,
-    /// Smallest distance between two robots along the recorded path (target metric).
-    pub min_distance: f64,
-    /// Euclidean path length of each robot.
-    pub path_length: Vec<f64>,
+    /// Final eigenvalues and moments, and their errors.
+    #[serde(flatten)]
+    pub outcome: SpectralOutcome,
+    /// Distances and path lengths along the recorded path.
+    #[serde(flatten)]
+    pub path: PathStats,
+    /// What the safety filter did, when it was on.
+    pub safety: Option<SafetyReport>,
     /// Final value of the descended cost (with barrier).
     pub final_cost: f64,
     /// Final gradient norm.
@@ -285,52 +287,41 @@ pub struct Flow {
     pub states: Vec<Vec<f64>>,
 }
 
-/// The velocity reported for a stage outside `F`; see [`ClosedLoop::system`].
-const OUTSIDE_F_VELOCITY: f64 = 1e30;
-
-struct ClosedLoop<'a> {
+/// The paper's controller as a velocity field: `u = −∇_x(f_s + b_s)`.
+struct GradientField<'a> {
     controller: &'a Controller,
     cost: &'a dyn SpectralCost,
-    evaluations: &'a Cell<u64>,
+    /// The last point evaluated and its cost; Dormand–Prince evaluates each accepted
+    /// point last (first-same-as-last), so `done` finds its cost here.
     last: RefCell<(Vec<f64>, f64)>,
-    stop: &'a RefCell<Option<String>>,
 }
 
-impl System<f64, DVector<f64>> for ClosedLoop<'_> {
-    fn system(&self, _t: f64, y: &DVector<f64>, dy: &mut DVector<f64>) {
-        self.evaluations.set(self.evaluations.get() + 1);
-        let e = evaluate(&self.controller.model, y.as_slice(), self.cost);
+impl VelocityField for GradientField<'_> {
+    fn velocity(&self, x: &[f64]) -> Velocity {
+        let e = evaluate(&self.controller.model, x, self.cost);
+        *self.last.borrow_mut() = (x.to_vec(), e.value);
         if e.value == f64::INFINITY {
-            // A stage outside the barrier's set F: report an enormous (finite) velocity,
-            // so the error estimate rejects the step and the integrator retries a
-            // shorter one. Accepted states therefore never leave F.
-            dy.fill(OUTSIDE_F_VELOCITY);
+            Velocity::Outside
         } else {
-            for (d, g) in dy.iter_mut().zip(&e.gradient) {
-                *d = -g;
-            }
+            Velocity::Move(e.gradient.iter().map(|g| -g).collect())
         }
-        *self.last.borrow_mut() = (y.as_slice().to_vec(), e.value);
     }
 
-    fn solout(&mut self, t: f64, y: &DVector<f64>, dy: &DVector<f64>) -> bool {
-        if !y.iter().chain(dy.iter()).all(|v| v.is_finite()) {
-            *self.stop.borrow_mut() = Some(format!("non-finite state at t = {t}"));
-            return true;
-        }
+    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, bool)> {
         let settings = &self.controller.settings;
-        let grad = dy.norm();
         let last = self.last.borrow();
-        // The last right-hand side evaluated is the one at the accepted point (FSAL).
-        if last.0.as_slice() == y.as_slice() && last.1 < settings.cost_tolerance {
-            *self.stop.borrow_mut() = Some(format!("cost {:.3e} below tolerance", last.1));
-            return true;
+        if last.0.as_slice() == x && last.1 < settings.cost_tolerance {
+            return Some((format!("cost {:.3e} below tolerance", last.1), true));
         }
-        if grad < settings.gradient_tolerance {
-            *self.stop.borrow_mut() = Some(format!("gradient norm {grad:.3e} below tolerance"));
-            return true;
-        }
-        false
+        let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
+        (speed < settings.gradient_tolerance).then(|| {
+            let reason = if self.controller.safety.is_some() {
+                format!("filtered velocity norm {speed:.3e} below tolerance")
+            } else {
+                format!("gradient norm {speed:.3e} below tolerance")
+            };
+            (reason, true)
+        })
     }
 }
 
@@ -399,7 +390,26 @@ impl Controller {
             target_eigenvalues: spectrum.eigenvalues.clone(),
             s,
             settings,
+            safety: None,
         })
+    }
+
+    /// Pass the controller's velocities through a safety filter.
+    pub fn with_safety(mut self, filter: SafetyFilter) -> Result<Controller, FlowError> {
+        if filter.dim() != self.model.dim {
+            return Err(FlowError::Setting(format!(
+                "the safety filter is for dim = {}, the target has dim = {}",
+                filter.dim(),
+                self.model.dim
+            )));
+        }
+        self.safety = Some(filter);
+        Ok(self)
+    }
+
+    /// The safety filter, when one is on.
+    pub fn safety(&self) -> Option<&SafetyFilter> {
+        self.safety.as_ref()
     }
 
     /// The descended cost and its gradient at stacked positions `x`.
@@ -428,6 +438,10 @@ impl Controller {
         if let Some((i, j)) = start.coincident_pair() {
             return Err(FlowError::Coincident(i, j));
         }
+        // The filter keeps a safe formation safe; it cannot repair an unsafe one.
+        if let Some(e) = self.safety.as_ref().and_then(|f| f.violation(start.coords())) {
+            return Err(FlowError::UnsafeStart(e));
+        }
         Ok(())
     }
 
@@ -439,10 +453,8 @@ impl Controller {
         let mut states = vec![start.coords().to_vec()];
         let start_report = self.enter_feasible_set(start, &mut times, &mut states);
         let t0 = *times.last().unwrap();
-        let y0 = DVector::from_column_slice(states.last().unwrap());
+        let x_start = states.last().unwrap().clone();
 
-        let evaluations = Cell::new(0);
-        let stop = RefCell::new(None);
         // A start that no contraction brings into F runs without the barrier, which would
         // be infinite along its whole path.
         let cost: &dyn SpectralCost = if start_report.barrier_active || self.barrier.is_none() {
@@ -450,62 +462,50 @@ impl Controller {
         } else {
             self.unbarred.as_ref()
         };
-        let system = ClosedLoop {
+        let field = GradientField {
             controller: self,
             cost,
-            evaluations: &evaluations,
             last: RefCell::new((Vec::new(), f64::INFINITY)),
-            stop: &stop,
         };
         let settings = &self.settings;
-        let horizon = t0 + settings.horizon;
-        let (stepper_result, recorded_t, recorded_y) = {
-            let mut stepper = Dopri5::from_param(
-                system,
-                t0,
-                horizon,
-                0.0,
-                y0,
-                settings.rtol,
-                settings.atol,
-                0.9,
-                0.04,
-                0.2,
-                10.0,
-                settings.horizon,
-                0.0,
-                settings.max_steps,
-                // Stiffness detection would abort the run; near the barrier's equilibrium
-                // the flow is mildly stiff by nature, so the step limit governs instead.
-                u32::MAX,
-                ode_solvers::OutputType::Sparse,
-            );
-            let result = stepper.integrate();
-            (result, stepper.x_out().clone(), stepper.y_out().clone())
-        };
-        let evaluations = evaluations.get();
-        let stop = stop.borrow().clone();
-        for (t, y) in recorded_t.iter().zip(&recorded_y).skip(1) {
+        let motion = integrate(
+            &field,
+            self.safety.as_ref(),
+            t0,
+            &x_start,
+            Integration {
+                horizon: settings.horizon,
+                rtol: settings.rtol,
+                atol: settings.atol,
+                max_steps: settings.max_steps,
+            },
+        );
+        for (t, y) in motion.times.iter().zip(&motion.states).skip(1) {
             if !y.iter().all(|v| v.is_finite()) {
                 return Err(FlowError::NonFinite { t: *t });
             }
             times.push(*t);
-            states.push(y.as_slice().to_vec());
+            states.push(y.clone());
         }
-        let (stop_reason, converged, steps) = match (&stepper_result, stop) {
-            (_, Some(reason)) if reason.starts_with("non-finite") => {
-                return Err(FlowError::NonFinite {
-                    t: *times.last().unwrap(),
-                });
-            }
-            (Ok(stats), Some(reason)) => (reason, true, stats.accepted_steps),
-            (Ok(stats), None) => ("horizon reached".to_string(), false, stats.accepted_steps),
-            (Err(e), _) => (
-                format!("integrator stopped: {e}"),
-                false,
-                recorded_t.len() as u32,
-            ),
-        };
+        if motion.stop_reason.starts_with("non-finite") {
+            return Err(FlowError::NonFinite {
+                t: *times.last().unwrap(),
+            });
+        }
+        let (stop_reason, converged, steps, evaluations) = (
+            motion.stop_reason,
+            motion.converged,
+            motion.steps,
+            motion.evaluations,
+        );
+        let mut safety = motion.safety;
+        if let Some(report) = safety.as_mut() {
+            // Include the contraction before the flow.
+            report.min_euclidean_distance = states
+                .iter()
+                .map(|x| min_euclidean_distance(x, self.model.dim).0)
+                .fold(f64::INFINITY, f64::min);
+        }
         let x_final = states.last().unwrap().clone();
         let final_eval = self.evaluate(&x_final);
         if !final_eval.value.is_finite() || final_eval.gradient.iter().any(|g| !g.is_finite()) {
@@ -522,6 +522,7 @@ impl Controller {
             converged,
             steps,
             evaluations,
+            safety,
             clock.elapsed().as_secs_f64(),
         );
         Ok(Flow {
@@ -565,9 +566,17 @@ impl Controller {
                 .map(|(k, v)| centroid[k % d] + phi * (v - centroid[k % d]))
                 .collect()
         };
+        // With the safety filter on, the contraction may not bring two robots closer than
+        // its radius.
+        let phi_min = self.safety.as_ref().map_or(0.0, |f| {
+            f.radius / min_euclidean_distance(x0, d).0
+        });
         let mut phi = 1.0;
         for _ in 0..400 {
             phi *= 0.95;
+            if phi < phi_min {
+                break;
+            }
             if self.in_feasible_set(&scaled(phi)) {
                 for step in 1..=10 {
                     let u = step as f64 / 10.0;
@@ -586,11 +595,15 @@ impl Controller {
                 };
             }
         }
+        let why = if phi < phi_min {
+            "no contraction that keeps the safety radius enters it"
+        } else {
+            "no contraction enters it (the target moments are at least the complete graph's)"
+        };
         StartReport {
             in_feasible_set: false,
             remedy: Some(format!(
-                "the start is outside F = {{m_k > m*_k, k = 2..{}}} and no contraction enters \
-                 it (the target moments are at least the complete graph's); the flow runs \
+                "the start is outside F = {{m_k > m*_k, k = 2..{}}} and {why}; the flow runs \
                  from the given start without the barrier",
                 self.s
             )),
@@ -609,38 +622,19 @@ impl Controller {
         converged: bool,
         steps: u32,
         rhs_evaluations: u64,
+        safety: Option<SafetyReport>,
         time_s: f64,
     ) -> FlowReport {
         let d = self.model.dim;
         let n = self.n;
         let x = states.last().unwrap();
-        let l = crate::spectrum::eigenvalues(&self.model.adjacency(x));
-        let m = moments(&l, n);
-        let mut min_distance = f64::INFINITY;
-        let mut path_length = vec![0.0; n];
-        for (k, state) in states.iter().enumerate() {
-            let f = Formation::new(d, state.clone()).expect("states keep their shape");
-            min_distance = min_distance.min(f.min_distance(self.model.metric).0);
-            if k > 0 {
-                let prev = &states[k - 1];
-                for (i, len) in path_length.iter_mut().enumerate() {
-                    let seg = &state[i * d..(i + 1) * d];
-                    *len += crate::network::Metric::L2.distance(seg, &prev[i * d..(i + 1) * d]);
-                }
-            }
-        }
-        let max_eigenvalue_error = self.target_eigenvalues.as_ref().map(|t| {
-            t.iter()
-                .zip(&l)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max)
-        });
-        let moment_errors = self
-            .target_moments
-            .iter()
-            .zip(&m)
-            .map(|(t, v)| v - t)
-            .collect();
+        let path = PathStats::of(&self.model, times, states);
+        let outcome = SpectralOutcome::of(
+            &self.model,
+            x,
+            self.target_eigenvalues.as_deref(),
+            &self.target_moments,
+        );
         FlowReport {
             cost: self.settings.cost,
             moments_matched: self.s,
@@ -648,14 +642,11 @@ impl Controller {
             moment_scale: moment_scale(n, self.s),
             start,
             final_formation: x.chunks(d).map(<[f64]>::to_vec).collect(),
-            final_eigenvalues: l,
-            final_moments: m,
             target_eigenvalues: self.target_eigenvalues.clone(),
             target_moments: self.target_moments.clone(),
-            max_eigenvalue_error,
-            moment_errors,
-            min_distance,
-            path_length,
+            outcome,
+            path,
+            safety,
             final_cost: final_eval.value,
             final_gradient_norm: final_eval
                 .gradient

@@ -30,9 +30,11 @@ pub mod costs;
 pub mod design;
 pub mod error;
 pub mod export;
+pub mod motion;
 pub mod network;
 pub mod optimize;
 pub mod plot;
+pub mod safety;
 pub mod spectrum;
 pub mod target;
 

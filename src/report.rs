@@ -94,26 +94,26 @@ pub fn flow_table(
     let _ = writeln!(
         s,
         "final eigenvalues:  {}",
-        numbers(&r.final_eigenvalues, 4)
+        numbers(&r.outcome.final_eigenvalues, 4)
     );
     let _ = writeln!(s, "target moments:     {}", numbers(&r.target_moments, 4));
     let _ = writeln!(
         s,
         "final moments:      {}",
-        numbers(&r.final_moments[..r.target_moments.len()], 4)
+        numbers(&r.outcome.final_moments[..r.target_moments.len()], 4)
     );
-    if let Some(e) = r.max_eigenvalue_error {
+    if let Some(e) = r.outcome.max_eigenvalue_error {
         let _ = writeln!(s, "max eigenvalue error: {e:.4}");
     }
-    let worst = r.moment_errors.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let worst = r.outcome.moment_errors.iter().fold(0.0f64, |a, b| a.max(b.abs()));
     let _ = writeln!(s, "max moment error:     {worst:.3e}");
-    let _ = writeln!(s, "min distance along path: {:.4}", r.min_distance);
-    let total: f64 = r.path_length.iter().sum();
-    let max = r.path_length.iter().fold(0.0f64, |a, b| a.max(*b));
+    let _ = writeln!(s, "min distance along path: {:.4}", r.path.min_distance);
+    let total: f64 = r.path.path_length.iter().sum();
+    let max = r.path.path_length.iter().fold(0.0f64, |a, b| a.max(*b));
     let _ = writeln!(
         s,
         "path length per robot:   {} (total {total:.4}, max {max:.4})",
-        numbers(&r.path_length, 3)
+        numbers(&r.path.path_length, 3)
     );
     let _ = writeln!(
         s,

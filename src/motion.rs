@@ -1,0 +1,328 @@
+//! Moving robots: the integration loop shared by the gradient flow ([`crate::control`])
+//! and the design-then-go controller ([`crate::direct`]), with the optional safety filter
+//! ([`crate::safety`]) between the controller and the robots, and the path statistics
+//! both report.
+//!
+//! A controller is a [`VelocityField`]; [`integrate`] runs it with the adaptive
+//! Dormand–Prince 5(4) method of `ode_solvers`.
+
+use std::cell::{Cell, RefCell};
+
+use ode_solvers::{DVector, Dopri5, System};
+use serde::Serialize;
+
+use crate::network::{Formation, Metric, NetworkModel};
+use crate::safety::{SafetyFilter, SafetyReport, min_euclidean_distance};
+
+/// What a controller asks of the robots at one point.
+pub enum Velocity {
+    /// Move with these stacked velocities.
+    Move(Vec<f64>),
+    /// The point is outside the controller's domain (the barrier's set `F`); the step that
+    /// reached it is rejected.
+    Outside,
+}
+
+/// A controller: a velocity for every formation, and a rule saying when it is done.
+pub trait VelocityField {
+    /// The velocity the controller asks for at stacked positions `x`.
+    fn velocity(&self, x: &[f64]) -> Velocity;
+    /// Called at each accepted point with the velocity actually applied; `Some` ends the
+    /// motion, with its reason and whether the controller reached its goal.
+    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, bool)>;
+}
+
+/// Integration settings shared by every controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Integration {
+    /// Time horizon (added to the start time).
+    pub horizon: f64,
+    /// Relative tolerance.
+    pub rtol: f64,
+    /// Absolute tolerance.
+    pub atol: f64,
+    /// Largest number of accepted steps.
+    pub max_steps: u32,
+}
+
+/// A recorded motion.
+#[derive(Debug, Clone)]
+pub struct Motion {
+    /// Times of the recorded states.
+    pub times: Vec<f64>,
+    /// Stacked positions at those times.
+    pub states: Vec<Vec<f64>>,
+    /// Why the integration stopped.
+    pub stop_reason: String,
+    /// Whether the controller's own rule ended it.
+    pub converged: bool,
+    /// Accepted steps.
+    pub steps: u32,
+    /// Velocity evaluations.
+    pub evaluations: u64,
+    /// What the safety filter did, when it was on.
+    pub safety: Option<SafetyReport>,
+}
+
+/// The velocity reported for a stage outside the domain, or closer than the safety
+/// radius: enormous but finite, so the error estimate rejects the step and the integrator
+/// retries a shorter one. Accepted states therefore never leave the domain: the
+/// Dormand–Prince step evaluates its new point (first-same-as-last) before accepting it.
+const REJECT_VELOCITY: f64 = 1e30;
+
+struct ClosedLoop<'a> {
+    field: &'a dyn VelocityField,
+    safety: Option<&'a SafetyFilter>,
+    state: &'a LoopState,
+}
+
+/// Counters and outcomes of a run, outside the system that `Dopri5` takes by value.
+#[derive(Default)]
+struct LoopState {
+    evaluations: Cell<u64>,
+    qp_solves: Cell<u64>,
+    passed: Cell<u64>,
+    /// The first safety-QP failure: its time and message.
+    failure: RefCell<Option<(f64, String)>>,
+    stop: RefCell<Option<(String, bool)>>,
+}
+
+impl System<f64, DVector<f64>> for ClosedLoop<'_> {
+    fn system(&self, t: f64, y: &DVector<f64>, dy: &mut DVector<f64>) {
+        let state = self.state;
+        state.evaluations.set(state.evaluations.get() + 1);
+        let x = y.as_slice();
+        let u = match self.field.velocity(x) {
+            Velocity::Outside => {
+                dy.fill(REJECT_VELOCITY);
+                return;
+            }
+            Velocity::Move(u) => u,
+        };
+        let Some(filter) = self.safety else {
+            dy.copy_from_slice(&u);
+            return;
+        };
+        if filter.violation(x).is_some() {
+            dy.fill(REJECT_VELOCITY);
+            return;
+        }
+        match filter.filter_counted(x, &u) {
+            Ok((v, solved)) => {
+                let counter = if solved { &state.qp_solves } else { &state.passed };
+                counter.set(counter.get() + 1);
+                dy.copy_from_slice(&v);
+            }
+            Err(e) => {
+                // The robots stop: zero velocity is always safe.
+                state
+                    .failure
+                    .borrow_mut()
+                    .get_or_insert((t, e.to_string()));
+                dy.fill(0.0);
+            }
+        }
+    }
+
+    fn solout(&mut self, t: f64, y: &DVector<f64>, dy: &DVector<f64>) -> bool {
+        let state = self.state;
+        if !y.iter().chain(dy.iter()).all(|v| v.is_finite()) {
+            *state.stop.borrow_mut() = Some((format!("non-finite state at t = {t}"), false));
+            return true;
+        }
+        if let Some((tf, e)) = state.failure.borrow().as_ref() {
+            *state.stop.borrow_mut() = Some((
+                format!("safety filter failed at t = {tf:.6}: {e}; the robots stopped"),
+                false,
+            ));
+            return true;
+        }
+        if let Some(stop) = self.field.done(y.as_slice(), dy.as_slice()) {
+            *state.stop.borrow_mut() = Some(stop);
+            return true;
+        }
+        false
+    }
+}
+
+/// Integrate `field` from `x0` at time `t0`, through `safety` when given.
+///
+/// Returns the recorded motion; its first state is `x0`. When the safety filter fails,
+/// the motion ends at the last state recorded before the failure.
+pub fn integrate(
+    field: &dyn VelocityField,
+    safety: Option<&SafetyFilter>,
+    t0: f64,
+    x0: &[f64],
+    settings: Integration,
+) -> Motion {
+    let state = LoopState::default();
+    let system = ClosedLoop {
+        field,
+        safety,
+        state: &state,
+    };
+    let mut stepper = Dopri5::from_param(
+        system,
+        t0,
+        t0 + settings.horizon,
+        0.0,
+        DVector::from_column_slice(x0),
+        settings.rtol,
+        settings.atol,
+        0.9,
+        0.04,
+        0.2,
+        10.0,
+        settings.horizon,
+        0.0,
+        settings.max_steps,
+        // Stiffness detection would abort the run; near the barrier's equilibrium the
+        // flow is mildly stiff by nature, so the step limit governs instead.
+        u32::MAX,
+        ode_solvers::OutputType::Sparse,
+    );
+    let result = stepper.integrate();
+    let mut times = stepper.x_out().clone();
+    let mut states: Vec<Vec<f64>> = stepper.y_out().iter().map(|y| y.as_slice().to_vec()).collect();
+    if times.is_empty() {
+        times.push(t0);
+        states.push(x0.to_vec());
+    }
+    let system = &state;
+    let (stop_reason, converged) = match (&result, system.stop.borrow().clone()) {
+        (_, Some(s)) => s,
+        (Ok(_), None) => ("horizon reached".to_string(), false),
+        (Err(e), None) => (format!("integrator stopped: {e}"), false),
+    };
+    let steps = match &result {
+        Ok(stats) => stats.accepted_steps,
+        Err(_) => times.len() as u32,
+    };
+    if let Some((tf, _)) = system.failure.borrow().as_ref() {
+        // The step that met the failure used a zero velocity at one stage; keep only the
+        // states reached before it.
+        let keep = times.iter().take_while(|t| *t < tf).count().max(1);
+        times.truncate(keep);
+        states.truncate(keep);
+    }
+    let safety = safety.map(|f| SafetyReport {
+        filter: f.clone(),
+        min_euclidean_distance: states
+            .iter()
+            .map(|x| min_euclidean_distance(x, f.dim()).0)
+            .fold(f64::INFINITY, f64::min),
+        qp_solves: system.qp_solves.get(),
+        passed_unchanged: system.passed.get(),
+        failure: system.failure.borrow().as_ref().map(|(_, e)| e.clone()),
+    });
+    Motion {
+        times,
+        states,
+        stop_reason,
+        converged,
+        steps,
+        evaluations: system.evaluations.get(),
+        safety,
+    }
+}
+
+/// Distances and path lengths along a recorded motion.
+#[derive(Debug, Clone, Serialize)]
+pub struct PathStats {
+    /// Smallest distance between two robots along the path, in the target's metric.
+    pub min_distance: f64,
+    /// Euclidean path length of each robot.
+    pub path_length: Vec<f64>,
+    /// Sum of the path lengths.
+    pub total_path_length: f64,
+    /// Largest path length.
+    pub max_path_length: f64,
+    /// Settling time: the first recorded time after which no robot strays more than 0.1%
+    /// of the final formation's diameter from its final position.
+    pub settling_time: f64,
+}
+
+impl PathStats {
+    /// The statistics of `states` (at `times`) under `model`.
+    pub fn of(model: &NetworkModel, times: &[f64], states: &[Vec<f64>]) -> PathStats {
+        let d = model.dim;
+        let n = states[0].len() / d;
+        let mut min_distance = f64::INFINITY;
+        let mut path_length = vec![0.0; n];
+        for (k, state) in states.iter().enumerate() {
+            let f = Formation::new(d, state.clone()).expect("states keep their shape");
+            min_distance = min_distance.min(f.min_distance(model.metric).0);
+            if k > 0 {
+                let prev = &states[k - 1];
+                for (i, len) in path_length.iter_mut().enumerate() {
+                    *len += Metric::L2
+                        .distance(&state[i * d..(i + 1) * d], &prev[i * d..(i + 1) * d]);
+                }
+            }
+        }
+        let last = states.last().expect("a motion has a state");
+        let mut diameter: f64 = 0.0;
+        for i in 0..n {
+            for j in (i + 1)..n {
+                diameter = diameter
+                    .max(Metric::L2.distance(&last[i * d..(i + 1) * d], &last[j * d..(j + 1) * d]));
+            }
+        }
+        let band = 1e-3 * diameter;
+        let far = |x: &Vec<f64>| {
+            (0..n).any(|i| {
+                Metric::L2.distance(&x[i * d..(i + 1) * d], &last[i * d..(i + 1) * d]) > band
+            })
+        };
+        let settling_time = match states.iter().rposition(far) {
+            Some(k) => times[(k + 1).min(times.len() - 1)],
+            None => times[0],
+        };
+        PathStats {
+            min_distance,
+            total_path_length: path_length.iter().sum(),
+            max_path_length: path_length.iter().copied().fold(0.0, f64::max),
+            path_length,
+            settling_time,
+        }
+    }
+}
+
+/// The spectrum a motion ended with, measured against a target.
+#[derive(Debug, Clone, Serialize)]
+pub struct SpectralOutcome {
+    /// Final eigenvalues, ascending.
+    pub final_eigenvalues: Vec<f64>,
+    /// Final moments `m_1..m_n`.
+    pub final_moments: Vec<f64>,
+    /// `max_i |λ_i − λ*_i|` over sorted eigenvalues, when the target spectrum is known.
+    pub max_eigenvalue_error: Option<f64>,
+    /// `m_k − m*_k` for the target's moments.
+    pub moment_errors: Vec<f64>,
+}
+
+impl SpectralOutcome {
+    /// The outcome of stacked positions `x` against target eigenvalues (when known) and
+    /// target moments `m*_1..m*_s`.
+    pub fn of(
+        model: &NetworkModel,
+        x: &[f64],
+        target_eigenvalues: Option<&[f64]>,
+        target_moments: &[f64],
+    ) -> SpectralOutcome {
+        let l = crate::spectrum::eigenvalues(&model.adjacency(x));
+        let m = crate::spectrum::moments(&l, l.len());
+        SpectralOutcome {
+            max_eigenvalue_error: target_eigenvalues.map(|t| {
+                t.iter()
+                    .zip(&l)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max)
+            }),
+            moment_errors: target_moments.iter().zip(&m).map(|(t, v)| v - t).collect(),
+            final_eigenvalues: l,
+            final_moments: m,
+        }
+    }
+}
