@@ -14,11 +14,9 @@ use crate::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
 };
 use crate::design::TargetSpectrum;
-use crate::motion::{
-    Integration, PathStats, SpectralOutcome, Velocity, VelocityField, integrate,
-};
-use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
+use crate::motion::{Integration, PathStats, SpectralOutcome, Velocity, VelocityField, integrate};
 use crate::network::{Formation, NetworkModel};
+use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
 use crate::target::Target;
 
 /// Which spectral cost the controller descends.
@@ -66,7 +64,9 @@ pub enum FlowError {
     #[error("{0}")]
     Setting(String),
     /// The start violates the safety radius.
-    #[error("start formation: {0}; the safety filter keeps safe robots safe but cannot repair an unsafe start")]
+    #[error(
+        "start formation: {0}; the safety filter keeps safe robots safe but cannot repair an unsafe start"
+    )]
     UnsafeStart(SafetyError),
     /// The eigenvalue cost needs a full spectrum.
     #[error("the eigenvalue cost needs the full target spectrum, but {0}")]
@@ -439,7 +439,11 @@ impl Controller {
             return Err(FlowError::Coincident(i, j));
         }
         // The filter keeps a safe formation safe; it cannot repair an unsafe one.
-        if let Some(e) = self.safety.as_ref().and_then(|f| f.violation(start.coords())) {
+        if let Some(e) = self
+            .safety
+            .as_ref()
+            .and_then(|f| f.violation(start.coords()))
+        {
             return Err(FlowError::UnsafeStart(e));
         }
         Ok(())
@@ -568,9 +572,10 @@ impl Controller {
         };
         // With the safety filter on, the contraction may not bring two robots closer than
         // its radius.
-        let phi_min = self.safety.as_ref().map_or(0.0, |f| {
-            f.radius / min_euclidean_distance(x0, d).0
-        });
+        let phi_min = self
+            .safety
+            .as_ref()
+            .map_or(0.0, |f| f.radius / min_euclidean_distance(x0, d).0);
         let mut phi = 1.0;
         for _ in 0..400 {
             phi *= 0.95;

@@ -372,3 +372,242 @@ pub fn design_files(
     files.push(("eigenvalues.svg".into(), chart.to_svg().into_bytes()));
     files
 }
+
+/// At most `limit` evenly spaced indices of `0..len`, always with the last.
+fn thinned(len: usize, limit: usize) -> Vec<usize> {
+    let stride = len.div_ceil(limit).max(1);
+    let mut picked: Vec<usize> = (0..len).step_by(stride).collect();
+    if picked.last() != Some(&(len - 1)) {
+        picked.push(len - 1);
+    }
+    picked
+}
+
+/// Both sets of trajectories over the workspace (the first two coordinates; position
+/// against time in one dimension), with the start and final positions marked.
+fn trajectories_svg(run: &crate::pipeline::PipelineRun) -> String {
+    use crate::plot::{Chart, Series};
+    let d = run.designed.model.dim;
+    let (x_label, y_label) = if d == 1 { ("t", "x") } else { ("x", "y") };
+    let title = if d == 3 {
+        "Trajectories (projected on x, y): flow solid, design-then-go dashed"
+    } else {
+        "Trajectories: gradient flow solid, design then go dashed"
+    };
+    let mut chart = Chart::new(title, x_label, y_label);
+    let point = |t: f64, x: &[f64], i: usize| {
+        if d == 1 {
+            (t, x[i])
+        } else {
+            (x[i * d], x[i * d + 1])
+        }
+    };
+    let n = run.designed.n;
+    for (times, states, dashed, label) in [
+        (&run.flow.times, &run.flow.states, false, "flow"),
+        (&run.direct.times, &run.direct.states, true, "direct"),
+    ] {
+        let picked = thinned(times.len(), 600);
+        for i in 0..n {
+            chart = chart.series(Series {
+                name: if i == 0 {
+                    label.to_string()
+                } else {
+                    String::new()
+                },
+                points: picked
+                    .iter()
+                    .map(|&k| point(times[k], &states[k], i))
+                    .collect(),
+                markers: false,
+                dashed,
+                colour: i % crate::plot::PALETTE.len(),
+            });
+        }
+        let last = states.last().expect("a motion has a state");
+        chart = chart.series(Series {
+            name: format!("{label} final"),
+            points: (0..n)
+                .map(|i| point(*times.last().unwrap(), last, i))
+                .collect(),
+            markers: true,
+            dashed: false,
+            colour: if dashed { 7 } else { 6 },
+        });
+    }
+    let start = &run.flow.states[0];
+    chart = chart.series(Series {
+        name: "start".into(),
+        points: (0..n).map(|i| point(0.0, start, i)).collect(),
+        markers: true,
+        dashed: false,
+        colour: 8,
+    });
+    chart.to_svg()
+}
+
+/// The max eigenvalue error against time for both motions (log–log).
+fn spectral_error_svg(run: &crate::pipeline::PipelineRun) -> String {
+    use crate::plot::{Chart, Series};
+    let model = &run.designed.model;
+    let target = &run.report.direct.target_eigenvalues;
+    let error = |x: &[f64]| {
+        crate::spectrum::eigenvalues(&model.adjacency(x))
+            .iter()
+            .zip(target)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
+    let mut chart = Chart::new(
+        "Max eigenvalue error against time",
+        "t (log scale)",
+        "max |λ_i − λ*_i| (log scale)",
+    )
+    .log_x()
+    .log_y();
+    for (times, states, name, colour) in [
+        (&run.flow.times, &run.flow.states, "gradient flow", 0),
+        (&run.direct.times, &run.direct.states, "design then go", 1),
+    ] {
+        chart = chart.series(Series {
+            name: name.into(),
+            points: thinned(times.len(), 1500)
+                .into_iter()
+                .map(|k| (times[k], error(&states[k])))
+                .collect(),
+            markers: false,
+            dashed: false,
+            colour,
+        });
+    }
+    chart.to_svg()
+}
+
+/// Target against achieved eigenvalues of both motions.
+fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun) -> String {
+    use crate::plot::{Chart, Series};
+    // Each series is shifted a little sideways so coinciding markers stay visible.
+    let indexed = |v: &[f64], shift: f64| -> Vec<(f64, f64)> {
+        v.iter()
+            .enumerate()
+            .map(|(i, x)| ((i + 1) as f64 + shift, *x))
+            .collect()
+    };
+    let r = &run.report;
+    let mut chart = Chart::new(
+        "Target and achieved eigenvalues",
+        "index (ascending)",
+        "eigenvalue",
+    );
+    if let Some(requested) = &r.check.eigenvalues {
+        chart = chart.series(Series {
+            name: "requested".into(),
+            points: indexed(requested, -0.15),
+            markers: true,
+            dashed: true,
+            colour: 3,
+        });
+    }
+    for (name, v, colour, shift) in [
+        ("designed (target)", &r.direct.target_eigenvalues, 2, -0.05),
+        ("gradient flow", &r.flow.outcome.final_eigenvalues, 0, 0.05),
+        (
+            "design then go",
+            &r.direct.outcome.final_eigenvalues,
+            1,
+            0.15,
+        ),
+    ] {
+        chart = chart.series(Series {
+            name: name.into(),
+            points: indexed(v, shift),
+            markers: true,
+            dashed: false,
+            colour,
+        });
+    }
+    chart.to_svg()
+}
+
+/// The comparison as a Markdown report that shows the plots written beside it.
+pub fn comparison_markdown(run: &crate::pipeline::PipelineRun) -> String {
+    use std::fmt::Write as _;
+    let r = &run.report;
+    let c = &r.comparison;
+    let mut s = String::new();
+    let _ = writeln!(s, "# {} — gradient flow against design then go\n", r.target);
+    let _ = writeln!(
+        s,
+        "Seed {}; check verdict **{}**; design error {:.3e} ({} of {} starts succeeded). \
+         Errors are measured against {}.\n",
+        r.seed,
+        r.check.verdict.name(),
+        r.design.max_eigenvalue_error,
+        r.design.successes,
+        r.design.starts,
+        c.target_spectrum
+    );
+    if let Some(radius) = c.safety_radius {
+        let _ = writeln!(s, "Safety filter on, radius {radius}.\n");
+    }
+    let _ = writeln!(s, "| | gradient flow | design then go |\n|---|---|---|");
+    for (what, f, d) in c.rows() {
+        let _ = writeln!(s, "| {what} | {f} | {d} |");
+    }
+    let _ = writeln!(s);
+    for note in &c.notes {
+        let _ = writeln!(s, "- {note}");
+    }
+    let _ = writeln!(
+        s,
+        "\n![trajectories](trajectories.svg)\n\n![spectral error](spectral_error.svg)\n\n\
+         ![eigenvalues](eigenvalues.svg)"
+    );
+    s
+}
+
+/// The files the pipeline's `--out` writes: the report (JSON and Markdown), the three
+/// plots, both trajectories, and the designed formation as a target file.
+pub fn pipeline_files(run: &crate::pipeline::PipelineRun) -> Vec<(String, Vec<u8>)> {
+    let d = run.designed.model.dim;
+    let designed = match &run.designed.spec {
+        crate::target::Spec::Formation(f) => f.clone(),
+        _ => unreachable!("the designed target is a formation"),
+    };
+    let json = serde_json::to_value(&run.report).expect("reports serialize");
+    vec![
+        ("report.json".into(), to_json_pretty(&json).into_bytes()),
+        (
+            "comparison.md".into(),
+            comparison_markdown(run).into_bytes(),
+        ),
+        (
+            "trajectories.svg".into(),
+            trajectories_svg(run).into_bytes(),
+        ),
+        (
+            "spectral_error.svg".into(),
+            spectral_error_svg(run).into_bytes(),
+        ),
+        (
+            "eigenvalues.svg".into(),
+            pipeline_eigenvalues_svg(run).into_bytes(),
+        ),
+        (
+            "flow_trajectory.csv".into(),
+            trajectory_csv(&run.flow.times, &run.flow.states, d).into_bytes(),
+        ),
+        (
+            "direct_trajectory.csv".into(),
+            trajectory_csv(&run.direct.times, &run.direct.states, d).into_bytes(),
+        ),
+        (
+            "designed_formation.json".into(),
+            to_json_pretty(&run.designed.formation_json(
+                &designed,
+                run.designed.name.as_deref().unwrap_or("designed formation"),
+            ))
+            .into_bytes(),
+        ),
+    ]
+}

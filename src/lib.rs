@@ -28,11 +28,13 @@
 pub mod control;
 pub mod costs;
 pub mod design;
+pub mod direct;
 pub mod error;
 pub mod export;
 pub mod motion;
 pub mod network;
 pub mod optimize;
+pub mod pipeline;
 pub mod plot;
 pub mod safety;
 pub mod spectrum;

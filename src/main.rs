@@ -9,10 +9,13 @@ use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 
 use spectral_design::Target;
-use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
+use spectral_design::control::{Controller, CostKind, FlowError, FlowSettings, random_start};
 use spectral_design::design::{self, CheckReport, TargetSpectrum};
 use spectral_design::export;
+
 use spectral_design::optimize::{DesignSettings, Designer, SearchCost};
+use spectral_design::pipeline::{self, PipelineError, PipelineSettings};
+use spectral_design::safety::SafetyFilter;
 use spectral_design::target::load_formation;
 
 mod report;
@@ -28,11 +31,57 @@ mod report;
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
-    /// Target file for the whole pipeline (for now: the realizability check).
+    /// Target file: check, design, drive the robots there by gradient flow and by
+    /// design-then-go, and compare.
     #[arg(required = true)]
     target: Option<PathBuf>,
     #[command(flatten)]
+    run: RunArgs,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
+    #[command(flatten)]
     output: Output,
+}
+
+/// Options of one pipeline run.
+#[derive(Args, Clone)]
+struct RunArgs {
+    /// Seed of the random start (uniform in the unit square/cube) and of the design.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Start formation (array of rows, or an object with `formation`); default: random.
+    #[arg(long, value_name = "START.json")]
+    from: Option<PathBuf>,
+    /// Write report.json, comparison.md, plots and trajectories into this directory.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+/// Options shared by the pipeline and the sweep.
+#[derive(Args, Clone)]
+struct PipelineArgs {
+    /// Moments the flow matches [default: min(4, the target's moments_to_match)].
+    #[arg(long, value_name = "S")]
+    moments: Option<usize>,
+    /// Time horizon of both motions [default: 2000].
+    #[arg(long, value_name = "T", allow_negative_numbers = true)]
+    horizon: Option<f64>,
+    /// Random starts of the design.
+    #[arg(long, default_value_t = 16)]
+    starts: usize,
+    /// Turn the safety filter on with this Euclidean radius [default: on when the target
+    /// has a spacing, with that radius (spacing/√d for ℓ1)].
+    #[arg(long, value_name = "R", allow_negative_numbers = true)]
+    safety_radius: Option<f64>,
+    /// Turn the safety filter off.
+    #[arg(long, conflicts_with = "safety_radius")]
+    no_safety: bool,
+    /// Per-robot speed limit of the safety filter [default: 1].
+    #[arg(long, value_name = "V", allow_negative_numbers = true)]
+    max_speed: Option<f64>,
+    /// Barrier gain γ of the safety filter [default: 100].
+    #[arg(long, value_name = "GAMMA", allow_negative_numbers = true)]
+    safety_gain: Option<f64>,
 }
 
 #[derive(Args, Clone, Copy)]
@@ -122,6 +171,22 @@ enum Command {
         target: PathBuf,
         #[command(flatten)]
         args: FlowArgs,
+    },
+    /// Run the pipeline for many seeds in parallel: one CSV row per run and a summary.
+    Sweep {
+        /// Target file.
+        target: PathBuf,
+        /// Seeds to run, `A..B` with both ends included (or one seed).
+        #[arg(long, value_name = "A..B")]
+        seeds: String,
+        /// A motion succeeds when its final max eigenvalue error is at most this.
+        #[arg(long, default_value_t = 0.15)]
+        tolerance: f64,
+        /// Write sweep.csv and summary.json into this directory (default: CSV on stdout).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        pipeline: PipelineArgs,
     },
 }
 
@@ -250,13 +315,195 @@ fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Res
     Ok(())
 }
 
+/// The pipeline settings the user asked for.
+fn pipeline_settings(
+    path: &std::path::Path,
+    target: &Target,
+    args: &PipelineArgs,
+) -> Result<PipelineSettings> {
+    let mut settings = PipelineSettings::for_target(target)
+        .with_starts(args.starts)
+        .map_err(|e| bad(path, e))?;
+    if let Some(s) = args.moments {
+        settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
+    }
+    if let Some(h) = args.horizon {
+        settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
+    }
+    let wants_filter =
+        args.safety_radius.is_some() || (!args.no_safety && settings.safety().is_some());
+    let filter = if wants_filter {
+        let base = match args.safety_radius {
+            Some(r) => SafetyFilter::new(r, target.model.dim),
+            None => Ok(settings.safety().expect("on by the target").clone()),
+        };
+        let mut f = base.map_err(|e| bad(path, e))?;
+        if let Some(v) = args.max_speed {
+            f = f.with_max_speed(v).map_err(|e| bad(path, e))?;
+        }
+        if let Some(g) = args.safety_gain {
+            f = f.with_gain(g).map_err(|e| bad(path, e))?;
+        }
+        Some(f)
+    } else {
+        if args.max_speed.is_some() || args.safety_gain.is_some() {
+            return Err(bad(
+                path,
+                "--max-speed and --safety-gain need the safety filter (--safety-radius R, or a \
+                 target with a spacing)",
+            ));
+        }
+        None
+    };
+    Ok(settings.with_safety(filter))
+}
+
+fn run_pipeline(
+    path: &std::path::Path,
+    run: &RunArgs,
+    args: &PipelineArgs,
+    out: Output,
+) -> Result<()> {
+    let target = load(path)?;
+    let settings = pipeline_settings(path, &target, args)?.with_seed(run.seed);
+    let start = match &run.from {
+        Some(p) => Some(load_formation(p).map_err(|e| BadInput(e.to_string()))?),
+        None => None,
+    };
+    prepare_output(run.out.as_deref())?;
+    let result = pipeline::run(&target, start.as_ref(), &settings).map_err(|e| {
+        // A start the controller refuses is the start file's fault.
+        let file = match (&e, &run.from) {
+            (PipelineError::Flow(FlowError::StartShape { .. }), Some(p))
+            | (PipelineError::Flow(FlowError::Coincident(..)), Some(p))
+            | (PipelineError::Flow(FlowError::UnsafeStart(_)), Some(p)) => p.as_path(),
+            _ => path,
+        };
+        if e.is_bad_input() {
+            bad(file, e)
+        } else {
+            anyhow::anyhow!("{}: {e}", path.display())
+        }
+    })?;
+    if let Some(dir) = &run.out {
+        write_output(dir, &export::pipeline_files(&result))?;
+    }
+    if out.json {
+        println!("{}", serde_json::to_string_pretty(&result.report)?);
+    } else {
+        print!("{}", report::pipeline_table(&result.report));
+    }
+    Ok(())
+}
+
+/// `A..B` (both ends included) or a single seed.
+fn parse_seeds(text: &str) -> Result<std::ops::RangeInclusive<u64>, String> {
+    let parse = |s: &str| {
+        s.trim()
+            .parse::<u64>()
+            .map_err(|_| format!("--seeds: `{s}` is not a seed (a whole number ≥ 0)"))
+    };
+    let (a, b) = match text.split_once("..") {
+        Some((a, b)) => (parse(a)?, parse(b.trim_start_matches('='))?),
+        None => {
+            let a = parse(text)?;
+            (a, a)
+        }
+    };
+    if a > b {
+        return Err(format!("--seeds {text}: the range is empty ({a} > {b})"));
+    }
+    Ok(a..=b)
+}
+
+fn run_sweep(
+    path: &std::path::Path,
+    seeds: &str,
+    tolerance: f64,
+    out_dir: Option<&std::path::Path>,
+    args: &PipelineArgs,
+    out: Output,
+) -> Result<()> {
+    let target = load(path)?;
+    let seeds = parse_seeds(seeds).map_err(|e| bad(path, e))?;
+    if !(tolerance.is_finite() && tolerance >= 0.0) {
+        return Err(bad(
+            path,
+            format!("--tolerance must be ≥ 0, got {tolerance}"),
+        ));
+    }
+    let settings = pipeline_settings(path, &target, args)?;
+    // Fail on bad settings or an impossible target once, before the sweep.
+    if let Some(why) = TargetSpectrum::of(&target).failure {
+        return Err(bad(path, why));
+    }
+    Designer::new(
+        &target,
+        &TargetSpectrum::of(&target),
+        DesignSettings::default(),
+    )
+    .map_err(|e| bad(path, e))?;
+    prepare_output(out_dir)?;
+    let bar = indicatif::ProgressBar::new(seeds.clone().count() as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} runs, {elapsed} elapsed, ETA {eta}",
+        )
+        .expect("a valid template"),
+    );
+    let (rows, summary) = pipeline::sweep(&target, seeds, &settings, tolerance, &|| bar.inc(1));
+    bar.finish_and_clear();
+    let csv = pipeline::sweep_csv(&rows);
+    if let Some(dir) = out_dir {
+        let summary_json = serde_json::to_value(&summary)?;
+        write_output(
+            dir,
+            &[
+                ("sweep.csv".into(), csv.clone().into_bytes()),
+                (
+                    "summary.json".into(),
+                    export::to_json_pretty(&summary_json).into_bytes(),
+                ),
+            ],
+        )?;
+    }
+    if out.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"runs": rows, "summary": summary}))?
+        );
+    } else {
+        if out_dir.is_none() {
+            println!("{csv}");
+        }
+        print!("{}", report::sweep_table(&summary));
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match (&cli.command, &cli.target) {
         (Some(Command::Check { target }), _) => run_check(target, cli.output),
         (Some(Command::Flow { target, args }), _) => run_flow(target, args, cli.output),
         (Some(Command::Optimize { target, args }), _) => run_optimize(target, args, cli.output),
-        (None, Some(target)) => run_check(target, cli.output),
+        (
+            Some(Command::Sweep {
+                target,
+                seeds,
+                tolerance,
+                out,
+                pipeline,
+            }),
+            _,
+        ) => run_sweep(
+            target,
+            seeds,
+            *tolerance,
+            out.as_deref(),
+            pipeline,
+            cli.output,
+        ),
+        (None, Some(target)) => run_pipeline(target, &cli.run, &cli.pipeline, cli.output),
         (None, None) => unreachable!("clap requires a target or a subcommand"),
     };
     match result {

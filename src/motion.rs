@@ -109,16 +109,17 @@ impl System<f64, DVector<f64>> for ClosedLoop<'_> {
         }
         match filter.filter_counted(x, &u) {
             Ok((v, solved)) => {
-                let counter = if solved { &state.qp_solves } else { &state.passed };
+                let counter = if solved {
+                    &state.qp_solves
+                } else {
+                    &state.passed
+                };
                 counter.set(counter.get() + 1);
                 dy.copy_from_slice(&v);
             }
             Err(e) => {
                 // The robots stop: zero velocity is always safe.
-                state
-                    .failure
-                    .borrow_mut()
-                    .get_or_insert((t, e.to_string()));
+                state.failure.borrow_mut().get_or_insert((t, e.to_string()));
                 dy.fill(0.0);
             }
         }
@@ -184,7 +185,11 @@ pub fn integrate(
     );
     let result = stepper.integrate();
     let mut times = stepper.x_out().clone();
-    let mut states: Vec<Vec<f64>> = stepper.y_out().iter().map(|y| y.as_slice().to_vec()).collect();
+    let mut states: Vec<Vec<f64>> = stepper
+        .y_out()
+        .iter()
+        .map(|y| y.as_slice().to_vec())
+        .collect();
     if times.is_empty() {
         times.push(t0);
         states.push(x0.to_vec());
@@ -256,8 +261,8 @@ impl PathStats {
             if k > 0 {
                 let prev = &states[k - 1];
                 for (i, len) in path_length.iter_mut().enumerate() {
-                    *len += Metric::L2
-                        .distance(&state[i * d..(i + 1) * d], &prev[i * d..(i + 1) * d]);
+                    *len +=
+                        Metric::L2.distance(&state[i * d..(i + 1) * d], &prev[i * d..(i + 1) * d]);
                 }
             }
         }

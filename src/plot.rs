@@ -12,8 +12,9 @@ const MARGIN_T: f64 = 40.0;
 const MARGIN_B: f64 = 55.0;
 
 /// Colours for successive series.
-pub const PALETTE: [&str; 8] = [
+pub const PALETTE: [&str; 9] = [
     "#1f77b4", "#2ca02c", "#d62728", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+    "#333333",
 ];
 
 fn escape(s: &str) -> String {
@@ -233,7 +234,9 @@ impl Chart {
             MARGIN_T + ph / 2.0,
             escape(&self.y_label)
         );
-        for (k, series) in self.series.iter().enumerate() {
+        // Series without a name get no legend entry.
+        let mut legend_row = 0;
+        for series in &self.series {
             let colour = PALETTE[series.colour % PALETTE.len()];
             let visible: Vec<(f64, f64)> = series
                 .points
@@ -264,7 +267,11 @@ impl Chart {
                     path.join(" ")
                 );
             }
-            let ly = MARGIN_T + 14.0 + 18.0 * k as f64;
+            if series.name.is_empty() {
+                continue;
+            }
+            let ly = MARGIN_T + 14.0 + 18.0 * legend_row as f64;
+            legend_row += 1;
             let lx = MARGIN_L + pw + 12.0;
             let dash = if series.dashed {
                 r#" stroke-dasharray="4 3""#

@@ -105,7 +105,11 @@ pub fn flow_table(
     if let Some(e) = r.outcome.max_eigenvalue_error {
         let _ = writeln!(s, "max eigenvalue error: {e:.4}");
     }
-    let worst = r.outcome.moment_errors.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let worst = r
+        .outcome
+        .moment_errors
+        .iter()
+        .fold(0.0f64, |a, b| a.max(b.abs()));
     let _ = writeln!(s, "max moment error:     {worst:.3e}");
     let _ = writeln!(s, "min distance along path: {:.4}", r.path.min_distance);
     let total: f64 = r.path.path_length.iter().sum();
@@ -175,5 +179,101 @@ pub fn design_table(
     }
     let _ = writeln!(s, "compute: {:.3} s", r.time_s);
     let _ = writeln!(s, "verdict: {}", r.verdict.name());
+    s
+}
+
+/// The pipeline's report as text: one line per stage, then the comparison.
+pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
+    let mut s = String::new();
+    let c = &r.comparison;
+    let _ = writeln!(
+        s,
+        "target: {} (n = {}), seed {}",
+        r.target, r.check.n, r.seed
+    );
+    let _ = writeln!(s, "check:  {}", r.check.verdict.name());
+    let _ = writeln!(
+        s,
+        "design: error {:.3e}, violation {:.1e}, {} of {} starts succeeded, {:.3} s",
+        r.design.max_eigenvalue_error,
+        r.design.violation,
+        r.design.successes,
+        r.design.starts,
+        r.design.time_s
+    );
+    let _ = writeln!(
+        s,
+        "flow:   s = {} moments, {}; {}",
+        r.flow.moments_matched,
+        r.flow.stop_reason,
+        r.flow.start.remedy.as_deref().unwrap_or("start inside F")
+    );
+    let _ = writeln!(
+        s,
+        "direct: total travel {:.4} after aligning ({} candidate isometries); {}",
+        r.direct.alignment.total_travel, r.direct.alignment.candidates, r.direct.stop_reason
+    );
+    match c.safety_radius {
+        Some(radius) => {
+            let _ = writeln!(s, "safety: filter on, radius {radius}");
+        }
+        None => {
+            let _ = writeln!(s, "safety: filter off");
+        }
+    }
+    let _ = writeln!(s, "\nerrors against {}:", c.target_spectrum);
+    let rows = c.rows();
+    let width = rows.iter().map(|r| r.0.chars().count()).max().unwrap_or(0);
+    let _ = writeln!(
+        s,
+        "  {:<width$}  {:>18}  {:>18}",
+        "", "gradient flow", "design then go"
+    );
+    for (what, f, d) in rows {
+        let pad = width - what.chars().count();
+        let _ = writeln!(s, "  {what}{}  {f:>18}  {d:>18}", " ".repeat(pad));
+    }
+    for note in &c.notes {
+        let _ = writeln!(s, "note: {note}");
+    }
+    s
+}
+
+/// A sweep's summary as text.
+pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "runs: {} ({} failed), success = final max eigenvalue error ≤ {}",
+        m.runs, m.failed_runs, m.tolerance
+    );
+    let _ = writeln!(
+        s,
+        "  {:<26} {:>14} {:>14}",
+        "", "gradient flow", "design then go"
+    );
+    let rows = [
+        ("success rate", m.flow_success_rate, m.direct_success_rate),
+        (
+            "median eigenvalue error",
+            m.median_flow_error,
+            m.median_direct_error,
+        ),
+        (
+            "median time to converge",
+            m.median_flow_settling_time,
+            m.median_direct_settling_time,
+        ),
+        (
+            "median compute time (s)",
+            m.median_flow_time_s,
+            m.median_direct_time_s,
+        ),
+    ];
+    for (what, f, d) in rows {
+        let _ = writeln!(s, "  {what:<26} {f:>14.4e} {d:>14.4e}");
+    }
+    let _ = writeln!(s, "min distance along any path: {:.4}", m.min_distance);
+    let _ = writeln!(s, "runs stopped by the safety filter: {}", m.safety_stops);
     s
 }

@@ -30,9 +30,7 @@ pub enum SafetyError {
     #[error("{0}")]
     Setting(String),
     /// Two robots are already closer than the safety radius: no filter can make that safe.
-    #[error(
-        "robots {i} and {j} are {distance:.4} apart, closer than the safety radius {radius}"
-    )]
+    #[error("robots {i} and {j} are {distance:.4} apart, closer than the safety radius {radius}")]
     Unsafe {
         /// First robot (0-based).
         i: usize,
@@ -184,15 +182,16 @@ impl SafetyFilter {
             return Ok((u_hat.to_vec(), false));
         }
         let dim = n * d;
-        let (mut rows, mut cols, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut rows, mut cols, mut vals, mut b) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (m, (i, j, xij, bound)) in pairs.iter().enumerate() {
-            for k in 0..d {
+            for (k, c) in xij.iter().enumerate() {
                 rows.push(m);
                 cols.push(i * d + k);
-                vals.push(-2.0 * xij[k]);
+                vals.push(-2.0 * c);
                 rows.push(m);
                 cols.push(j * d + k);
-                vals.push(2.0 * xij[k]);
+                vals.push(2.0 * c);
             }
             b.push(*bound);
         }
@@ -281,10 +280,16 @@ mod tests {
 
     #[test]
     fn speed_limit_projects_onto_the_ball() {
-        let f = SafetyFilter::new(0.1, 2).unwrap().with_max_speed(0.5).unwrap();
+        let f = SafetyFilter::new(0.1, 2)
+            .unwrap()
+            .with_max_speed(0.5)
+            .unwrap();
         let x = [0.0, 0.0, 5.0, 0.0];
         let u = f.filter(&x, &[3.0, 4.0, 0.0, 0.0]).unwrap();
-        assert!((u[0] - 0.3).abs() < 1e-6 && (u[1] - 0.4).abs() < 1e-6, "{u:?}");
+        assert!(
+            (u[0] - 0.3).abs() < 1e-6 && (u[1] - 0.4).abs() < 1e-6,
+            "{u:?}"
+        );
     }
 
     #[test]

@@ -1,0 +1,445 @@
+//! Design-then-go: drive the robots straight to a designed formation.
+//!
+//! The spectrum of a formation does not change under translation, relabelling, and the
+//! isometries of the metric: every rotation and reflection for ℓ2, the square's or cube's
+//! symmetries (signed permutations of the axes) for ℓ1. So before moving, the designed
+//! formation is placed where the robots travel least ([`align`]): over those isometries,
+//! translations that keep it inside the workspace, and the assignment of robots to slots,
+//! which for a fixed placement is solved exactly by the Hungarian algorithm ([`assign`]).
+//! Then each robot runs the go-to-goal law `u_i = k (g_i − x_i)` (straight lines), through
+//! the safety filter when one is on.
+
+use std::time::Instant;
+
+use nalgebra::DMatrix;
+use pathfinding::kuhn_munkres::kuhn_munkres_min;
+use pathfinding::matrix::Matrix;
+use serde::Serialize;
+
+use crate::motion::{Integration, PathStats, SpectralOutcome, Velocity, VelocityField, integrate};
+use crate::network::{Metric, NetworkModel};
+use crate::safety::{SafetyFilter, SafetyReport};
+use crate::target::Workspace;
+
+/// The placement of the designed formation chosen for the robots.
+#[derive(Debug, Clone, Serialize)]
+pub struct Alignment {
+    /// The isometry `Q` (rows), applied as `g = Q p + t`.
+    pub isometry: Vec<Vec<f64>>,
+    /// The translation `t`.
+    pub translation: Vec<f64>,
+    /// `assignment[i]` is the designed slot robot `i` goes to.
+    pub assignment: Vec<usize>,
+    /// The goal of each robot, `Q p_{assignment[i]} + t`.
+    pub goals: Vec<Vec<f64>>,
+    /// Total straight-line travel `Σ_i ‖g_i − x_i‖`.
+    pub total_travel: f64,
+    /// Longest straight-line travel.
+    pub max_travel: f64,
+    /// Isometries tried as starting points.
+    pub candidates: usize,
+}
+
+/// The optimal assignment of robots `x` to slots `y` (stacked, `dim` coordinates each)
+/// for total Euclidean travel: `(assignment, total)`, with `assignment[i]` the slot of
+/// robot `i`. Kuhn–Munkres on integer weights, scaled so the largest is `10¹²`; the total
+/// is therefore optimal to a relative `n·10⁻¹²`.
+///
+/// ```
+/// use spectral_design::direct::assign;
+/// let robots = [0.0, 0.0, 1.0, 0.0];
+/// let slots = [1.1, 0.0, 0.1, 0.0];
+/// let (a, total) = assign(&robots, &slots, 2);
+/// assert_eq!(a, vec![1, 0]);
+/// assert!((total - 0.2).abs() < 1e-9);
+/// ```
+pub fn assign(x: &[f64], y: &[f64], dim: usize) -> (Vec<usize>, f64) {
+    let n = x.len() / dim;
+    let dist: Vec<f64> = (0..n * n)
+        .map(|k| {
+            let (i, j) = (k / n, k % n);
+            Metric::L2.distance(&x[i * dim..(i + 1) * dim], &y[j * dim..(j + 1) * dim])
+        })
+        .collect();
+    let largest = dist.iter().copied().fold(0.0, f64::max);
+    let scale = if largest > 0.0 { 1e12 / largest } else { 1.0 };
+    let weights = Matrix::from_vec(
+        n,
+        n,
+        dist.iter().map(|d| (d * scale).round() as i64).collect(),
+    )
+    .expect("an n × n matrix");
+    let (_, assignment) = kuhn_munkres_min(&weights);
+    let total = assignment
+        .iter()
+        .enumerate()
+        .map(|(i, &j)| dist[i * n + j])
+        .sum();
+    (assignment, total)
+}
+
+/// Candidate isometries: signed permutations of the axes (the symmetries of the square or
+/// cube, every isometry of ℓ1 fixing the origin), plus for ℓ2 in the plane the rotations
+/// and reflections at every 15°. For ℓ2 each is then refined by Procrustes.
+fn candidates(dim: usize, metric: Metric) -> Vec<DMatrix<f64>> {
+    let perms: Vec<Vec<usize>> = match dim {
+        1 => vec![vec![0]],
+        2 => vec![vec![0, 1], vec![1, 0]],
+        _ => vec![
+            vec![0, 1, 2],
+            vec![0, 2, 1],
+            vec![1, 0, 2],
+            vec![1, 2, 0],
+            vec![2, 0, 1],
+            vec![2, 1, 0],
+        ],
+    };
+    let mut out = Vec::new();
+    for p in &perms {
+        for signs in 0..(1usize << dim) {
+            let mut q = DMatrix::zeros(dim, dim);
+            for (r, &c) in p.iter().enumerate() {
+                q[(r, c)] = if signs >> r & 1 == 1 { -1.0 } else { 1.0 };
+            }
+            out.push(q);
+        }
+    }
+    if metric == Metric::L2 && dim == 2 {
+        for k in 1..24 {
+            if k % 6 == 0 {
+                continue; // multiples of 90° are signed permutations already
+            }
+            let a = k as f64 * std::f64::consts::PI / 12.0;
+            let (s, c) = a.sin_cos();
+            out.push(DMatrix::from_row_slice(2, 2, &[c, -s, s, c]));
+            out.push(DMatrix::from_row_slice(2, 2, &[c, s, s, -c]));
+        }
+    }
+    out
+}
+
+fn apply(q: &DMatrix<f64>, t: &[f64], p: &[f64], dim: usize) -> Vec<f64> {
+    p.chunks(dim)
+        .flat_map(|pi| {
+            (0..dim).map(move |r| (0..dim).map(|c| q[(r, c)] * pi[c]).sum::<f64>() + t[r])
+        })
+        .collect()
+}
+
+fn centroid(x: &[f64], dim: usize) -> Vec<f64> {
+    let n = (x.len() / dim) as f64;
+    (0..dim)
+        .map(|r| x.iter().skip(r).step_by(dim).sum::<f64>() / n)
+        .collect()
+}
+
+/// The translation closest to `wanted` that keeps `Q p + t` inside the workspace, or
+/// `None` when the rotated formation does not fit. The squared travel is separable per
+/// coordinate and convex, so clamping each coordinate is exact.
+fn fit_translation(
+    qp: &[f64],
+    wanted: &[f64],
+    workspace: Option<&Workspace>,
+    dim: usize,
+) -> Option<Vec<f64>> {
+    let Some(w) = workspace else {
+        return Some(wanted.to_vec());
+    };
+    let slack = 1e-12 * (1.0 + w.sides().iter().copied().fold(0.0, f64::max));
+    (0..dim)
+        .map(|r| {
+            let lo_p = qp
+                .iter()
+                .skip(r)
+                .step_by(dim)
+                .copied()
+                .fold(f64::INFINITY, f64::min);
+            let hi_p = qp
+                .iter()
+                .skip(r)
+                .step_by(dim)
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max);
+            let (lo, hi) = (w.min[r] - lo_p, w.max[r] - hi_p);
+            (lo <= hi + slack).then(|| wanted[r].clamp(lo.min(hi), hi.max(lo)))
+        })
+        .collect()
+}
+
+/// Place the designed formation `p` for robots at `x` (both stacked): the isometry of
+/// `model`'s metric, translation inside `workspace` and assignment with least total
+/// straight-line travel found from every candidate isometry (alternating Hungarian
+/// assignment and, for ℓ2, orthogonal Procrustes). The assignment is optimal for the
+/// placement returned.
+///
+/// ```
+/// use spectral_design::{Metric, NetworkModel};
+/// use spectral_design::direct::align;
+/// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+/// // The designed pair, turned by 90° and moved: aligned with no travel at all.
+/// let p = [0.0, 0.0, 1.0, 0.0];
+/// let x = [5.0, 5.0, 5.0, 6.0];
+/// let a = align(&model, None, &x, &p);
+/// assert!(a.total_travel < 1e-9);
+/// ```
+pub fn align(
+    model: &NetworkModel,
+    workspace: Option<&Workspace>,
+    x: &[f64],
+    p: &[f64],
+) -> Alignment {
+    let d = model.dim;
+    let n = x.len() / d;
+    let xc = centroid(x, d);
+    let cands = candidates(d, model.metric);
+    // (total travel, isometry, translation, assignment)
+    type Placement = (f64, DMatrix<f64>, Vec<f64>, Vec<usize>);
+    let mut best: Option<Placement> = None;
+    for q0 in &cands {
+        let mut q = q0.clone();
+        let mut t = match fit_translation(&apply(&q, &vec![0.0; d], p, d), &xc, workspace, d) {
+            Some(t) => t,
+            None => continue,
+        };
+        let mut assignment: Vec<usize> = Vec::new();
+        for _ in 0..50 {
+            let (a, _) = assign(x, &apply(&q, &t, p, d), d);
+            if a == assignment {
+                break;
+            }
+            assignment = a;
+            if model.metric == Metric::L2 {
+                // Orthogonal Procrustes over O(d): reflections keep the ℓ2 spectrum too.
+                let pc = {
+                    let slots: Vec<f64> = assignment
+                        .iter()
+                        .flat_map(|&j| p[j * d..(j + 1) * d].to_vec())
+                        .collect();
+                    centroid(&slots, d)
+                };
+                let mut h = DMatrix::<f64>::zeros(d, d);
+                for (i, &j) in assignment.iter().enumerate() {
+                    for r in 0..d {
+                        for c in 0..d {
+                            h[(r, c)] += (x[i * d + r] - xc[r]) * (p[j * d + c] - pc[c]);
+                        }
+                    }
+                }
+                let svd = h.svd(true, true);
+                let (u, vt) = (svd.u.expect("u requested"), svd.v_t.expect("v requested"));
+                let q_new = u * vt;
+                let qp = apply(&q_new, &vec![0.0; d], p, d);
+                let qpc = apply(&q_new, &vec![0.0; d], &pc, d);
+                let wanted: Vec<f64> = (0..d).map(|r| xc[r] - qpc[r]).collect();
+                if let Some(t_new) = fit_translation(&qp, &wanted, workspace, d) {
+                    q = q_new;
+                    t = t_new;
+                }
+            } else {
+                let qp = apply(&q, &vec![0.0; d], p, d);
+                let slots: Vec<f64> = assignment
+                    .iter()
+                    .flat_map(|&j| qp[j * d..(j + 1) * d].to_vec())
+                    .collect();
+                let sc = centroid(&slots, d);
+                let wanted: Vec<f64> = (0..d).map(|r| xc[r] - sc[r]).collect();
+                t = fit_translation(&qp, &wanted, workspace, d).unwrap_or(t);
+            }
+        }
+        let (a, total) = assign(x, &apply(&q, &t, p, d), d);
+        if best
+            .as_ref()
+            .is_none_or(|b| total < b.0 - 1e-12 * (1.0 + b.0))
+        {
+            best = Some((total, q, t, a));
+        }
+    }
+    let (total, q, t, assignment) = best.expect("the identity always fits: the design is inside");
+    let y = apply(&q, &t, p, d);
+    let goals: Vec<Vec<f64>> = assignment
+        .iter()
+        .map(|&j| y[j * d..(j + 1) * d].to_vec())
+        .collect();
+    let max_travel = (0..n)
+        .map(|i| Metric::L2.distance(&x[i * d..(i + 1) * d], &goals[i]))
+        .fold(0.0, f64::max);
+    Alignment {
+        isometry: (0..d)
+            .map(|r| (0..d).map(|c| q[(r, c)]).collect())
+            .collect(),
+        translation: t,
+        assignment,
+        goals,
+        total_travel: total,
+        max_travel,
+        candidates: cands.len(),
+    }
+}
+
+/// The go-to-goal controller `u_i = k (g_i − x_i)`.
+struct GoToGoal<'a> {
+    goals: &'a [f64],
+    gain: f64,
+    tolerance: f64,
+}
+
+impl VelocityField for GoToGoal<'_> {
+    fn velocity(&self, x: &[f64]) -> Velocity {
+        Velocity::Move(
+            x.iter()
+                .zip(self.goals)
+                .map(|(xi, gi)| self.gain * (gi - xi))
+                .collect(),
+        )
+    }
+
+    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, bool)> {
+        let off = x
+            .iter()
+            .zip(self.goals)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        if off <= self.tolerance {
+            return Some((format!("every robot within {off:.1e} of its goal"), true));
+        }
+        let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
+        (speed < 1e-12 * self.gain).then(|| {
+            (
+                format!(
+                    "the robots are at rest {off:.3e} short of their goals: the safety filter \
+                     blocks them (a deadlock)"
+                ),
+                false,
+            )
+        })
+    }
+}
+
+/// What driving the robots to the designed formation did.
+#[derive(Debug, Clone, Serialize)]
+pub struct DirectReport {
+    /// Where the designed formation was placed, and who goes where.
+    pub alignment: Alignment,
+    /// Gain `k` of the go-to-goal law.
+    pub gain: f64,
+    /// Final positions, one row per robot.
+    pub final_formation: Vec<Vec<f64>>,
+    /// Target eigenvalues (the designed formation's).
+    pub target_eigenvalues: Vec<f64>,
+    /// Final eigenvalues and moments, and their errors.
+    #[serde(flatten)]
+    pub outcome: SpectralOutcome,
+    /// Distances and path lengths along the recorded path.
+    #[serde(flatten)]
+    pub path: PathStats,
+    /// What the safety filter did, when it was on.
+    pub safety: Option<SafetyReport>,
+    /// Controller time reached.
+    pub t_final: f64,
+    /// Why the motion stopped.
+    pub stop_reason: String,
+    /// Whether every robot reached its goal.
+    pub converged: bool,
+    /// Accepted integration steps.
+    pub steps: u32,
+    /// Velocity evaluations.
+    pub rhs_evaluations: u64,
+    /// Wall-clock compute time of alignment and motion.
+    pub time_s: f64,
+}
+
+/// A design-then-go run: its report and recorded trajectory.
+#[derive(Debug, Clone)]
+pub struct Direct {
+    /// The summary.
+    pub report: DirectReport,
+    /// Times of the recorded states.
+    pub times: Vec<f64>,
+    /// Recorded stacked positions.
+    pub states: Vec<Vec<f64>>,
+}
+
+/// Drive robots at `x0` to the designed formation `designed` (both stacked): align, then
+/// go to goal with gain 1, through `safety` when given, for at most `horizon`.
+/// `target_moments` are the moments the errors are reported for.
+pub fn drive(
+    model: &NetworkModel,
+    workspace: Option<&Workspace>,
+    x0: &[f64],
+    designed: &[f64],
+    target_moments: &[f64],
+    safety: Option<&SafetyFilter>,
+    horizon: f64,
+) -> Direct {
+    let clock = Instant::now();
+    let alignment = align(model, workspace, x0, designed);
+    let goals: Vec<f64> = alignment.goals.concat();
+    let scale = 1.0 + alignment.max_travel;
+    let field = GoToGoal {
+        goals: &goals,
+        gain: 1.0,
+        tolerance: 1e-9 * scale,
+    };
+    let motion = integrate(
+        &field,
+        safety,
+        0.0,
+        x0,
+        Integration {
+            horizon,
+            rtol: 1e-8,
+            atol: 1e-10 * scale,
+            max_steps: 1_000_000,
+        },
+    );
+    let x = motion.states.last().expect("a motion has a state");
+    let target_eigenvalues = crate::spectrum::eigenvalues(&model.adjacency(designed));
+    let outcome = SpectralOutcome::of(model, x, Some(&target_eigenvalues), target_moments);
+    let report = DirectReport {
+        gain: 1.0,
+        final_formation: x.chunks(model.dim).map(<[f64]>::to_vec).collect(),
+        target_eigenvalues,
+        outcome,
+        path: PathStats::of(model, &motion.times, &motion.states),
+        safety: motion.safety,
+        t_final: *motion.times.last().expect("a motion has a time"),
+        stop_reason: motion.stop_reason,
+        converged: motion.converged,
+        steps: motion.steps,
+        rhs_evaluations: motion.evaluations,
+        time_s: clock.elapsed().as_secs_f64(),
+        alignment,
+    };
+    Direct {
+        report,
+        times: motion.times,
+        states: motion.states,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn l1_candidates_are_the_symmetries_of_the_square_and_cube() {
+        assert_eq!(candidates(1, Metric::L1).len(), 2);
+        assert_eq!(candidates(2, Metric::L1).len(), 8);
+        assert_eq!(candidates(3, Metric::L1).len(), 48);
+        for q in candidates(3, Metric::L1) {
+            assert!(((&q * q.transpose()) - DMatrix::identity(3, 3)).norm() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn placement_stays_in_the_workspace() {
+        let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+        let w = Workspace::new(vec![0.0, 0.0], vec![1.0, 1.0]).unwrap();
+        let p = [0.1, 0.1, 0.9, 0.1, 0.5, 0.8];
+        let x = [5.0, 5.0, 6.0, 5.0, 5.0, 6.0];
+        let a = align(&model, Some(&w), &x, &p);
+        for g in &a.goals {
+            assert!(w.contains(g), "{g:?}");
+        }
+    }
+}

@@ -1,0 +1,777 @@
+//! The tool's main job: check → design → flow → direct → compare.
+//!
+//! - **check**: realizability of the requested spectrum ([`crate::design`]);
+//! - **design**: the offline optimizer finds a feasible formation ([`crate::optimize`]);
+//! - **flow**: the paper's gradient controller drives the robots from the start to the
+//!   *designed* formation's spectrum ([`crate::control`]). When the requested spectrum is
+//!   not met exactly, that is the nearest feasible one found, and the report says so;
+//! - **direct**: the same robots drive straight to the designed formation, aligned and
+//!   assigned for least travel ([`crate::direct`]);
+//! - **comparison**: both motions measured the same way.
+//!
+//! Both motions can pass through the safety filter ([`crate::safety`]).
+
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::control::{Controller, Flow, FlowError, FlowReport, FlowSettings, random_start};
+use crate::design::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
+use crate::direct::{Direct, DirectReport, drive};
+use crate::network::{Formation, Metric};
+use crate::optimize::{DesignError, DesignReport, DesignSettings, Designer, SUCCESS_TOLERANCE};
+use crate::safety::{SafetyError, SafetyFilter};
+use crate::target::{Spec, Target, Workspace};
+
+/// The number of moments the pipeline's flow matches unless told otherwise: the paper's
+/// relaxation of its Example 1 (cheaper, and numerically far better behaved than `s = n`).
+pub const DEFAULT_FLOW_MOMENTS: usize = 4;
+
+/// The default safety radius as a fraction of the target's spacing. Designed formations
+/// usually have pairs exactly at the spacing; with the radius equal to it, the last
+/// approach to such a pair obeys `ḣ ≥ −γh³` with `h → 0` and never ends (`h ~ 1/√(2γt)`),
+/// so the radius keeps a 10% margin below the spacing.
+pub const SAFETY_MARGIN: f64 = 0.9;
+
+/// Why the pipeline could not run.
+#[derive(Debug, Error)]
+pub enum PipelineError {
+    /// The target resolves to no usable spectrum.
+    #[error("{0}")]
+    Target(String),
+    /// The designer cannot run (infeasible constraints, bad settings).
+    #[error("{0}")]
+    Design(#[from] DesignError),
+    /// The flow cannot run, or produced non-finite values.
+    #[error("{0}")]
+    Flow(#[from] FlowError),
+    /// A safety setting is out of range.
+    #[error("{0}")]
+    Safety(#[from] SafetyError),
+    /// No random start could be drawn.
+    #[error("{0}")]
+    Start(String),
+}
+
+impl PipelineError {
+    /// Whether the user's input (target, start, settings) is at fault, rather than the
+    /// computation.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(self, PipelineError::Flow(FlowError::NonFinite { .. }))
+    }
+}
+
+/// Settings of a pipeline run, validated by their `with_*` builders.
+///
+/// ```
+/// use spectral_design::pipeline::PipelineSettings;
+/// use spectral_design::Target;
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "spacing": 0.5,
+///     "formation": [[0, 0], [1, 0], [0, 1]]}"#).unwrap();
+/// let s = PipelineSettings::for_target(&t);
+/// // A target with spacing turns the safety filter on, with a radius just below it.
+/// assert_eq!(s.safety().unwrap().radius, 0.9 * 0.5);
+/// assert!(s.clone().with_horizon(-1.0).is_err());
+/// ```
+#[derive(Debug, Clone)]
+pub struct PipelineSettings {
+    seed: u64,
+    moments: Option<usize>,
+    horizon: f64,
+    starts: usize,
+    safety: Option<SafetyFilter>,
+}
+
+impl PipelineSettings {
+    /// The defaults for `target`: seed 1, `s = min(4, moments_to_match)`, horizon 2000,
+    /// 16 design starts, and the safety filter on exactly when the target asks for a
+    /// spacing `r`, with radius [`SAFETY_MARGIN`]` · r` for ℓ2 and `SAFETY_MARGIN · r/√d`
+    /// for ℓ1 (`r/√d` is the largest Euclidean radius every ℓ1-spaced formation keeps,
+    /// since `‖z‖₁ ≤ √d ‖z‖₂`).
+    pub fn for_target(target: &Target) -> PipelineSettings {
+        let r = target.constraints.spacing;
+        let radius = SAFETY_MARGIN
+            * match target.model.metric {
+                Metric::L2 => r,
+                Metric::L1 => r / (target.model.dim as f64).sqrt(),
+            };
+        PipelineSettings {
+            seed: 1,
+            moments: None,
+            horizon: 2000.0,
+            starts: 16,
+            safety: (r > 0.0)
+                .then(|| SafetyFilter::new(radius, target.model.dim).ok())
+                .flatten(),
+        }
+    }
+
+    /// Seed of the random start and of the designer's starts.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self
+    }
+
+    /// Moments `s ≥ 1` the flow matches (checked against `n` when the run starts).
+    pub fn with_moments(mut self, s: usize) -> Result<Self, PipelineError> {
+        if s == 0 {
+            return Err(PipelineError::Flow(FlowError::Setting(
+                "--moments must be at least 1".into(),
+            )));
+        }
+        self.moments = Some(s);
+        Ok(self)
+    }
+
+    /// Time horizon `T > 0` of both motions.
+    pub fn with_horizon(mut self, horizon: f64) -> Result<Self, PipelineError> {
+        FlowSettings::default().with_horizon(horizon)?;
+        self.horizon = horizon;
+        Ok(self)
+    }
+
+    /// Number of design starts (≥ 1).
+    pub fn with_starts(mut self, starts: usize) -> Result<Self, PipelineError> {
+        DesignSettings::default().with_starts(starts)?;
+        self.starts = starts;
+        Ok(self)
+    }
+
+    /// The safety filter for both motions, or `None` for none.
+    pub fn with_safety(mut self, safety: Option<SafetyFilter>) -> Self {
+        self.safety = safety;
+        self
+    }
+
+    /// The safety filter, when on.
+    pub fn safety(&self) -> Option<&SafetyFilter> {
+        self.safety.as_ref()
+    }
+
+    /// The seed.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+}
+
+/// One motion summarised for the comparison.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodSummary {
+    /// `gradient flow` or `design then go`.
+    pub method: String,
+    /// Final `max_i |λ_i − λ*_i|` against the spectrum both motions target.
+    pub max_eigenvalue_error: f64,
+    /// Final `max_k |m_k − m*_k|` over the matched moments.
+    pub max_moment_error: f64,
+    /// Final `m_k − m*_k` over the matched moments.
+    pub moment_errors: Vec<f64>,
+    /// Smallest distance between two robots along the path (target metric).
+    pub min_distance: f64,
+    /// Total path length of all robots.
+    pub total_path_length: f64,
+    /// Longest path of one robot.
+    pub max_path_length: f64,
+    /// Time to converge, in controller time: the settling time (no robot strays more than
+    /// 0.1% of the formation's diameter from its final position afterwards).
+    pub settling_time: f64,
+    /// Controller time at the end of the motion.
+    pub t_final: f64,
+    /// Whether the controller's own stopping rule ended the motion.
+    pub converged: bool,
+    /// Whether the time horizon ended it.
+    pub stopped_by_horizon: bool,
+    /// Wall-clock compute time (for design-then-go: the design plus the motion).
+    pub compute_time_s: f64,
+    /// Gradient evaluations of a spectral cost (the flow's right-hand sides; the
+    /// designer's cost evaluations).
+    pub gradient_evaluations: u64,
+    /// A safety-filter failure that stopped the robots, if any.
+    pub safety_failure: Option<String>,
+}
+
+/// Gradient flow against design-then-go.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// What the errors are measured against.
+    pub target_spectrum: String,
+    /// Whether the design met the requested spectrum exactly (to 1e-8).
+    pub requested_met: bool,
+    /// Moments matched by the flow.
+    pub flow_moments: usize,
+    /// The safety radius, when the filter was on.
+    pub safety_radius: Option<f64>,
+    /// The gradient flow.
+    pub flow: MethodSummary,
+    /// Design, then drive straight to the formation.
+    pub direct: MethodSummary,
+    /// Observations a user should read.
+    pub notes: Vec<String>,
+}
+
+/// The report of one pipeline run; its JSON is what `spectral-design TARGET --json`
+/// prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct PipelineReport {
+    /// The target's name.
+    pub target: String,
+    /// Seed of the start and of the design.
+    pub seed: u64,
+    /// The start formation, one row per robot.
+    pub start: Vec<Vec<f64>>,
+    /// Realizability of the requested spectrum.
+    pub check: CheckReport,
+    /// The offline design.
+    pub design: DesignReport,
+    /// The gradient flow.
+    pub flow: FlowReport,
+    /// The design-then-go motion.
+    pub direct: DirectReport,
+    /// Both measured the same way.
+    pub comparison: Comparison,
+}
+
+/// A pipeline run with its trajectories, for plots and files.
+#[derive(Debug, Clone)]
+pub struct PipelineRun {
+    /// The summary.
+    pub report: PipelineReport,
+    /// The flow with its trajectory.
+    pub flow: Flow,
+    /// The design-then-go motion with its trajectory.
+    pub direct: Direct,
+    /// The designed formation as a target (what both motions aim at).
+    pub designed: Target,
+}
+
+/// The pipeline's random start, from `seed`: uniform in the workspace when the target
+/// has one, else in the unit square or cube as in the paper. With a safety radius `r` the
+/// robots are at least `r` apart (Euclidean): the uniform draw when it already is, else
+/// random sequential addition from the same seed; without a workspace, the box grows by
+/// 25% steps until the robots fit.
+///
+/// ```
+/// use spectral_design::pipeline::random_safe_start;
+/// let f = random_safe_start(7, 2, 3, Some(0.2), None).unwrap();
+/// assert!(spectral_design::safety::min_euclidean_distance(f.coords(), 2).0 >= 0.2);
+/// let w = spectral_design::Workspace::new(vec![0.0], vec![1.0]).unwrap();
+/// assert!(random_safe_start(50, 1, 3, Some(0.5), Some(&w)).is_err());
+/// ```
+pub fn random_safe_start(
+    n: usize,
+    dim: usize,
+    seed: u64,
+    radius: Option<f64>,
+    workspace: Option<&Workspace>,
+) -> Result<Formation, String> {
+    use rand::{Rng, SeedableRng};
+    let (lo, mut side): (Vec<f64>, Vec<f64>) = match workspace {
+        Some(w) => (w.min.clone(), w.sides()),
+        None => (vec![0.0; dim], vec![1.0; dim]),
+    };
+    let place = |x: &mut Vec<f64>, side: &[f64]| {
+        for (k, v) in x.iter_mut().enumerate() {
+            *v = lo[k % dim] + side[k % dim] * *v;
+        }
+    };
+    let mut plain = random_start(n, dim, seed).coords().to_vec();
+    place(&mut plain, &side);
+    let Some(r) = radius else {
+        return Ok(Formation::new(dim, plain).expect("n ≥ 2 robots of dim coordinates"));
+    };
+    if crate::safety::min_euclidean_distance(&plain, dim).0 >= r {
+        return Ok(Formation::new(dim, plain).expect("n ≥ 2 robots of dim coordinates"));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    for _ in 0..40 {
+        for _attempt in 0..20 {
+            let mut x: Vec<f64> = Vec::with_capacity(n * dim);
+            'robots: for _ in 0..n {
+                for _ in 0..20_000 {
+                    let p: Vec<f64> = (0..dim)
+                        .map(|k| lo[k] + side[k] * rng.random::<f64>())
+                        .collect();
+                    if x.chunks(dim).all(|q| Metric::L2.distance(q, &p) >= r) {
+                        x.extend(p);
+                        continue 'robots;
+                    }
+                }
+                break;
+            }
+            if x.len() == n * dim {
+                return Ok(Formation::new(dim, x).expect("n ≥ 2 robots of dim coordinates"));
+            }
+        }
+        if workspace.is_some() {
+            break;
+        }
+        side.iter_mut().for_each(|s| *s *= 1.25);
+    }
+    Err(format!(
+        "cannot draw {n} robots {r} apart at random in the {}; give a start with --from",
+        if workspace.is_some() {
+            "workspace"
+        } else {
+            "start box"
+        }
+    ))
+}
+
+/// Run the pipeline on `target` from `start` (default: a random start from the seed).
+pub fn run(
+    target: &Target,
+    start: Option<&Formation>,
+    settings: &PipelineSettings,
+) -> Result<PipelineRun, PipelineError> {
+    let spectrum = TargetSpectrum::of(target);
+    if let Some(why) = &spectrum.failure {
+        return Err(PipelineError::Target(why.clone()));
+    }
+    let s = settings
+        .moments
+        .unwrap_or(DEFAULT_FLOW_MOMENTS.min(target.moments_to_match));
+    if s > target.n {
+        return Err(FlowError::Setting(format!(
+            "--moments {s} is outside 1..={} (n = {})",
+            target.n, target.n
+        ))
+        .into());
+    }
+    let flow_settings = FlowSettings::default()
+        .with_horizon(settings.horizon)?
+        .with_moments(s)?;
+    let design_settings = DesignSettings::default()
+        .with_starts(settings.starts)?
+        .with_seed(settings.seed);
+    let start = match start {
+        Some(f) => f.clone(),
+        None => random_safe_start(
+            target.n,
+            target.model.dim,
+            settings.seed,
+            settings.safety.as_ref().map(|f| f.radius),
+            target.constraints.workspace.as_ref(),
+        )
+        .map_err(PipelineError::Start)?,
+    };
+
+    let check = check_spectrum(target, &spectrum);
+    let designer = Designer::new(target, &spectrum, design_settings)?;
+    let design = designer.run(&check);
+
+    let designed_x: Vec<f64> = design.formation.concat();
+    let designed_formation =
+        Formation::new(target.model.dim, designed_x.clone()).expect("the design keeps the shape");
+    let designed = Target {
+        name: Some(format!("{} — designed formation", target.display_name())),
+        model: target.model,
+        n: target.n,
+        spec: Spec::Formation(designed_formation),
+        moments_to_match: s,
+        constraints: target.constraints.clone(),
+    };
+    let designed_spectrum = TargetSpectrum::of(&designed);
+    let mut controller = Controller::new(&designed, &designed_spectrum, flow_settings)?;
+    if let Some(f) = &settings.safety {
+        controller = controller.with_safety(f.clone())?;
+    }
+    controller.check_start(&start)?;
+    let flow = controller.flow(&start)?;
+    let direct = drive(
+        &target.model,
+        target.constraints.workspace.as_ref(),
+        start.coords(),
+        &designed_x,
+        &designed_spectrum.moments[..s],
+        settings.safety.as_ref(),
+        settings.horizon,
+    );
+    let comparison = compare(target, &design, &flow.report, &direct.report, settings, s);
+    let report = PipelineReport {
+        target: target.display_name(),
+        seed: settings.seed,
+        start: start.rows(),
+        check,
+        design,
+        flow: flow.report.clone(),
+        direct: direct.report.clone(),
+        comparison,
+    };
+    Ok(PipelineRun {
+        report,
+        flow,
+        direct,
+        designed,
+    })
+}
+
+fn worst(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |a, b| a.max(b.abs()))
+}
+
+fn compare(
+    target: &Target,
+    design: &DesignReport,
+    flow: &FlowReport,
+    direct: &DirectReport,
+    settings: &PipelineSettings,
+    s: usize,
+) -> Comparison {
+    let requested_met = design.verdict == Verdict::Realizable
+        && design.max_eigenvalue_error <= SUCCESS_TOLERANCE
+        && design.violation <= crate::optimize::FEASIBILITY_TOLERANCE;
+    let mut notes = Vec::new();
+    if !requested_met {
+        notes.push(format!(
+            "the requested spectrum is not met exactly: the best designed formation misses it \
+             by {:.3e} (constraint violation {:.1e}); both controllers target the designed \
+             formation's spectrum instead",
+            design.max_eigenvalue_error, design.violation
+        ));
+    }
+    if s < target.n {
+        notes.push(format!(
+            "the flow matches the first {s} of {} moments (the paper's relaxation; --moments {} \
+             for the full cost, which is stiff and much slower)",
+            target.n, target.n
+        ));
+    }
+    let spacing = target.constraints.spacing;
+    if spacing > 0.0 && flow.path.min_distance < spacing - 1e-9 {
+        notes.push(format!(
+            "the flow's path comes closer ({:.4}) than the target's spacing {spacing}; {}",
+            flow.path.min_distance,
+            match &settings.safety {
+                Some(f) => format!(
+                    "the safety filter keeps every pair at least {} apart (Euclidean)",
+                    f.radius
+                ),
+                None => "the safety filter was off".into(),
+            }
+        ));
+    }
+    if let Some(f) = &settings.safety {
+        let designed_gap =
+            crate::safety::min_euclidean_distance(&design.formation.concat(), target.model.dim).0;
+        if designed_gap < f.radius {
+            notes.push(format!(
+                "the designed formation has two robots {designed_gap:.4} apart, inside the \
+                 safety radius {}; the filter keeps the robots from reaching it exactly",
+                f.radius
+            ));
+        }
+    }
+    let flow_summary = MethodSummary {
+        method: "gradient flow".into(),
+        max_eigenvalue_error: flow.outcome.max_eigenvalue_error.unwrap_or(f64::NAN),
+        max_moment_error: worst(&flow.outcome.moment_errors),
+        moment_errors: flow.outcome.moment_errors.clone(),
+        min_distance: flow.path.min_distance,
+        total_path_length: flow.path.total_path_length,
+        max_path_length: flow.path.max_path_length,
+        settling_time: flow.path.settling_time,
+        t_final: flow.t_final,
+        converged: flow.converged,
+        stopped_by_horizon: flow.stop_reason == "horizon reached",
+        compute_time_s: flow.time_s,
+        gradient_evaluations: flow.rhs_evaluations,
+        safety_failure: flow.safety.as_ref().and_then(|r| r.failure.clone()),
+    };
+    let direct_summary = MethodSummary {
+        method: "design then go".into(),
+        max_eigenvalue_error: direct.outcome.max_eigenvalue_error.unwrap_or(f64::NAN),
+        max_moment_error: worst(&direct.outcome.moment_errors),
+        moment_errors: direct.outcome.moment_errors.clone(),
+        min_distance: direct.path.min_distance,
+        total_path_length: direct.path.total_path_length,
+        max_path_length: direct.path.max_path_length,
+        settling_time: direct.path.settling_time,
+        t_final: direct.t_final,
+        converged: direct.converged,
+        stopped_by_horizon: direct.stop_reason == "horizon reached",
+        compute_time_s: design.time_s + direct.time_s,
+        gradient_evaluations: design.runs.iter().map(|r| r.evaluations).sum(),
+        safety_failure: direct.safety.as_ref().and_then(|r| r.failure.clone()),
+    };
+    Comparison {
+        target_spectrum: if requested_met {
+            "the requested spectrum (met exactly by the design)".into()
+        } else {
+            "the designed formation's spectrum (the nearest feasible found)".into()
+        },
+        requested_met,
+        flow_moments: s,
+        safety_radius: settings.safety.as_ref().map(|f| f.radius),
+        flow: flow_summary,
+        direct: direct_summary,
+        notes,
+    }
+}
+
+fn sci(v: f64) -> String {
+    if v == 0.0 || (1e-3..1e4).contains(&v.abs()) {
+        format!("{v:.4}")
+    } else {
+        format!("{v:.2e}")
+    }
+}
+
+impl Comparison {
+    /// The comparison as labelled rows `(quantity, gradient flow, design then go)`, shared
+    /// by the text table and the Markdown report.
+    ///
+    /// ```no_run
+    /// # let run: spectral_design::pipeline::PipelineRun = unimplemented!();
+    /// for (what, flow, direct) in run.report.comparison.rows() {
+    ///     println!("{what:<32} {flow:>14} {direct:>14}");
+    /// }
+    /// ```
+    pub fn rows(&self) -> Vec<(String, String, String)> {
+        let (f, d) = (&self.flow, &self.direct);
+        let both =
+            |what: &str, g: &dyn Fn(&MethodSummary) -> String| (what.to_string(), g(f), g(d));
+        vec![
+            both("max eigenvalue error", &|m| sci(m.max_eigenvalue_error)),
+            both(
+                &format!("max moment error (k ≤ {})", self.flow_moments),
+                &|m| sci(m.max_moment_error),
+            ),
+            both("min distance along path", &|m| sci(m.min_distance)),
+            both("total path length", &|m| sci(m.total_path_length)),
+            both("max path length", &|m| sci(m.max_path_length)),
+            both("time to converge (controller)", &|m| sci(m.settling_time)),
+            both("motion ended by", &|m| {
+                if m.safety_failure.is_some() {
+                    "safety stop".into()
+                } else if m.converged {
+                    "its stopping rule".into()
+                } else if m.stopped_by_horizon {
+                    format!("horizon t = {}", sci(m.t_final))
+                } else {
+                    format!("step limit at t = {}", sci(m.t_final))
+                }
+            }),
+            both("compute time (s)", &|m| sci(m.compute_time_s)),
+            both("gradient evaluations", &|m| {
+                m.gradient_evaluations.to_string()
+            }),
+        ]
+    }
+}
+
+/// One run of a sweep: a CSV row.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepRow {
+    /// Seed of the start and the design.
+    pub seed: u64,
+    /// Why the run produced no result, if it did not.
+    pub error: Option<String>,
+    /// Final max eigenvalue error of the gradient flow.
+    pub flow_error: f64,
+    /// Final max eigenvalue error of design-then-go.
+    pub direct_error: f64,
+    /// Smallest distance along the flow's path (target metric).
+    pub flow_min_distance: f64,
+    /// Smallest distance along the direct path (target metric).
+    pub direct_min_distance: f64,
+    /// Total path length of the flow.
+    pub flow_total_path: f64,
+    /// Total path length of design-then-go.
+    pub direct_total_path: f64,
+    /// Settling time of the flow (controller time).
+    pub flow_settling_time: f64,
+    /// Settling time of design-then-go (controller time).
+    pub direct_settling_time: f64,
+    /// Compute time of the flow.
+    pub flow_time_s: f64,
+    /// Compute time of design plus motion.
+    pub direct_time_s: f64,
+    /// The flow's gradient evaluations.
+    pub flow_evaluations: u64,
+    /// The designer's cost evaluations.
+    pub design_evaluations: u64,
+    /// Whether the flow's stopping rule fired (rather than the horizon).
+    pub flow_converged: bool,
+    /// Whether every robot reached its goal.
+    pub direct_converged: bool,
+    /// Whether a safety-filter failure stopped either motion.
+    pub safety_stop: bool,
+}
+
+impl SweepRow {
+    fn of(seed: u64, result: Result<PipelineRun, PipelineError>) -> SweepRow {
+        match result {
+            Ok(run) => {
+                let c = &run.report.comparison;
+                SweepRow {
+                    seed,
+                    error: None,
+                    flow_error: c.flow.max_eigenvalue_error,
+                    direct_error: c.direct.max_eigenvalue_error,
+                    flow_min_distance: c.flow.min_distance,
+                    direct_min_distance: c.direct.min_distance,
+                    flow_total_path: c.flow.total_path_length,
+                    direct_total_path: c.direct.total_path_length,
+                    flow_settling_time: c.flow.settling_time,
+                    direct_settling_time: c.direct.settling_time,
+                    flow_time_s: c.flow.compute_time_s,
+                    direct_time_s: c.direct.compute_time_s,
+                    flow_evaluations: c.flow.gradient_evaluations,
+                    design_evaluations: c.direct.gradient_evaluations,
+                    flow_converged: c.flow.converged,
+                    direct_converged: c.direct.converged,
+                    safety_stop: c.flow.safety_failure.is_some()
+                        || c.direct.safety_failure.is_some(),
+                }
+            }
+            Err(e) => SweepRow {
+                seed,
+                error: Some(e.to_string()),
+                flow_error: f64::NAN,
+                direct_error: f64::NAN,
+                flow_min_distance: f64::NAN,
+                direct_min_distance: f64::NAN,
+                flow_total_path: f64::NAN,
+                direct_total_path: f64::NAN,
+                flow_settling_time: f64::NAN,
+                direct_settling_time: f64::NAN,
+                flow_time_s: f64::NAN,
+                direct_time_s: f64::NAN,
+                flow_evaluations: 0,
+                design_evaluations: 0,
+                flow_converged: false,
+                direct_converged: false,
+                safety_stop: false,
+            },
+        }
+    }
+}
+
+/// The summary of a sweep.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepSummary {
+    /// Runs attempted.
+    pub runs: usize,
+    /// Runs that produced no result.
+    pub failed_runs: usize,
+    /// A motion succeeds when its final max eigenvalue error is at most this.
+    pub tolerance: f64,
+    /// Fraction of runs whose flow succeeded.
+    pub flow_success_rate: f64,
+    /// Fraction of runs whose design-then-go succeeded.
+    pub direct_success_rate: f64,
+    /// Median final max eigenvalue error of the flow.
+    pub median_flow_error: f64,
+    /// Median final max eigenvalue error of design-then-go.
+    pub median_direct_error: f64,
+    /// Median settling time of the flow.
+    pub median_flow_settling_time: f64,
+    /// Median settling time of design-then-go.
+    pub median_direct_settling_time: f64,
+    /// Median compute time of the flow.
+    pub median_flow_time_s: f64,
+    /// Median compute time of design plus motion.
+    pub median_direct_time_s: f64,
+    /// Smallest distance along any path (both motions, target metric).
+    pub min_distance: f64,
+    /// Runs stopped by a safety-filter failure.
+    pub safety_stops: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.retain(|x| !x.is_nan());
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// Run the pipeline once per seed of `seeds` in parallel, calling `progress` after each.
+/// Each row is what `spectral-design TARGET --seed N` reports for its seed.
+pub fn sweep(
+    target: &Target,
+    seeds: std::ops::RangeInclusive<u64>,
+    settings: &PipelineSettings,
+    tolerance: f64,
+    progress: &(dyn Fn() + Sync),
+) -> (Vec<SweepRow>, SweepSummary) {
+    use rayon::prelude::*;
+    let seeds: Vec<u64> = seeds.collect();
+    let rows: Vec<SweepRow> = seeds
+        .par_iter()
+        .map(|&seed| {
+            let row = SweepRow::of(seed, run(target, None, &settings.clone().with_seed(seed)));
+            progress();
+            row
+        })
+        .collect();
+    let ok: Vec<&SweepRow> = rows.iter().filter(|r| r.error.is_none()).collect();
+    let rate = |f: &dyn Fn(&SweepRow) -> bool| {
+        if rows.is_empty() {
+            0.0
+        } else {
+            ok.iter().filter(|r| f(r)).count() as f64 / rows.len() as f64
+        }
+    };
+    let col = |f: &dyn Fn(&SweepRow) -> f64| median(ok.iter().map(|r| f(r)).collect());
+    let summary = SweepSummary {
+        runs: rows.len(),
+        failed_runs: rows.len() - ok.len(),
+        tolerance,
+        flow_success_rate: rate(&|r| r.flow_error <= tolerance && !r.safety_stop),
+        direct_success_rate: rate(&|r| r.direct_error <= tolerance && !r.safety_stop),
+        median_flow_error: col(&|r| r.flow_error),
+        median_direct_error: col(&|r| r.direct_error),
+        median_flow_settling_time: col(&|r| r.flow_settling_time),
+        median_direct_settling_time: col(&|r| r.direct_settling_time),
+        median_flow_time_s: col(&|r| r.flow_time_s),
+        median_direct_time_s: col(&|r| r.direct_time_s),
+        min_distance: ok
+            .iter()
+            .map(|r| r.flow_min_distance.min(r.direct_min_distance))
+            .fold(f64::INFINITY, f64::min),
+        safety_stops: ok.iter().filter(|r| r.safety_stop).count(),
+    };
+    (rows, summary)
+}
+
+/// A sweep's rows as CSV, one line per run, columns named as [`SweepRow`]'s fields.
+pub fn sweep_csv(rows: &[SweepRow]) -> String {
+    let mut s = String::from(
+        "seed,error,flow_error,direct_error,flow_min_distance,direct_min_distance,\
+         flow_total_path,direct_total_path,flow_settling_time,direct_settling_time,\
+         flow_time_s,direct_time_s,flow_evaluations,design_evaluations,flow_converged,\
+         direct_converged,safety_stop\n",
+    );
+    for r in rows {
+        let error = r
+            .error
+            .as_deref()
+            .map(|e| format!("\"{}\"", e.replace('"', "'")))
+            .unwrap_or_default();
+        s.push_str(&format!(
+            "{},{error},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.seed,
+            r.flow_error,
+            r.direct_error,
+            r.flow_min_distance,
+            r.direct_min_distance,
+            r.flow_total_path,
+            r.direct_total_path,
+            r.flow_settling_time,
+            r.direct_settling_time,
+            r.flow_time_s,
+            r.direct_time_s,
+            r.flow_evaluations,
+            r.design_evaluations,
+            r.flow_converged,
+            r.direct_converged,
+            r.safety_stop
+        ));
+    }
+    s
+}
