@@ -226,8 +226,11 @@ impl SafetyFilter {
 }
 
 fn settings() -> DefaultSettings<f64> {
+    // Iterative refinement of the KKT solves costs a third of the time of these small
+    // QPs and is not needed: a `Solved` status is judged on the true residuals anyway.
     DefaultSettingsBuilder::default()
         .verbose(false)
+        .iterative_refinement_enable(false)
         .build()
         .expect("valid settings")
 }

@@ -1,0 +1,303 @@
+//! The full pipeline: the bare command on every target, its JSON and files, fixed-seed
+//! reproducibility, the sweep, and bad input.
+
+mod common;
+
+use common::*;
+use spectral_design::Target;
+use spectral_design::pipeline::{self, PipelineSettings};
+
+/// Remove every wall-clock field, which differs between runs by nature.
+fn without_times(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(map) => {
+            map.retain(|k, _| !k.ends_with("time_s"));
+            map.values_mut().for_each(without_times);
+        }
+        serde_json::Value::Array(items) => items.iter_mut().for_each(without_times),
+        _ => {}
+    }
+}
+
+#[test]
+fn bare_command_runs_every_target_with_json_keys_and_files() {
+    let files = target_files();
+    // Two at a time: each run's flow is single-threaded.
+    std::thread::scope(|scope| {
+        for chunk in files.chunks(files.len().div_ceil(2)) {
+            scope.spawn(move || chunk.iter().for_each(|f| bare_command_on(f)));
+        }
+    });
+}
+
+fn bare_command_on(file: &std::path::Path) {
+    {
+        let dir = tempfile::tempdir().unwrap();
+        let out_dir = dir.path().join("out");
+        let name = file.to_string_lossy().into_owned();
+        let out = run(&[&name, "--json", "--out", out_dir.to_str().unwrap()]);
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v = json(&out);
+        for key in ["check", "design", "flow", "direct", "comparison"] {
+            assert!(v.get(key).is_some(), "{name}: no `{key}` in the JSON");
+        }
+        // The stages keep the shapes of their subcommands' JSON.
+        for key in ["verdict", "checks", "moments"] {
+            assert!(v["check"].get(key).is_some(), "{name}: check.{key}");
+        }
+        for key in ["formation", "eigenvalues", "max_eigenvalue_error", "runs"] {
+            assert!(v["design"].get(key).is_some(), "{name}: design.{key}");
+        }
+        for key in [
+            "final_formation",
+            "final_eigenvalues",
+            "min_distance",
+            "path_length",
+        ] {
+            assert!(v["flow"].get(key).is_some(), "{name}: flow.{key}");
+            assert!(v["direct"].get(key).is_some(), "{name}: direct.{key}");
+        }
+        for method in ["flow", "direct"] {
+            let m = &v["comparison"][method];
+            for key in [
+                "max_eigenvalue_error",
+                "max_moment_error",
+                "min_distance",
+                "total_path_length",
+                "max_path_length",
+                "settling_time",
+                "compute_time_s",
+                "gradient_evaluations",
+            ] {
+                assert!(m.get(key).is_some(), "{name}: comparison.{method}.{key}");
+            }
+        }
+        // Design-then-go reaches the designed formation.
+        let direct_error = v["comparison"]["direct"]["max_eigenvalue_error"]
+            .as_f64()
+            .unwrap();
+        assert!(direct_error < 1e-6, "{name}: direct error {direct_error}");
+        for f in [
+            "report.json",
+            "comparison.md",
+            "trajectories.svg",
+            "spectral_error.svg",
+            "eigenvalues.svg",
+            "flow_trajectory.csv",
+            "direct_trajectory.csv",
+            "designed_formation.json",
+        ] {
+            let p = out_dir.join(f);
+            assert!(p.is_file(), "{name}: {f} not written");
+        }
+        // The exported formation is itself a valid, realizable target.
+        let designed = out_dir.join("designed_formation.json");
+        let check = run(&["check", designed.to_str().unwrap(), "--json"]);
+        assert_eq!(json(&check)["verdict"], "realizable", "{name}");
+        let md = std::fs::read_to_string(out_dir.join("comparison.md")).unwrap();
+        assert!(md.contains("| max eigenvalue error |") && md.contains("trajectories.svg"));
+    }
+}
+
+#[test]
+fn bare_command_prints_the_comparison_table() {
+    let out = run(&[&target("hex.json")]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for line in [
+        "check:  realizable",
+        "gradient flow",
+        "design then go",
+        "max eigenvalue error",
+        "min distance along path",
+        "total path length",
+        "time to converge (controller)",
+        "gradient evaluations",
+    ] {
+        assert!(text.contains(line), "missing `{line}` in:\n{text}");
+    }
+    assert!(
+        out.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn a_fixed_seed_gives_identical_output() {
+    let a = run(&[&target("ring8.json"), "--seed", "3", "--json"]);
+    let b = run(&[&target("ring8.json"), "--seed", "3", "--json"]);
+    let (mut a, mut b) = (json(&a), json(&b));
+    without_times(&mut a);
+    without_times(&mut b);
+    assert_eq!(a, b);
+    let c = run(&[&target("ring8.json"), "--seed", "4", "--json"]);
+    let mut c = json(&c);
+    without_times(&mut c);
+    assert_ne!(a["start"], c["start"], "another seed, another start");
+}
+
+#[test]
+fn unrealizable_request_targets_the_designed_spectrum_and_says_so() {
+    let out = run(&[&target("rgg10.json"), "--json", "--horizon", "20"]);
+    let v = json(&out);
+    let c = &v["comparison"];
+    assert_eq!(c["requested_met"], false);
+    let notes = c["notes"].to_string();
+    assert!(notes.contains("not met exactly"), "{notes}");
+    // Both controllers aim at the designed formation's eigenvalues.
+    assert_eq!(v["flow"]["target_eigenvalues"], v["design"]["eigenvalues"]);
+    assert_eq!(
+        v["direct"]["target_eigenvalues"],
+        v["design"]["eigenvalues"]
+    );
+}
+
+#[test]
+fn from_start_file_is_used_and_a_start_violating_the_radius_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let start = dir.path().join("start.json");
+    std::fs::write(
+        &start,
+        "[[0,0],[0.5,0],[1,0],[0,0.5],[0.5,0.5],[1,0.5],[0.25,1]]",
+    )
+    .unwrap();
+    let s = start.to_str().unwrap();
+    let out = run(&[
+        &target("hex.json"),
+        "--from",
+        s,
+        "--json",
+        "--horizon",
+        "50",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(json(&out)["start"][6], serde_json::json!([0.25, 1.0]));
+    // Robots 0.5 apart against a radius of 0.6: refused, naming the start file.
+    let out = run(&[&target("hex.json"), "--from", s, "--safety-radius", "0.6"]);
+    assert_bad_input(&out, "start.json", "closer than the safety radius 0.6");
+}
+
+#[test]
+fn sweep_rows_match_the_bare_command_and_summarise() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("sweep");
+    let out = run(&[
+        "sweep",
+        &target("ring8.json"),
+        "--seeds",
+        "2..4",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("success rate"), "{text}");
+    let csv = std::fs::read_to_string(out_dir.join("sweep.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 4, "{csv}");
+    assert!(lines[0].starts_with("seed,error,flow_error,direct_error"));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["runs"], 3);
+    // Row for seed 3 carries the same flow error as `spectral-design ring8.json --seed 3`.
+    let bare = json(&run(&[&target("ring8.json"), "--seed", "3", "--json"]));
+    let row: Vec<&str> = lines[2].split(',').collect();
+    assert_eq!(row[0], "3");
+    let flow_error: f64 = row[2].parse().unwrap();
+    assert_eq!(
+        flow_error,
+        bare["comparison"]["flow"]["max_eigenvalue_error"]
+            .as_f64()
+            .unwrap()
+    );
+}
+
+#[test]
+fn pipeline_library_reports_the_flow_moments_and_designed_target() {
+    let t = Target::load(target("hex-moments4.json").as_ref()).unwrap();
+    let settings = PipelineSettings::for_target(&t).with_horizon(50.0).unwrap();
+    let run = pipeline::run(&t, None, &settings).unwrap();
+    assert_eq!(run.report.flow.moments_matched, 4);
+    assert_eq!(run.report.comparison.flow_moments, 4);
+    assert!(run.report.comparison.safety_radius.is_none());
+    assert_eq!(run.flow.states.len(), run.flow.times.len());
+    assert_eq!(run.direct.states.len(), run.direct.times.len());
+}
+
+#[test]
+fn bad_input_exits_2_with_one_line() {
+    let hex = target("hex.json");
+    let dir = tempfile::tempdir().unwrap();
+    let wrong = dir.path().join("wrong.json");
+    std::fs::write(&wrong, "[[0,0],[1,0]]").unwrap();
+    let wrong = wrong.to_str().unwrap();
+    let cases: Vec<(Vec<&str>, &str, &str)> = vec![
+        (vec!["missing.json"], "missing.json", "cannot read file"),
+        (vec![&hex, "--moments", "0"], "hex.json", "at least 1"),
+        (vec![&hex, "--moments", "99"], "hex.json", "outside 1..=7"),
+        (vec![&hex, "--horizon", "-1"], "hex.json", "horizon"),
+        (vec![&hex, "--starts", "0"], "hex.json", "--starts"),
+        (
+            vec![&hex, "--safety-radius", "0"],
+            "hex.json",
+            "safety radius",
+        ),
+        (
+            vec![&hex, "--safety-radius", "0.1", "--max-speed", "-2"],
+            "hex.json",
+            "speed limit",
+        ),
+        (
+            vec![&hex, "--max-speed", "2"],
+            "hex.json",
+            "need the safety filter",
+        ),
+        (vec![&hex, "--from", wrong], "wrong.json", "2 robots"),
+        (
+            vec![&hex, "--from", "nowhere.json"],
+            "nowhere.json",
+            "cannot read file",
+        ),
+        (
+            vec!["sweep", &hex, "--seeds", "a..b"],
+            "hex.json",
+            "not a seed",
+        ),
+        (vec!["sweep", &hex, "--seeds", "5..2"], "hex.json", "empty"),
+        (
+            vec!["sweep", "missing.json", "--seeds", "1..2"],
+            "missing.json",
+            "cannot read",
+        ),
+    ];
+    for (args, file, needle) in cases {
+        let out = run(&args);
+        assert_bad_input(&out, file, needle);
+    }
+    // An output directory that cannot be written: refused before any work, nothing left.
+    let blocker = dir.path().join("file");
+    std::fs::write(&blocker, "x").unwrap();
+    let out = run(&[&hex, "--out", blocker.join("sub").to_str().unwrap()]);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot write output"));
+}

@@ -1,0 +1,119 @@
+//! The safety filter: with it on, no pair comes closer than its radius along any path of
+//! either controller, over many seeds; the filter changes velocities only when needed.
+
+mod common;
+
+use common::*;
+use spectral_design::Target;
+use spectral_design::pipeline::{self, PipelineSettings};
+use spectral_design::safety::{SafetyFilter, min_euclidean_distance};
+
+fn min_along(states: &[Vec<f64>], d: usize) -> f64 {
+    states
+        .iter()
+        .map(|x| min_euclidean_distance(x, d).0)
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Runs the pipeline for `seeds` with the filter on and checks every recorded state of
+/// both motions. Returns the number of QPs solved, to show the filter acted.
+fn check_seeds(file: &str, radius: Option<f64>, seeds: std::ops::RangeInclusive<u64>) -> u64 {
+    let t = Target::load(target(file).as_ref()).unwrap();
+    let mut settings = PipelineSettings::for_target(&t);
+    if let Some(r) = radius {
+        settings = settings.with_safety(Some(SafetyFilter::new(r, t.model.dim).unwrap()));
+    }
+    let r = settings.safety().expect("filter on").radius;
+    let d = t.model.dim;
+    let seeds: Vec<u64> = seeds.collect();
+    let solves: Vec<u64> = std::thread::scope(|scope| {
+        let handles: Vec<_> = seeds
+            .chunks(seeds.len().div_ceil(2))
+            .map(|chunk| {
+                let (t, settings) = (&t, &settings);
+                scope.spawn(move || {
+                    let mut solves = 0;
+                    for &seed in chunk {
+                        let run =
+                            pipeline::run(t, None, &settings.clone().with_seed(seed)).unwrap();
+                        for (name, states, report) in [
+                            ("flow", &run.flow.states, run.report.flow.safety.as_ref()),
+                            (
+                                "direct",
+                                &run.direct.states,
+                                run.report.direct.safety.as_ref(),
+                            ),
+                        ] {
+                            let gap = min_along(states, d);
+                            assert!(gap >= r, "{file} seed {seed} {name}: {gap} < {r}");
+                            let report = report.expect("the filter reports");
+                            assert!(report.failure.is_none(), "{:?}", report.failure);
+                            assert!((report.min_euclidean_distance - gap).abs() < 1e-12);
+                            solves += report.qp_solves;
+                        }
+                    }
+                    solves
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    solves.iter().sum()
+}
+
+#[test]
+fn hexagon_paths_keep_the_radius_over_many_seeds() {
+    let solves = check_seeds("hex.json", Some(0.3), 1..=12);
+    assert!(
+        solves > 0,
+        "the filter never acted: the test would prove nothing"
+    );
+}
+
+#[test]
+fn spaced_targets_keep_the_default_radius() {
+    assert!(check_seeds("grid9-spaced.json", None, 1..=4) > 0);
+    check_seeds("line5-l1.json", None, 1..=4);
+}
+
+#[test]
+fn without_the_filter_the_same_runs_come_closer() {
+    // The control for the test above: unfiltered, some hexagon run comes closer than 0.3.
+    let t = Target::load(target("hex.json").as_ref()).unwrap();
+    let settings = PipelineSettings::for_target(&t).with_safety(None);
+    let closest = (1..=4)
+        .map(|seed| {
+            let run = pipeline::run(&t, None, &settings.clone().with_seed(seed)).unwrap();
+            min_along(&run.flow.states, 2).min(min_along(&run.direct.states, 2))
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(closest < 0.3, "{closest}");
+}
+
+#[test]
+fn the_filter_respects_the_speed_limit_and_changes_only_what_it_must() {
+    let f = SafetyFilter::new(0.2, 2)
+        .unwrap()
+        .with_max_speed(0.5)
+        .unwrap();
+    // Three robots in a row, the outer two asked to squeeze the middle one.
+    let x = [0.0, 0.0, 0.3, 0.0, 0.6, 0.0];
+    let u_hat = [1.0, 0.0, 0.0, 0.1, -1.0, 0.0];
+    let (u, solved) = f.filter_counted(&x, &u_hat).unwrap();
+    assert!(solved);
+    for ui in u.chunks(2) {
+        assert!(ui[0].hypot(ui[1]) <= 0.5 + 1e-7, "{u:?}");
+    }
+    let h: f64 = 0.09 - 0.04;
+    for (i, j) in [(0, 1), (1, 2), (0, 2)] {
+        let dx = [x[2 * i] - x[2 * j], x[2 * i + 1] - x[2 * j + 1]];
+        let du = [u[2 * i] - u[2 * j], u[2 * i + 1] - u[2 * j + 1]];
+        let lhs = 2.0 * (dx[0] * du[0] + dx[1] * du[1]);
+        let hij = dx[0] * dx[0] + dx[1] * dx[1] - 0.04;
+        assert!(lhs >= -100.0 * hij.powi(3) - 1e-7, "pair ({i},{j}): {lhs}");
+    }
+    assert!(h > 0.0);
+    // A request that is already safe passes through untouched.
+    let calm = [0.01, 0.0, 0.0, 0.0, -0.01, 0.0];
+    assert_eq!(f.filter_counted(&x, &calm).unwrap(), (calm.to_vec(), false));
+}
