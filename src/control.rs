@@ -482,6 +482,7 @@ impl Controller {
                 rtol: settings.rtol,
                 atol: settings.atol,
                 max_steps: settings.max_steps,
+                max_step: settings.horizon,
             },
         );
         for (t, y) in motion.times.iter().zip(&motion.states).skip(1) {

@@ -362,6 +362,17 @@ pub struct Direct {
 /// Drive robots at `x0` to the designed formation `designed` (both stacked): align, then
 /// go to goal with gain 1, through `safety` when given, for at most `horizon`.
 /// `target_moments` are the moments the errors are reported for.
+///
+/// ```
+/// use spectral_design::{Metric, NetworkModel};
+/// use spectral_design::direct::drive;
+/// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+/// let designed = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0];
+/// let start = [3.0, 3.0, 3.5, 3.0, 3.0, 4.0];
+/// let run = drive(&model, None, &start, &designed, &[0.0], None, 100.0);
+/// assert!(run.report.converged);
+/// assert!(run.report.outcome.max_eigenvalue_error.unwrap() < 1e-9);
+/// ```
 pub fn drive(
     model: &NetworkModel,
     workspace: Option<&Workspace>,
@@ -378,7 +389,7 @@ pub fn drive(
     let field = GoToGoal {
         goals: &goals,
         gain: 1.0,
-        tolerance: 1e-9 * scale,
+        tolerance: 1e-11 * scale,
     };
     let motion = integrate(
         &field,
@@ -388,8 +399,12 @@ pub fn drive(
         Integration {
             horizon,
             rtol: 1e-8,
-            atol: 1e-10 * scale,
+            atol: 1e-12 * scale,
             max_steps: 1_000_000,
+            // Near the goal the error estimate lets the step grow to the edge of the
+            // method's stability region for ẋ = −k(x − g), where the error stops
+            // shrinking (it stalled near 1e-9); steps of at most 0.5/k keep contracting.
+            max_step: 0.5 / field.gain,
         },
     );
     let x = motion.states.last().expect("a motion has a state");

@@ -12,6 +12,10 @@
 //! | design: eigenvalues ↔ moments, realizability | [`design`] |
 //! | optimize: offline multi-start designer | [`optimize`] |
 //! | control: the paper's gradient flow | [`control`] |
+//! | direct: design-then-go (alignment, Hungarian assignment) | [`direct`] |
+//! | compare: the whole pipeline and sweeps | [`pipeline`] |
+//! | moving robots: integration loop, path statistics | [`motion`] |
+//! | safety: the control-barrier-function filter | [`safety`] |
 //! | shared mathematics: network, spectrum, costs and gradients | [`network`], [`spectrum`], [`costs`] |
 //! | SVG plots | [`plot`] |
 //! | output files, written atomically | [`export`] |

@@ -43,6 +43,8 @@ pub struct Integration {
     pub atol: f64,
     /// Largest number of accepted steps.
     pub max_steps: u32,
+    /// Largest step.
+    pub max_step: f64,
 }
 
 /// A recorded motion.
@@ -150,6 +152,23 @@ impl System<f64, DVector<f64>> for ClosedLoop<'_> {
 ///
 /// Returns the recorded motion; its first state is `x0`. When the safety filter fails,
 /// the motion ends at the last state recorded before the failure.
+///
+/// ```
+/// use spectral_design::motion::{integrate, Integration, Velocity, VelocityField};
+/// use spectral_design::safety::SafetyFilter;
+/// // Two robots on a line driven into each other; the filter keeps them 0.5 apart.
+/// struct Squeeze;
+/// impl VelocityField for Squeeze {
+///     fn velocity(&self, x: &[f64]) -> Velocity { Velocity::Move(vec![1.0, -1.0]) }
+///     fn done(&self, _: &[f64], _: &[f64]) -> Option<(String, bool)> { None }
+/// }
+/// let filter = SafetyFilter::new(0.5, 1).unwrap();
+/// let settings = Integration { horizon: 5.0, rtol: 1e-6, atol: 1e-9, max_steps: 100_000, max_step: 0.1 };
+/// let m = integrate(&Squeeze, Some(&filter), 0.0, &[0.0, 2.0], settings);
+/// let last = m.states.last().unwrap();
+/// assert!(last[1] - last[0] >= 0.5 && last[1] - last[0] < 0.6);
+/// assert!(m.safety.unwrap().min_euclidean_distance >= 0.5);
+/// ```
 pub fn integrate(
     field: &dyn VelocityField,
     safety: Option<&SafetyFilter>,
@@ -175,7 +194,7 @@ pub fn integrate(
         0.04,
         0.2,
         10.0,
-        settings.horizon,
+        settings.max_step,
         0.0,
         settings.max_steps,
         // Stiffness detection would abort the run; near the barrier's equilibrium the
@@ -250,6 +269,14 @@ pub struct PathStats {
 
 impl PathStats {
     /// The statistics of `states` (at `times`) under `model`.
+    ///
+    /// ```
+    /// use spectral_design::{Metric, NetworkModel};
+    /// use spectral_design::motion::PathStats;
+    /// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+    /// let p = PathStats::of(&model, &[0.0, 1.0], &[vec![0.0, 3.0], vec![1.0, 3.0]]);
+    /// assert_eq!((p.min_distance, p.total_path_length, p.settling_time), (2.0, 1.0, 1.0));
+    /// ```
     pub fn of(model: &NetworkModel, times: &[f64], states: &[Vec<f64>]) -> PathStats {
         let d = model.dim;
         let n = states[0].len() / d;
@@ -310,6 +337,16 @@ pub struct SpectralOutcome {
 impl SpectralOutcome {
     /// The outcome of stacked positions `x` against target eigenvalues (when known) and
     /// target moments `m*_1..m*_s`.
+    ///
+    /// ```
+    /// use spectral_design::{Metric, NetworkModel};
+    /// use spectral_design::motion::SpectralOutcome;
+    /// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+    /// // Two robots 1 apart: eigenvalues ±e⁻¹.
+    /// let e = (-1.0f64).exp();
+    /// let o = SpectralOutcome::of(&model, &[0.0, 1.0], Some(&[-e, e]), &[0.0, e * e]);
+    /// assert!(o.max_eigenvalue_error.unwrap() < 1e-15 && o.moment_errors[1].abs() < 1e-15);
+    /// ```
     pub fn of(
         model: &NetworkModel,
         x: &[f64],

@@ -316,6 +316,17 @@ pub fn random_safe_start(
 }
 
 /// Run the pipeline on `target` from `start` (default: a random start from the seed).
+///
+/// ```
+/// use spectral_design::Target;
+/// use spectral_design::pipeline::{run, PipelineSettings};
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
+///     "formation": [[0, 0], [1, 0], [0, 1]]}"#).unwrap();
+/// let settings = PipelineSettings::for_target(&t).with_horizon(50.0).unwrap();
+/// let r = run(&t, None, &settings).unwrap().report;
+/// assert!(r.comparison.requested_met);
+/// assert!(r.comparison.direct.max_eigenvalue_error < 1e-9);
+/// ```
 pub fn run(
     target: &Target,
     start: Option<&Formation>,
@@ -692,6 +703,17 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Run the pipeline once per seed of `seeds` in parallel, calling `progress` after each.
 /// Each row is what `spectral-design TARGET --seed N` reports for its seed.
+///
+/// ```
+/// use spectral_design::Target;
+/// use spectral_design::pipeline::{sweep, PipelineSettings};
+/// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
+///     "formation": [[0], [1], [3]]}"#).unwrap();
+/// let settings = PipelineSettings::for_target(&t).with_horizon(20.0).unwrap();
+/// let (rows, summary) = sweep(&t, 1..=3, &settings, 0.15, &|| {});
+/// assert_eq!((rows.len(), summary.runs), (3, 3));
+/// assert_eq!(rows[1].seed, 2);
+/// ```
 pub fn sweep(
     target: &Target,
     seeds: std::ops::RangeInclusive<u64>,
