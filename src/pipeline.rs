@@ -517,7 +517,14 @@ fn compare(
     }
 }
 
-fn sci(v: f64) -> String {
+/// A quantity for a table: four decimals in `[1e-3, 1e4)`, else scientific.
+///
+/// ```
+/// use spectral_design::pipeline::format_quantity;
+/// assert_eq!(format_quantity(0.0621), "0.0621");
+/// assert_eq!(format_quantity(2.5e-9), "2.50e-9");
+/// ```
+pub fn format_quantity(v: f64) -> String {
     if v == 0.0 || (1e-3..1e4).contains(&v.abs()) {
         format!("{v:.4}")
     } else {
@@ -540,27 +547,35 @@ impl Comparison {
         let both =
             |what: &str, g: &dyn Fn(&MethodSummary) -> String| (what.to_string(), g(f), g(d));
         vec![
-            both("max eigenvalue error", &|m| sci(m.max_eigenvalue_error)),
+            both("max eigenvalue error", &|m| {
+                format_quantity(m.max_eigenvalue_error)
+            }),
             both(
                 &format!("max moment error (k ≤ {})", self.flow_moments),
-                &|m| sci(m.max_moment_error),
+                &|m| format_quantity(m.max_moment_error),
             ),
-            both("min distance along path", &|m| sci(m.min_distance)),
-            both("total path length", &|m| sci(m.total_path_length)),
-            both("max path length", &|m| sci(m.max_path_length)),
-            both("time to converge (controller)", &|m| sci(m.settling_time)),
+            both("min distance along path", &|m| {
+                format_quantity(m.min_distance)
+            }),
+            both("total path length", &|m| {
+                format_quantity(m.total_path_length)
+            }),
+            both("max path length", &|m| format_quantity(m.max_path_length)),
+            both("time to converge (controller)", &|m| {
+                format_quantity(m.settling_time)
+            }),
             both("motion ended by", &|m| {
                 if m.safety_failure.is_some() {
                     "safety stop".into()
                 } else if m.converged {
                     "its stopping rule".into()
                 } else if m.stopped_by_horizon {
-                    format!("horizon t = {}", sci(m.t_final))
+                    format!("horizon t = {}", format_quantity(m.t_final))
                 } else {
-                    format!("step limit at t = {}", sci(m.t_final))
+                    format!("step limit at t = {}", format_quantity(m.t_final))
                 }
             }),
-            both("compute time (s)", &|m| sci(m.compute_time_s)),
+            both("compute time (s)", &|m| format_quantity(m.compute_time_s)),
             both("gradient evaluations", &|m| {
                 m.gradient_evaluations.to_string()
             }),

@@ -3,6 +3,7 @@
 use std::fmt::Write;
 
 use spectral_design::design::CheckReport;
+use spectral_design::pipeline::format_quantity;
 
 /// A list of numbers at a fixed precision.
 pub fn numbers(v: &[f64], precision: usize) -> String {
@@ -252,8 +253,14 @@ pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
         "  {:<26} {:>14} {:>14}",
         "", "gradient flow", "design then go"
     );
+    let _ = writeln!(
+        s,
+        "  {:<26} {:>13.1}% {:>13.1}%",
+        "success rate",
+        100.0 * m.flow_success_rate,
+        100.0 * m.direct_success_rate
+    );
     let rows = [
-        ("success rate", m.flow_success_rate, m.direct_success_rate),
         (
             "median eigenvalue error",
             m.median_flow_error,
@@ -271,7 +278,12 @@ pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
         ),
     ];
     for (what, f, d) in rows {
-        let _ = writeln!(s, "  {what:<26} {f:>14.4e} {d:>14.4e}");
+        let _ = writeln!(
+            s,
+            "  {what:<26} {:>14} {:>14}",
+            format_quantity(f),
+            format_quantity(d)
+        );
     }
     let _ = writeln!(s, "min distance along any path: {:.4}", m.min_distance);
     let _ = writeln!(s, "runs stopped by the safety filter: {}", m.safety_stops);
