@@ -14,7 +14,9 @@ use crate::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
 };
 use crate::design::TargetSpectrum;
-use crate::motion::{Integration, PathStats, SpectralOutcome, Velocity, VelocityField, integrate};
+use crate::motion::{
+    Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField, integrate,
+};
 use crate::network::{Formation, NetworkModel};
 use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
 use crate::target::Target;
@@ -250,28 +252,13 @@ pub struct FlowReport {
     pub target_eigenvalues: Option<Vec<f64>>,
     /// Target moments.
     pub target_moments: Vec<f64>,
-    /// Final eigenvalues and moments, and their errors.
+    /// Final spectrum, path, stopping reason and counts.
     #[serde(flatten)]
-    pub outcome: SpectralOutcome,
-    /// Distances and path lengths along the recorded path.
-    #[serde(flatten)]
-    pub path: PathStats,
-    /// What the safety filter did, when it was on.
-    pub safety: Option<SafetyReport>,
+    pub motion: MotionReport,
     /// Final value of the descended cost (with barrier).
     pub final_cost: f64,
     /// Final gradient norm.
     pub final_gradient_norm: f64,
-    /// Controller time reached.
-    pub t_final: f64,
-    /// Why the integration stopped.
-    pub stop_reason: String,
-    /// Whether a stopping tolerance was met (rather than the horizon or step limit).
-    pub converged: bool,
-    /// Accepted integration steps.
-    pub steps: u32,
-    /// Evaluations of the right-hand side (one gradient each).
-    pub rhs_evaluations: u64,
     /// Wall-clock compute time.
     pub time_s: f64,
 }
@@ -650,9 +637,16 @@ impl Controller {
             final_formation: x.chunks(d).map(<[f64]>::to_vec).collect(),
             target_eigenvalues: self.target_eigenvalues.clone(),
             target_moments: self.target_moments.clone(),
-            outcome,
-            path,
-            safety,
+            motion: MotionReport {
+                outcome,
+                path,
+                safety,
+                t_final: *times.last().unwrap(),
+                stop_reason,
+                converged,
+                steps,
+                rhs_evaluations,
+            },
             final_cost: final_eval.value,
             final_gradient_norm: final_eval
                 .gradient
@@ -660,11 +654,6 @@ impl Controller {
                 .map(|g| g * g)
                 .sum::<f64>()
                 .sqrt(),
-            t_final: *times.last().unwrap(),
-            stop_reason,
-            converged,
-            steps,
-            rhs_evaluations,
             time_s,
         }
     }

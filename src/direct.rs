@@ -16,9 +16,11 @@ use pathfinding::kuhn_munkres::kuhn_munkres_min;
 use pathfinding::matrix::Matrix;
 use serde::Serialize;
 
-use crate::motion::{Integration, PathStats, SpectralOutcome, Velocity, VelocityField, integrate};
+use crate::motion::{
+    Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField, integrate,
+};
 use crate::network::{Metric, NetworkModel};
-use crate::safety::{SafetyFilter, SafetyReport};
+use crate::safety::SafetyFilter;
 use crate::target::Workspace;
 
 /// The placement of the designed formation chosen for the robots.
@@ -326,24 +328,10 @@ pub struct DirectReport {
     pub final_formation: Vec<Vec<f64>>,
     /// Target eigenvalues (the designed formation's).
     pub target_eigenvalues: Vec<f64>,
-    /// Final eigenvalues and moments, and their errors.
+    /// Final spectrum, path, stopping reason and counts (`converged`: every robot reached
+    /// its goal).
     #[serde(flatten)]
-    pub outcome: SpectralOutcome,
-    /// Distances and path lengths along the recorded path.
-    #[serde(flatten)]
-    pub path: PathStats,
-    /// What the safety filter did, when it was on.
-    pub safety: Option<SafetyReport>,
-    /// Controller time reached.
-    pub t_final: f64,
-    /// Why the motion stopped.
-    pub stop_reason: String,
-    /// Whether every robot reached its goal.
-    pub converged: bool,
-    /// Accepted integration steps.
-    pub steps: u32,
-    /// Velocity evaluations.
-    pub rhs_evaluations: u64,
+    pub motion: MotionReport,
     /// Wall-clock compute time of alignment and motion.
     pub time_s: f64,
 }
@@ -414,14 +402,16 @@ pub fn drive(
         gain: 1.0,
         final_formation: x.chunks(model.dim).map(<[f64]>::to_vec).collect(),
         target_eigenvalues,
-        outcome,
-        path: PathStats::of(model, &motion.times, &motion.states),
-        safety: motion.safety,
-        t_final: *motion.times.last().expect("a motion has a time"),
-        stop_reason: motion.stop_reason,
-        converged: motion.converged,
-        steps: motion.steps,
-        rhs_evaluations: motion.evaluations,
+        motion: MotionReport {
+            outcome,
+            path: PathStats::of(model, &motion.times, &motion.states),
+            safety: motion.safety,
+            t_final: *motion.times.last().expect("a motion has a time"),
+            stop_reason: motion.stop_reason,
+            converged: motion.converged,
+            steps: motion.steps,
+            rhs_evaluations: motion.evaluations,
+        },
         time_s: clock.elapsed().as_secs_f64(),
         alignment,
     };

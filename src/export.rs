@@ -510,10 +510,15 @@ fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun) -> String {
     }
     for (name, v, colour, shift) in [
         ("designed (target)", &r.direct.target_eigenvalues, 2, -0.05),
-        ("gradient flow", &r.flow.outcome.final_eigenvalues, 0, 0.05),
+        (
+            "gradient flow",
+            &r.flow.motion.outcome.final_eigenvalues,
+            0,
+            0.05,
+        ),
         (
             "design then go",
-            &r.direct.outcome.final_eigenvalues,
+            &r.direct.motion.outcome.final_eigenvalues,
             1,
             0.15,
         ),

@@ -251,6 +251,30 @@ pub fn integrate(
     }
 }
 
+/// What every motion reports, whichever controller drove it.
+#[derive(Debug, Clone, Serialize)]
+pub struct MotionReport {
+    /// Final eigenvalues and moments, and their errors.
+    #[serde(flatten)]
+    pub outcome: SpectralOutcome,
+    /// Distances and path lengths along the recorded path.
+    #[serde(flatten)]
+    pub path: PathStats,
+    /// What the safety filter did, when it was on.
+    pub safety: Option<SafetyReport>,
+    /// Controller time reached.
+    pub t_final: f64,
+    /// Why the motion stopped.
+    pub stop_reason: String,
+    /// Whether the controller's own stopping rule ended it (rather than the horizon, the
+    /// step limit or a safety stop).
+    pub converged: bool,
+    /// Accepted integration steps.
+    pub steps: u32,
+    /// Evaluations of the right-hand side (for the flow, one gradient each).
+    pub rhs_evaluations: u64,
+}
+
 /// Distances and path lengths along a recorded motion.
 #[derive(Debug, Clone, Serialize)]
 pub struct PathStats {

@@ -17,6 +17,7 @@ use thiserror::Error;
 use crate::control::{Controller, Flow, FlowError, FlowReport, FlowSettings, random_start};
 use crate::design::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
 use crate::direct::{Direct, DirectReport, drive};
+use crate::motion::MotionReport;
 use crate::network::{Formation, Metric};
 use crate::optimize::{DesignError, DesignReport, DesignSettings, Designer, SUCCESS_TOLERANCE};
 use crate::safety::{SafetyError, SafetyFilter};
@@ -186,6 +187,27 @@ pub struct MethodSummary {
     pub gradient_evaluations: u64,
     /// A safety-filter failure that stopped the robots, if any.
     pub safety_failure: Option<String>,
+}
+
+impl MethodSummary {
+    fn of(method: &str, m: &MotionReport, compute_time_s: f64, evaluations: u64) -> Self {
+        MethodSummary {
+            method: method.into(),
+            max_eigenvalue_error: m.outcome.max_eigenvalue_error.unwrap_or(f64::NAN),
+            max_moment_error: worst(&m.outcome.moment_errors),
+            moment_errors: m.outcome.moment_errors.clone(),
+            min_distance: m.path.min_distance,
+            total_path_length: m.path.total_path_length,
+            max_path_length: m.path.max_path_length,
+            settling_time: m.path.settling_time,
+            t_final: m.t_final,
+            converged: m.converged,
+            stopped_by_horizon: m.stop_reason == "horizon reached",
+            compute_time_s,
+            gradient_evaluations: evaluations,
+            safety_failure: m.safety.as_ref().and_then(|r| r.failure.clone()),
+        }
+    }
 }
 
 /// Gradient flow against design-then-go.
@@ -446,10 +468,10 @@ fn compare(
         ));
     }
     let spacing = target.constraints.spacing;
-    if spacing > 0.0 && flow.path.min_distance < spacing - 1e-9 {
+    if spacing > 0.0 && flow.motion.path.min_distance < spacing - 1e-9 {
         notes.push(format!(
             "the flow's path comes closer ({:.4}) than the target's spacing {spacing}; {}",
-            flow.path.min_distance,
+            flow.motion.path.min_distance,
             match &settings.safety {
                 Some(f) => format!(
                     "the safety filter keeps every pair at least {} apart (Euclidean)",
@@ -470,38 +492,18 @@ fn compare(
             ));
         }
     }
-    let flow_summary = MethodSummary {
-        method: "gradient flow".into(),
-        max_eigenvalue_error: flow.outcome.max_eigenvalue_error.unwrap_or(f64::NAN),
-        max_moment_error: worst(&flow.outcome.moment_errors),
-        moment_errors: flow.outcome.moment_errors.clone(),
-        min_distance: flow.path.min_distance,
-        total_path_length: flow.path.total_path_length,
-        max_path_length: flow.path.max_path_length,
-        settling_time: flow.path.settling_time,
-        t_final: flow.t_final,
-        converged: flow.converged,
-        stopped_by_horizon: flow.stop_reason == "horizon reached",
-        compute_time_s: flow.time_s,
-        gradient_evaluations: flow.rhs_evaluations,
-        safety_failure: flow.safety.as_ref().and_then(|r| r.failure.clone()),
-    };
-    let direct_summary = MethodSummary {
-        method: "design then go".into(),
-        max_eigenvalue_error: direct.outcome.max_eigenvalue_error.unwrap_or(f64::NAN),
-        max_moment_error: worst(&direct.outcome.moment_errors),
-        moment_errors: direct.outcome.moment_errors.clone(),
-        min_distance: direct.path.min_distance,
-        total_path_length: direct.path.total_path_length,
-        max_path_length: direct.path.max_path_length,
-        settling_time: direct.path.settling_time,
-        t_final: direct.t_final,
-        converged: direct.converged,
-        stopped_by_horizon: direct.stop_reason == "horizon reached",
-        compute_time_s: design.time_s + direct.time_s,
-        gradient_evaluations: design.runs.iter().map(|r| r.evaluations).sum(),
-        safety_failure: direct.safety.as_ref().and_then(|r| r.failure.clone()),
-    };
+    let flow_summary = MethodSummary::of(
+        "gradient flow",
+        &flow.motion,
+        flow.time_s,
+        flow.motion.rhs_evaluations,
+    );
+    let direct_summary = MethodSummary::of(
+        "design then go",
+        &direct.motion,
+        design.time_s + direct.time_s,
+        design.runs.iter().map(|r| r.evaluations).sum(),
+    );
     Comparison {
         target_spectrum: if requested_met {
             "the requested spectrum (met exactly by the design)".into()

@@ -95,37 +95,44 @@ pub fn flow_table(
     let _ = writeln!(
         s,
         "final eigenvalues:  {}",
-        numbers(&r.outcome.final_eigenvalues, 4)
+        numbers(&r.motion.outcome.final_eigenvalues, 4)
     );
     let _ = writeln!(s, "target moments:     {}", numbers(&r.target_moments, 4));
     let _ = writeln!(
         s,
         "final moments:      {}",
-        numbers(&r.outcome.final_moments[..r.target_moments.len()], 4)
+        numbers(&r.motion.outcome.final_moments[..r.target_moments.len()], 4)
     );
-    if let Some(e) = r.outcome.max_eigenvalue_error {
+    if let Some(e) = r.motion.outcome.max_eigenvalue_error {
         let _ = writeln!(s, "max eigenvalue error: {e:.4}");
     }
     let worst = r
+        .motion
         .outcome
         .moment_errors
         .iter()
         .fold(0.0f64, |a, b| a.max(b.abs()));
     let _ = writeln!(s, "max moment error:     {worst:.3e}");
-    let _ = writeln!(s, "min distance along path: {:.4}", r.path.min_distance);
-    let total: f64 = r.path.path_length.iter().sum();
-    let max = r.path.path_length.iter().fold(0.0f64, |a, b| a.max(*b));
+    let _ = writeln!(
+        s,
+        "min distance along path: {:.4}",
+        r.motion.path.min_distance
+    );
+    let (total, max) = (
+        r.motion.path.total_path_length,
+        r.motion.path.max_path_length,
+    );
     let _ = writeln!(
         s,
         "path length per robot:   {} (total {total:.4}, max {max:.4})",
-        numbers(&r.path.path_length, 3)
+        numbers(&r.motion.path.path_length, 3)
     );
     let _ = writeln!(
         s,
         "stopped at t = {:.4}: {} ({})",
-        r.t_final,
-        r.stop_reason,
-        if r.converged {
+        r.motion.t_final,
+        r.motion.stop_reason,
+        if r.motion.converged {
             "converged"
         } else {
             "not converged"
@@ -134,7 +141,7 @@ pub fn flow_table(
     let _ = writeln!(
         s,
         "compute: {:.3} s, {} steps, {} right-hand-side evaluations",
-        r.time_s, r.steps, r.rhs_evaluations
+        r.time_s, r.motion.steps, r.motion.rhs_evaluations
     );
     s
 }
@@ -206,13 +213,13 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
         s,
         "flow:   s = {} moments, {}; {}",
         r.flow.moments_matched,
-        r.flow.stop_reason,
+        r.flow.motion.stop_reason,
         r.flow.start.remedy.as_deref().unwrap_or("start inside F")
     );
     let _ = writeln!(
         s,
         "direct: total travel {:.4} after aligning ({} candidate isometries); {}",
-        r.direct.alignment.total_travel, r.direct.alignment.candidates, r.direct.stop_reason
+        r.direct.alignment.total_travel, r.direct.alignment.candidates, r.direct.motion.stop_reason
     );
     match c.safety_radius {
         Some(radius) => {

@@ -149,9 +149,13 @@ fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
     for g in &run.report.alignment.goals {
         assert!(w.contains(g), "goal {g:?} outside the workspace");
     }
-    assert!(run.report.converged, "{}", run.report.stop_reason);
-    assert!(run.report.outcome.max_eigenvalue_error.unwrap() < 1e-6);
+    assert!(
+        run.report.motion.converged,
+        "{}",
+        run.report.motion.stop_reason
+    );
+    assert!(run.report.motion.outcome.max_eigenvalue_error.unwrap() < 1e-6);
     // Straight lines: each robot travels exactly the distance to its goal.
     let straight = run.report.alignment.total_travel;
-    assert!((run.report.path.total_path_length - straight).abs() < 1e-6 * (1.0 + straight));
+    assert!((run.report.motion.path.total_path_length - straight).abs() < 1e-6 * (1.0 + straight));
 }

@@ -32,13 +32,13 @@ fn hex_run(s: usize, horizon: f64, seed: u64) -> f64 {
     for k in 2..=s {
         // The barrier keeps every moment just above its target ("slightly on the larger
         // side", as the paper observes); the paper's own final moments are within 0.04.
-        let e = r.outcome.final_moments[k - 1] - ts.moments[k - 1];
+        let e = r.motion.outcome.final_moments[k - 1] - ts.moments[k - 1];
         assert!(
             e > 0.0 && e < 0.02,
             "s = {s}, seed {seed}: m_{k} error {e:.4}"
         );
     }
-    r.outcome.max_eigenvalue_error.unwrap()
+    r.motion.outcome.max_eigenvalue_error.unwrap()
 }
 
 /// Runs over `seeds` on both cores.

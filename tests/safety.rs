@@ -37,11 +37,15 @@ fn check_seeds(file: &str, radius: Option<f64>, seeds: std::ops::RangeInclusive<
                         let run =
                             pipeline::run(t, None, &settings.clone().with_seed(seed)).unwrap();
                         for (name, states, report) in [
-                            ("flow", &run.flow.states, run.report.flow.safety.as_ref()),
+                            (
+                                "flow",
+                                &run.flow.states,
+                                run.report.flow.motion.safety.as_ref(),
+                            ),
                             (
                                 "direct",
                                 &run.direct.states,
-                                run.report.direct.safety.as_ref(),
+                                run.report.direct.motion.safety.as_ref(),
                             ),
                         ] {
                             let gap = min_along(states, d);
