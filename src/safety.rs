@@ -65,6 +65,8 @@ pub struct SafetyFilter {
     pub gain: f64,
     /// Per-robot speed limit `v_max` (Euclidean norm of each robot's velocity).
     pub max_speed: f64,
+    /// Iteration limit of each QP (Clarabel's default, 200).
+    pub max_iterations: u32,
     #[serde(skip)]
     dim: usize,
 }
@@ -92,6 +94,7 @@ impl SafetyFilter {
             radius,
             gain: DEFAULT_GAIN,
             max_speed: DEFAULT_MAX_SPEED,
+            max_iterations: 200,
             dim,
         })
     }
@@ -115,6 +118,26 @@ impl SafetyFilter {
             )));
         }
         self.max_speed = speed;
+        Ok(self)
+    }
+
+    /// The iteration limit `≥ 1` of each QP. A QP that hits it is a failure, and the
+    /// robots stop.
+    ///
+    /// ```
+    /// use spectral_design::safety::SafetyFilter;
+    /// let f = SafetyFilter::new(0.2, 1).unwrap().with_max_iterations(1).unwrap();
+    /// // Too few iterations to solve a QP that binds: reported, not guessed.
+    /// assert!(f.filter(&[0.0, 0.3], &[0.5, -0.5]).is_err());
+    /// assert!(SafetyFilter::new(0.2, 1).unwrap().with_max_iterations(0).is_err());
+    /// ```
+    pub fn with_max_iterations(mut self, iterations: u32) -> Result<SafetyFilter, SafetyError> {
+        if iterations == 0 {
+            return Err(SafetyError::Setting(
+                "the QP iteration limit must be at least 1".into(),
+            ));
+        }
+        self.max_iterations = iterations;
         Ok(self)
     }
 
@@ -213,7 +236,7 @@ impl SafetyFilter {
         let a = CscMatrix::new_from_triplets(m, dim, rows, cols, vals);
         let p = CscMatrix::identity(dim);
         let q: Vec<f64> = u_hat.iter().map(|u| -u).collect();
-        let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings())
+        let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings(self.max_iterations))
             .map_err(|e| SafetyError::Solver(format!("{e:?}")))?;
         solver.solve();
         match solver.solution.status {
@@ -225,12 +248,13 @@ impl SafetyFilter {
     }
 }
 
-fn settings() -> DefaultSettings<f64> {
+fn settings(max_iterations: u32) -> DefaultSettings<f64> {
     // Iterative refinement of the KKT solves costs a third of the time of these small
     // QPs and is not needed: a `Solved` status is judged on the true residuals anyway.
     DefaultSettingsBuilder::default()
         .verbose(false)
         .iterative_refinement_enable(false)
+        .max_iter(max_iterations)
         .build()
         .expect("valid settings")
 }

@@ -121,3 +121,46 @@ fn the_filter_respects_the_speed_limit_and_changes_only_what_it_must() {
     let calm = [0.01, 0.0, 0.0, 0.0, -0.01, 0.0];
     assert_eq!(f.filter_counted(&x, &calm).unwrap(), (calm.to_vec(), false));
 }
+
+#[test]
+fn a_failed_qp_stops_the_robots_and_says_so() {
+    // An iteration limit of 1 makes every binding QP fail: the robots must stop, safely,
+    // and both reports must say why.
+    let t = Target::load(target("hex.json").as_ref()).unwrap();
+    let filter = SafetyFilter::new(0.3, 2)
+        .unwrap()
+        .with_max_iterations(1)
+        .unwrap();
+    let settings = PipelineSettings::for_target(&t)
+        .with_safety(Some(filter))
+        .with_horizon(200.0)
+        .unwrap();
+    let run = pipeline::run(&t, None, &settings).unwrap();
+    let mut stopped = 0;
+    for (states, motion) in [
+        (&run.flow.states, &run.report.flow.motion),
+        (&run.direct.states, &run.report.direct.motion),
+    ] {
+        assert!(min_along(states, 2) >= 0.3);
+        if let Some(failure) = &motion.safety.as_ref().unwrap().failure {
+            stopped += 1;
+            assert!(failure.contains("not solved"), "{failure}");
+            assert!(
+                motion.stop_reason.contains("safety filter failed"),
+                "{}",
+                motion.stop_reason
+            );
+            assert!(motion.stop_reason.contains("the robots stopped"));
+            assert!(!motion.converged);
+        }
+    }
+    assert!(stopped > 0, "no QP failed: the test would prove nothing");
+    let c = &run.report.comparison;
+    assert!(c.flow.safety_failure.is_some() || c.direct.safety_failure.is_some());
+    let text = c
+        .rows()
+        .iter()
+        .map(|r| format!("{} {} {}", r.0, r.1, r.2))
+        .collect::<String>();
+    assert!(text.contains("safety stop"), "{text}");
+}
