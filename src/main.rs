@@ -46,10 +46,12 @@ struct Cli {
 /// Options of one pipeline run.
 #[derive(Args, Clone)]
 struct RunArgs {
-    /// Seed of the random start (uniform in the unit square/cube) and of the design.
+    /// Seed of the random start (uniform in the workspace, else in the unit square/cube)
+    /// and of the design.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Start formation (array of rows, or an object with `formation`); default: random.
+    /// A start closer than the safety radius is refused.
     #[arg(long, value_name = "START.json")]
     from: Option<PathBuf>,
     /// Write report.json, comparison.md, plots and trajectories into this directory.
@@ -70,7 +72,7 @@ struct PipelineArgs {
     #[arg(long, default_value_t = 16)]
     starts: usize,
     /// Turn the safety filter on with this Euclidean radius [default: on when the target
-    /// has a spacing, with that radius (spacing/√d for ℓ1)].
+    /// has a spacing, at 0.9 × spacing (0.9 × spacing/√d for ℓ1)].
     #[arg(long, value_name = "R", allow_negative_numbers = true)]
     safety_radius: Option<f64>,
     /// Turn the safety filter off.
