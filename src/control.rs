@@ -15,7 +15,8 @@ use crate::costs::{
 };
 use crate::design::TargetSpectrum;
 use crate::motion::{
-    Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField, integrate,
+    Ending, Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField,
+    integrate,
 };
 use crate::network::{Formation, NetworkModel};
 use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
@@ -65,6 +66,17 @@ pub enum FlowError {
     /// A setting is out of range.
     #[error("{0}")]
     Setting(String),
+    /// A start coordinate too large for the model (the weights underflow to zero).
+    #[error(
+        "start formation: robot {robot} has coordinate {value:e}; coordinates must be within \
+         ±1e6"
+    )]
+    FarStart {
+        /// Robot index (0-based).
+        robot: usize,
+        /// The coordinate.
+        value: f64,
+    },
     /// The start violates the safety radius.
     #[error(
         "start formation: {0}; the safety filter keeps safe robots safe but cannot repair an unsafe start"
@@ -178,6 +190,13 @@ impl FlowSettings {
                 "integrator tolerances must be finite and > 0".into(),
             ));
         }
+        // Steps into the barrier's outside are rejected through the error estimate
+        // (docs/safety.md); looser tolerances than this can let such a step through.
+        if rtol > 1e-3 {
+            return Err(FlowError::Setting(format!(
+                "the relative integrator tolerance must be at most 1e-3, got {rtol}"
+            )));
+        }
         self.rtol = rtol;
         self.atol = atol;
         Ok(self)
@@ -278,15 +297,32 @@ pub struct Flow {
 struct GradientField<'a> {
     controller: &'a Controller,
     cost: &'a dyn SpectralCost,
-    /// The last point evaluated and its cost; Dormand–Prince evaluates each accepted
-    /// point last (first-same-as-last), so `done` finds its cost here.
-    last: RefCell<(Vec<f64>, f64)>,
+    /// The last point evaluated, its cost and gradient norm; Dormand–Prince evaluates
+    /// each accepted point last (first-same-as-last), so `done` finds them here.
+    last: RefCell<(Vec<f64>, f64, f64)>,
+}
+
+impl GradientField<'_> {
+    /// Cost and gradient norm at `x`, from the cache when `x` was evaluated last.
+    fn at(&self, x: &[f64]) -> (f64, f64) {
+        let last = self.last.borrow();
+        if last.0.as_slice() == x {
+            return (last.1, last.2);
+        }
+        drop(last);
+        let e = evaluate(&self.controller.model, x, self.cost);
+        (
+            e.value,
+            e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt(),
+        )
+    }
 }
 
 impl VelocityField for GradientField<'_> {
     fn velocity(&self, x: &[f64]) -> Velocity {
         let e = evaluate(&self.controller.model, x, self.cost);
-        *self.last.borrow_mut() = (x.to_vec(), e.value);
+        let norm = e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
+        *self.last.borrow_mut() = (x.to_vec(), e.value, norm);
         if e.value == f64::INFINITY {
             Velocity::Outside
         } else {
@@ -294,21 +330,37 @@ impl VelocityField for GradientField<'_> {
         }
     }
 
-    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, bool)> {
+    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, Ending)> {
         let settings = &self.controller.settings;
-        let last = self.last.borrow();
-        if last.0.as_slice() == x && last.1 < settings.cost_tolerance {
-            return Some((format!("cost {:.3e} below tolerance", last.1), true));
+        let (cost, gradient_norm) = self.at(x);
+        if cost < settings.cost_tolerance {
+            return Some((
+                format!("cost {cost:.3e} below tolerance"),
+                Ending::Converged,
+            ));
         }
         let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
-        (speed < settings.gradient_tolerance).then(|| {
-            let reason = if self.controller.safety.is_some() {
-                format!("filtered velocity norm {speed:.3e} below tolerance")
-            } else {
-                format!("gradient norm {speed:.3e} below tolerance")
-            };
-            (reason, true)
+        if speed >= settings.gradient_tolerance {
+            return None;
+        }
+        Some(if gradient_norm < settings.gradient_tolerance {
+            (
+                format!("gradient norm {gradient_norm:.3e} below tolerance"),
+                Ending::Converged,
+            )
+        } else {
+            (
+                format!(
+                    "the safety filter holds the robots at rest (gradient norm \
+                     {gradient_norm:.3e}): a deadlock"
+                ),
+                Ending::Deadlock,
+            )
         })
+    }
+
+    fn contains(&self, x: &[f64]) -> bool {
+        self.at(x).0 < f64::INFINITY
     }
 }
 
@@ -422,6 +474,12 @@ impl Controller {
                 d: self.model.dim,
             });
         }
+        if let Some(k) = start.coords().iter().position(|v| v.abs() > 1e6) {
+            return Err(FlowError::FarStart {
+                robot: k / self.model.dim,
+                value: start.coords()[k],
+            });
+        }
         if let Some((i, j)) = start.coincident_pair() {
             return Err(FlowError::Coincident(i, j));
         }
@@ -456,7 +514,7 @@ impl Controller {
         let field = GradientField {
             controller: self,
             cost,
-            last: RefCell::new((Vec::new(), f64::INFINITY)),
+            last: RefCell::new((Vec::new(), f64::INFINITY, f64::INFINITY)),
         };
         let settings = &self.settings;
         let motion = integrate(
@@ -479,14 +537,14 @@ impl Controller {
             times.push(*t);
             states.push(y.clone());
         }
-        if motion.stop_reason.starts_with("non-finite") {
+        if motion.ending == Ending::NonFinite {
             return Err(FlowError::NonFinite {
                 t: *times.last().unwrap(),
             });
         }
-        let (stop_reason, converged, steps, evaluations) = (
+        let (stop_reason, ending, steps, evaluations) = (
             motion.stop_reason,
-            motion.converged,
+            motion.ending,
             motion.steps,
             motion.evaluations,
         );
@@ -511,7 +569,7 @@ impl Controller {
             final_eval,
             start_report,
             stop_reason,
-            converged,
+            ending,
             steps,
             evaluations,
             safety,
@@ -612,7 +670,7 @@ impl Controller {
         final_eval: crate::costs::Evaluation,
         start: StartReport,
         stop_reason: String,
-        converged: bool,
+        ending: Ending,
         steps: u32,
         rhs_evaluations: u64,
         safety: Option<SafetyReport>,
@@ -643,7 +701,8 @@ impl Controller {
                 safety,
                 t_final: *times.last().unwrap(),
                 stop_reason,
-                converged,
+                converged: ending == Ending::Converged,
+                ended_by: ending,
                 steps,
                 rhs_evaluations,
             },

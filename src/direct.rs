@@ -17,7 +17,8 @@ use pathfinding::matrix::Matrix;
 use serde::Serialize;
 
 use crate::motion::{
-    Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField, integrate,
+    Ending, Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField,
+    integrate,
 };
 use crate::network::{Metric, NetworkModel};
 use crate::safety::SafetyFilter;
@@ -40,6 +41,9 @@ pub struct Alignment {
     pub max_travel: f64,
     /// Isometries tried as starting points.
     pub candidates: usize,
+    /// Whether the goals lie inside the workspace. False only when the designed formation
+    /// itself does not fit (its constraints were not met), so it was placed freely.
+    pub fits_workspace: bool,
 }
 
 /// The optimal assignment of robots `x` to slots `y` (stacked, `dim` coordinates each)
@@ -147,7 +151,9 @@ fn fit_translation(
     let Some(w) = workspace else {
         return Some(wanted.to_vec());
     };
-    let slack = 1e-12 * (1.0 + w.sides().iter().copied().fold(0.0, f64::max));
+    // The designer accepts constraint violations up to FEASIBILITY_TOLERANCE.
+    let slack = crate::optimize::FEASIBILITY_TOLERANCE
+        * (1.0 + w.sides().iter().copied().fold(0.0, f64::max));
     (0..dim)
         .map(|r| {
             let lo_p = qp
@@ -192,14 +198,61 @@ pub fn align(
 ) -> Alignment {
     let d = model.dim;
     let n = x.len() / d;
-    let xc = centroid(x, d);
     let cands = candidates(d, model.metric);
-    // (total travel, isometry, translation, assignment)
-    type Placement = (f64, DMatrix<f64>, Vec<f64>, Vec<usize>);
+    // A design outside the workspace (a best effort that failed its constraints) fits
+    // no placement inside it; it is then placed freely, and the alignment says so.
+    let (best, fits_workspace) = match best_placement(model, workspace, x, p, &cands) {
+        Some(b) => (b, true),
+        None => (
+            best_placement(model, None, x, p, &cands)
+                .expect("with no workspace every placement fits"),
+            workspace.is_none(),
+        ),
+    };
+    let (total, q, t, assignment) = best;
+    let y = apply(&q, &t, p, d);
+    let goals: Vec<Vec<f64>> = assignment
+        .iter()
+        .map(|&j| y[j * d..(j + 1) * d].to_vec())
+        .collect();
+    let max_travel = (0..n)
+        .map(|i| Metric::L2.distance(&x[i * d..(i + 1) * d], &goals[i]))
+        .fold(0.0, f64::max);
+    Alignment {
+        isometry: (0..d)
+            .map(|r| (0..d).map(|c| q[(r, c)]).collect())
+            .collect(),
+        translation: t,
+        assignment,
+        goals,
+        total_travel: total,
+        max_travel,
+        candidates: cands.len(),
+        fits_workspace,
+    }
+}
+
+/// (total travel, isometry, translation, assignment)
+type Placement = (f64, DMatrix<f64>, Vec<f64>, Vec<usize>);
+
+/// The best placement from every candidate isometry whose rotated design fits the
+/// workspace; `None` when none fits.
+fn best_placement(
+    model: &NetworkModel,
+    workspace: Option<&Workspace>,
+    x: &[f64],
+    p: &[f64],
+    cands: &[DMatrix<f64>],
+) -> Option<Placement> {
+    let d = model.dim;
+    let xc = centroid(x, d);
     let mut best: Option<Placement> = None;
-    for q0 in &cands {
+    for q0 in cands {
         let mut q = q0.clone();
-        let mut t = match fit_translation(&apply(&q, &vec![0.0; d], p, d), &xc, workspace, d) {
+        let qp0 = apply(&q, &vec![0.0; d], p, d);
+        let qc = centroid(&qp0, d);
+        let wanted: Vec<f64> = (0..d).map(|r| xc[r] - qc[r]).collect();
+        let mut t = match fit_translation(&qp0, &wanted, workspace, d) {
             Some(t) => t,
             None => continue,
         };
@@ -256,26 +309,7 @@ pub fn align(
             best = Some((total, q, t, a));
         }
     }
-    let (total, q, t, assignment) = best.expect("the identity always fits: the design is inside");
-    let y = apply(&q, &t, p, d);
-    let goals: Vec<Vec<f64>> = assignment
-        .iter()
-        .map(|&j| y[j * d..(j + 1) * d].to_vec())
-        .collect();
-    let max_travel = (0..n)
-        .map(|i| Metric::L2.distance(&x[i * d..(i + 1) * d], &goals[i]))
-        .fold(0.0, f64::max);
-    Alignment {
-        isometry: (0..d)
-            .map(|r| (0..d).map(|c| q[(r, c)]).collect())
-            .collect(),
-        translation: t,
-        assignment,
-        goals,
-        total_travel: total,
-        max_travel,
-        candidates: cands.len(),
-    }
+    best
 }
 
 /// The go-to-goal controller `u_i = k (g_i − x_i)`.
@@ -295,14 +329,17 @@ impl VelocityField for GoToGoal<'_> {
         )
     }
 
-    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, bool)> {
+    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, Ending)> {
         let off = x
             .iter()
             .zip(self.goals)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
         if off <= self.tolerance {
-            return Some((format!("every robot within {off:.1e} of its goal"), true));
+            return Some((
+                format!("every robot within {off:.1e} of its goal"),
+                Ending::Converged,
+            ));
         }
         let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
         (speed < 1e-12 * self.gain).then(|| {
@@ -311,7 +348,7 @@ impl VelocityField for GoToGoal<'_> {
                     "the robots are at rest {off:.3e} short of their goals: the safety filter \
                      blocks them (a deadlock)"
                 ),
-                false,
+                Ending::Deadlock,
             )
         })
     }
@@ -358,8 +395,8 @@ pub struct Direct {
 /// let designed = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0];
 /// let start = [3.0, 3.0, 3.5, 3.0, 3.0, 4.0];
 /// let run = drive(&model, None, &start, &designed, &[0.0], None, 100.0);
-/// assert!(run.report.converged);
-/// assert!(run.report.outcome.max_eigenvalue_error.unwrap() < 1e-9);
+/// assert!(run.report.motion.converged);
+/// assert!(run.report.motion.outcome.max_eigenvalue_error.unwrap() < 1e-9);
 /// ```
 pub fn drive(
     model: &NetworkModel,
@@ -409,6 +446,7 @@ pub fn drive(
             t_final: *motion.times.last().expect("a motion has a time"),
             stop_reason: motion.stop_reason,
             converged: motion.converged,
+            ended_by: motion.ending,
             steps: motion.steps,
             rhs_evaluations: motion.evaluations,
         },

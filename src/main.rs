@@ -377,6 +377,7 @@ fn run_pipeline(
         // A start the controller refuses is the start file's fault.
         let file = match (&e, &run.from) {
             (PipelineError::Flow(FlowError::StartShape { .. }), Some(p))
+            | (PipelineError::Flow(FlowError::FarStart { .. }), Some(p))
             | (PipelineError::Flow(FlowError::Coincident(..)), Some(p))
             | (PipelineError::Flow(FlowError::UnsafeStart(_)), Some(p)) => p.as_path(),
             _ => path,
@@ -414,6 +415,13 @@ fn parse_seeds(text: &str) -> Result<std::ops::RangeInclusive<u64>, String> {
     };
     if a > b {
         return Err(format!("--seeds {text}: the range is empty ({a} > {b})"));
+    }
+    const MOST: u64 = 1_000_000;
+    if b - a >= MOST {
+        return Err(format!(
+            "--seeds {text}: {} runs requested, at most {MOST} per sweep",
+            (b - a).saturating_add(1)
+        ));
     }
     Ok(a..=b)
 }

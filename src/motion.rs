@@ -23,13 +23,56 @@ pub enum Velocity {
     Outside,
 }
 
+/// How a motion ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ending {
+    /// The controller's own stopping rule: it reached its goal.
+    Converged,
+    /// The robots came to rest short of the goal because the safety filter holds them.
+    Deadlock,
+    /// The time horizon.
+    Horizon,
+    /// The integrator's step limit.
+    StepLimit,
+    /// A safety-QP failure: the robots stopped.
+    SafetyStop,
+    /// An accepted state left the controller's domain or the safe set. The rejection
+    /// device cannot catch this with loose integrator tolerances; the motion is cut there.
+    LeftDomain,
+    /// The integrator gave up (step size underflow).
+    IntegratorError,
+    /// The state became NaN or infinite.
+    NonFinite,
+}
+
+impl Ending {
+    /// A short description for tables.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Ending::Converged => "its stopping rule",
+            Ending::Deadlock => "deadlock (filter)",
+            Ending::Horizon => "horizon",
+            Ending::StepLimit => "step limit",
+            Ending::SafetyStop => "safety stop",
+            Ending::LeftDomain => "left its domain",
+            Ending::IntegratorError => "integrator error",
+            Ending::NonFinite => "non-finite state",
+        }
+    }
+}
+
 /// A controller: a velocity for every formation, and a rule saying when it is done.
 pub trait VelocityField {
     /// The velocity the controller asks for at stacked positions `x`.
     fn velocity(&self, x: &[f64]) -> Velocity;
     /// Called at each accepted point with the velocity actually applied; `Some` ends the
-    /// motion, with its reason and whether the controller reached its goal.
-    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, bool)>;
+    /// motion, with its reason and how it ended.
+    fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, Ending)>;
+    /// Whether `x` lies in the controller's domain (checked at every accepted point).
+    fn contains(&self, _x: &[f64]) -> bool {
+        true
+    }
 }
 
 /// Integration settings shared by every controller.
@@ -41,7 +84,7 @@ pub struct Integration {
     pub rtol: f64,
     /// Absolute tolerance.
     pub atol: f64,
-    /// Largest number of accepted steps.
+    /// Largest number of steps, accepted or rejected.
     pub max_steps: u32,
     /// Largest step.
     pub max_step: f64,
@@ -58,6 +101,8 @@ pub struct Motion {
     pub stop_reason: String,
     /// Whether the controller's own rule ended it.
     pub converged: bool,
+    /// How it ended.
+    pub ending: Ending,
     /// Accepted steps.
     pub steps: u32,
     /// Velocity evaluations.
@@ -86,7 +131,7 @@ struct LoopState {
     passed: Cell<u64>,
     /// The first safety-QP failure: its time and message.
     failure: RefCell<Option<(f64, String)>>,
-    stop: RefCell<Option<(String, bool)>>,
+    stop: RefCell<Option<(String, Ending)>>,
 }
 
 impl System<f64, DVector<f64>> for ClosedLoop<'_> {
@@ -130,13 +175,30 @@ impl System<f64, DVector<f64>> for ClosedLoop<'_> {
     fn solout(&mut self, t: f64, y: &DVector<f64>, dy: &DVector<f64>) -> bool {
         let state = self.state;
         if !y.iter().chain(dy.iter()).all(|v| v.is_finite()) {
-            *state.stop.borrow_mut() = Some((format!("non-finite state at t = {t}"), false));
+            *state.stop.borrow_mut() =
+                Some((format!("non-finite state at t = {t}"), Ending::NonFinite));
             return true;
         }
         if let Some((tf, e)) = state.failure.borrow().as_ref() {
             *state.stop.borrow_mut() = Some((
                 format!("safety filter failed at t = {tf:.6}: {e}; the robots stopped"),
-                false,
+                Ending::SafetyStop,
+            ));
+            return true;
+        }
+        // The rejection device should make these impossible; if loose tolerances let a
+        // step through anyway, the motion ends rather than continue from a bad state.
+        let outside = if !self.field.contains(y.as_slice()) {
+            Some("the controller's domain".to_string())
+        } else {
+            self.safety
+                .and_then(|f| f.violation(y.as_slice()))
+                .map(|e| format!("the safe set ({e})"))
+        };
+        if let Some(what) = outside {
+            *state.stop.borrow_mut() = Some((
+                format!("an accepted step at t = {t} left {what}; the motion is cut there"),
+                Ending::LeftDomain,
             ));
             return true;
         }
@@ -214,14 +276,22 @@ pub fn integrate(
         states.push(x0.to_vec());
     }
     let system = &state;
-    let (stop_reason, converged) = match (&result, system.stop.borrow().clone()) {
+    let (stop_reason, ending) = match (&result, system.stop.borrow().clone()) {
         (_, Some(s)) => s,
-        (Ok(_), None) => ("horizon reached".to_string(), false),
-        (Err(e), None) => (format!("integrator stopped: {e}"), false),
+        (Ok(_), None) => ("horizon reached".to_string(), Ending::Horizon),
+        (Err(e @ ode_solvers::dop_shared::IntegrationError::MaxNumStepReached { .. }), None) => {
+            (format!("integrator stopped: {e}"), Ending::StepLimit)
+        }
+        (Err(e), None) => (format!("integrator stopped: {e}"), Ending::IntegratorError),
     };
+    if ending == Ending::LeftDomain {
+        // Drop the offending state.
+        times.pop();
+        states.pop();
+    }
     let steps = match &result {
         Ok(stats) => stats.accepted_steps,
-        Err(_) => times.len() as u32,
+        Err(_) => times.len().saturating_sub(1) as u32,
     };
     if let Some((tf, _)) = system.failure.borrow().as_ref() {
         // The step that met the failure used a zero velocity at one stage; keep only the
@@ -244,7 +314,8 @@ pub fn integrate(
         times,
         states,
         stop_reason,
-        converged,
+        converged: ending == Ending::Converged,
+        ending,
         steps,
         evaluations: system.evaluations.get(),
         safety,
@@ -267,8 +338,10 @@ pub struct MotionReport {
     /// Why the motion stopped.
     pub stop_reason: String,
     /// Whether the controller's own stopping rule ended it (rather than the horizon, the
-    /// step limit or a safety stop).
+    /// step limit, a deadlock or a safety stop).
     pub converged: bool,
+    /// How it ended.
+    pub ended_by: Ending,
     /// Accepted integration steps.
     pub steps: u32,
     /// Evaluations of the right-hand side (for the flow, one gradient each).

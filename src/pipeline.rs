@@ -178,8 +178,8 @@ pub struct MethodSummary {
     pub t_final: f64,
     /// Whether the controller's own stopping rule ended the motion.
     pub converged: bool,
-    /// Whether the time horizon ended it.
-    pub stopped_by_horizon: bool,
+    /// How the motion ended.
+    pub ended_by: crate::motion::Ending,
     /// Wall-clock compute time (for design-then-go: the design plus the motion).
     pub compute_time_s: f64,
     /// Gradient evaluations of a spectral cost (the flow's right-hand sides; the
@@ -202,7 +202,7 @@ impl MethodSummary {
             settling_time: m.path.settling_time,
             t_final: m.t_final,
             converged: m.converged,
-            stopped_by_horizon: m.stop_reason == "horizon reached",
+            ended_by: m.ended_by,
             compute_time_s,
             gradient_evaluations: evaluations,
             safety_failure: m.safety.as_ref().and_then(|r| r.failure.clone()),
@@ -386,6 +386,14 @@ pub fn run(
         .map_err(PipelineError::Start)?,
     };
 
+    // Refuse a bad start before the design's work. (One moment suffices to check a start;
+    // the flow itself targets the designed formation, which has all n.)
+    let mut screen = Controller::new(target, &spectrum, FlowSettings::default().with_moments(1)?)?;
+    if let Some(f) = &settings.safety {
+        screen = screen.with_safety(f.clone())?;
+    }
+    screen.check_start(&start)?;
+
     let check = check_spectrum(target, &spectrum);
     let designer = Designer::new(target, &spectrum, design_settings)?;
     let design = designer.run(&check);
@@ -466,6 +474,13 @@ fn compare(
              for the full cost, which is stiff and much slower)",
             target.n, target.n
         ));
+    }
+    if !direct.alignment.fits_workspace {
+        notes.push(
+            "the designed formation does not fit the workspace (its constraints were not \
+             met), so design-then-go placed it without the workspace"
+                .into(),
+        );
     }
     let spacing = target.constraints.spacing;
     if spacing > 0.0 && flow.motion.path.min_distance < spacing - 1e-9 {
@@ -566,16 +581,9 @@ impl Comparison {
             both("time to converge (controller)", &|m| {
                 format_quantity(m.settling_time)
             }),
-            both("motion ended by", &|m| {
-                if m.safety_failure.is_some() {
-                    "safety stop".into()
-                } else if m.converged {
-                    "its stopping rule".into()
-                } else if m.stopped_by_horizon {
-                    format!("horizon t = {}", format_quantity(m.t_final))
-                } else {
-                    format!("step limit at t = {}", format_quantity(m.t_final))
-                }
+            both("motion ended by", &|m| match m.ended_by {
+                crate::motion::Ending::Converged => m.ended_by.describe().to_string(),
+                other => format!("{} at t = {}", other.describe(), format_quantity(m.t_final)),
             }),
             both("compute time (s)", &|m| format_quantity(m.compute_time_s)),
             both("gradient evaluations", &|m| {

@@ -214,16 +214,64 @@ fn sweep_rows_match_the_bare_command_and_summarise() {
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap())
             .unwrap();
     assert_eq!(summary["runs"], 3);
-    // Row for seed 3 carries the same flow error as `spectral-design ring8.json --seed 3`.
+    // The row for seed 3 carries what `spectral-design ring8.json --seed 3` reports.
     let bare = json(&run(&[&target("ring8.json"), "--seed", "3", "--json"]));
     let row: Vec<&str> = lines[2].split(',').collect();
-    assert_eq!(row[0], "3");
-    let flow_error: f64 = row[2].parse().unwrap();
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let cell = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
+    assert_eq!(cell("seed"), "3");
+    assert_eq!(cell("error"), "");
+    let c = &bare["comparison"];
+    for (column, method, key) in [
+        ("flow_error", "flow", "max_eigenvalue_error"),
+        ("direct_error", "direct", "max_eigenvalue_error"),
+        ("flow_min_distance", "flow", "min_distance"),
+        ("direct_min_distance", "direct", "min_distance"),
+        ("flow_total_path", "flow", "total_path_length"),
+        ("direct_total_path", "direct", "total_path_length"),
+        ("flow_settling_time", "flow", "settling_time"),
+        ("direct_settling_time", "direct", "settling_time"),
+        ("flow_evaluations", "flow", "gradient_evaluations"),
+        ("design_evaluations", "direct", "gradient_evaluations"),
+    ] {
+        let v: f64 = cell(column).parse().unwrap();
+        assert_eq!(v, c[method][key].as_f64().unwrap(), "{column}");
+    }
+    assert_eq!(cell("flow_converged"), c["flow"]["converged"].to_string());
+}
+
+#[test]
+fn an_infeasible_design_is_reported_not_a_panic() {
+    // Ten robots 0.5 apart do not fit in the unit square; the designer's best effort
+    // violates the constraints and design-then-go must still run.
+    let dir = tempfile::tempdir().unwrap();
+    let t = dir.path().join("pack10.json");
+    std::fs::write(
+        &t,
+        r#"{"dim": 2, "c": 1, "metric": "l2", "moments": [0, 1.5, 1.0], "n": 10,
+            "spacing": 0.5, "workspace": {"min": [0, 0], "max": [1, 1]}}"#,
+    )
+    .unwrap();
+    let out = run(&[
+        t.to_str().unwrap(),
+        "--no-safety",
+        "--horizon",
+        "20",
+        "--json",
+    ]);
     assert_eq!(
-        flow_error,
-        bare["comparison"]["flow"]["max_eigenvalue_error"]
-            .as_f64()
-            .unwrap()
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    assert_eq!(v["comparison"]["requested_met"], false);
+    assert_eq!(v["direct"]["alignment"]["fits_workspace"], false);
+    assert!(
+        v["comparison"]["notes"]
+            .to_string()
+            .contains("does not fit the workspace")
     );
 }
 
@@ -246,6 +294,9 @@ fn bad_input_exits_2_with_one_line() {
     let wrong = dir.path().join("wrong.json");
     std::fs::write(&wrong, "[[0,0],[1,0]]").unwrap();
     let wrong = wrong.to_str().unwrap();
+    let far = dir.path().join("far.json");
+    std::fs::write(&far, "[[0,0],[1e160,0],[0,1],[1,1],[2,2],[3,3],[4,4]]").unwrap();
+    let far = far.to_str().unwrap();
     let cases: Vec<(Vec<&str>, &str, &str)> = vec![
         (vec!["missing.json"], "missing.json", "cannot read file"),
         (vec![&hex, "--moments", "0"], "hex.json", "at least 1"),
@@ -284,6 +335,12 @@ fn bad_input_exits_2_with_one_line() {
             "missing.json",
             "cannot read",
         ),
+        (
+            vec!["sweep", &hex, "--seeds", "0..18446744073709551615"],
+            "hex.json",
+            "at most 1000000",
+        ),
+        (vec![&hex, "--from", far], "far.json", "within ±1e6"),
     ];
     for (args, file, needle) in cases {
         let out = run(&args);

@@ -105,18 +105,45 @@ fn the_filter_respects_the_speed_limit_and_changes_only_what_it_must() {
     let u_hat = [1.0, 0.0, 0.0, 0.1, -1.0, 0.0];
     let (u, solved) = f.filter_counted(&x, &u_hat).unwrap();
     assert!(solved);
-    for ui in u.chunks(2) {
-        assert!(ui[0].hypot(ui[1]) <= 0.5 + 1e-7, "{u:?}");
+    let feasible = |v: &[f64]| {
+        let speeds = v.chunks(2).all(|w| w[0].hypot(w[1]) <= 0.5 + 1e-7);
+        let pairs = [(0, 1), (1, 2), (0, 2)].iter().all(|&(i, j)| {
+            let dx = [x[2 * i] - x[2 * j], x[2 * i + 1] - x[2 * j + 1]];
+            let du = [v[2 * i] - v[2 * j], v[2 * i + 1] - v[2 * j + 1]];
+            let h = dx[0] * dx[0] + dx[1] * dx[1] - 0.04;
+            2.0 * (dx[0] * du[0] + dx[1] * du[1]) >= -100.0 * h.powi(3) - 1e-7
+        });
+        speeds && pairs
+    };
+    assert!(feasible(&u), "{u:?}");
+    // Optimal: no feasible velocity on a fine grid of blends between u, û, 0 and the
+    // middle robot's request alone is closer to û.
+    let dist = |v: &[f64]| {
+        v.iter()
+            .zip(&u_hat)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+    };
+    let others = [
+        vec![0.0; 6],
+        vec![0.0, 0.0, 0.0, 0.1, 0.0, 0.0],
+        u_hat.to_vec(),
+    ];
+    for other in &others {
+        for k in 0..=100 {
+            let s = k as f64 / 100.0;
+            let v: Vec<f64> = u
+                .iter()
+                .zip(other)
+                .map(|(a, b)| (1.0 - s) * a + s * b)
+                .collect();
+            if feasible(&v) {
+                assert!(dist(&u) <= dist(&v) + 1e-7, "{v:?} is closer than {u:?}");
+            }
+        }
     }
-    let h: f64 = 0.09 - 0.04;
-    for (i, j) in [(0, 1), (1, 2), (0, 2)] {
-        let dx = [x[2 * i] - x[2 * j], x[2 * i + 1] - x[2 * j + 1]];
-        let du = [u[2 * i] - u[2 * j], u[2 * i + 1] - u[2 * j + 1]];
-        let lhs = 2.0 * (dx[0] * du[0] + dx[1] * du[1]);
-        let hij = dx[0] * dx[0] + dx[1] * dx[1] - 0.04;
-        assert!(lhs >= -100.0 * hij.powi(3) - 1e-7, "pair ({i},{j}): {lhs}");
-    }
-    assert!(h > 0.0);
+    // The filter does not simply stop the robots: the middle one keeps its request.
+    assert!((u[3] - 0.1).abs() < 1e-6, "{u:?}");
     // A request that is already safe passes through untouched.
     let calm = [0.01, 0.0, 0.0, 0.0, -0.01, 0.0];
     assert_eq!(f.filter_counted(&x, &calm).unwrap(), (calm.to_vec(), false));
@@ -152,6 +179,11 @@ fn a_failed_qp_stops_the_robots_and_says_so() {
             );
             assert!(motion.stop_reason.contains("the robots stopped"));
             assert!(!motion.converged);
+            assert!(
+                motion.t_final < 200.0,
+                "stopped early: t = {}",
+                motion.t_final
+            );
         }
     }
     assert!(stopped > 0, "no QP failed: the test would prove nothing");
