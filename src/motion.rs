@@ -216,13 +216,13 @@ impl System<f64, DVector<f64>> for ClosedLoop<'_> {
 /// the motion ends at the last state recorded before the failure.
 ///
 /// ```
-/// use spectral_design::motion::{integrate, Integration, Velocity, VelocityField};
+/// use spectral_design::motion::{integrate, Ending, Integration, Velocity, VelocityField};
 /// use spectral_design::safety::SafetyFilter;
 /// // Two robots on a line driven into each other; the filter keeps them 0.5 apart.
 /// struct Squeeze;
 /// impl VelocityField for Squeeze {
 ///     fn velocity(&self, x: &[f64]) -> Velocity { Velocity::Move(vec![1.0, -1.0]) }
-///     fn done(&self, _: &[f64], _: &[f64]) -> Option<(String, bool)> { None }
+///     fn done(&self, _: &[f64], _: &[f64]) -> Option<(String, Ending)> { None }
 /// }
 /// let filter = SafetyFilter::new(0.5, 1).unwrap();
 /// let settings = Integration { horizon: 5.0, rtol: 1e-6, atol: 1e-9, max_steps: 100_000, max_step: 0.1 };
