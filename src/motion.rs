@@ -12,7 +12,7 @@ use ode_solvers::{DVector, Dopri5, System};
 use serde::Serialize;
 
 use crate::network::{Formation, Metric, NetworkModel};
-use crate::safety::{SafetyFilter, SafetyReport, min_euclidean_distance};
+use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
 
 /// What a controller asks of the robots at one point.
 pub enum Velocity {
@@ -150,10 +150,6 @@ impl System<f64, DVector<f64>> for ClosedLoop<'_> {
             dy.copy_from_slice(&u);
             return;
         };
-        if filter.violation(x).is_some() {
-            dy.fill(REJECT_VELOCITY);
-            return;
-        }
         match filter.filter_counted(x, &u) {
             Ok((v, solved)) => {
                 let counter = if solved {
@@ -164,6 +160,8 @@ impl System<f64, DVector<f64>> for ClosedLoop<'_> {
                 counter.set(counter.get() + 1);
                 dy.copy_from_slice(&v);
             }
+            // A stage closer than the radius: reject the step, like a stage outside F.
+            Err(SafetyError::Unsafe { .. }) => dy.fill(REJECT_VELOCITY),
             Err(e) => {
                 // The robots stop: zero velocity is always safe.
                 state.failure.borrow_mut().get_or_insert((t, e.to_string()));
