@@ -503,6 +503,7 @@ impl Controller {
         let start_report = self.enter_feasible_set(start, &mut times, &mut states);
         let t0 = *times.last().unwrap();
         let x_start = states.last().unwrap().clone();
+        let before_flow = states.len();
 
         // A start that no contraction brings into F runs without the barrier, which would
         // be infinite along its whole path.
@@ -550,11 +551,11 @@ impl Controller {
         );
         let mut safety = motion.safety;
         if let Some(report) = safety.as_mut() {
-            // Include the contraction before the flow.
-            report.min_euclidean_distance = states
+            // Include the contraction before the flow (the motion measured the rest).
+            report.min_euclidean_distance = states[..before_flow]
                 .iter()
                 .map(|x| min_euclidean_distance(x, self.model.dim).0)
-                .fold(f64::INFINITY, f64::min);
+                .fold(report.min_euclidean_distance, f64::min);
         }
         let x_final = states.last().unwrap().clone();
         let final_eval = self.evaluate(&x_final);

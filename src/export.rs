@@ -245,12 +245,8 @@ pub fn flow_files(
 
     // Thin the path to at most ~1500 points for the moment chart; each needs an
     // eigendecomposition.
-    let stride = flow.times.len().div_ceil(1500).max(1);
     let mut series: Vec<Series> = Vec::new();
-    let picked: Vec<usize> = (0..flow.times.len())
-        .step_by(stride)
-        .chain(std::iter::once(flow.times.len() - 1))
-        .collect();
+    let picked = thinned(flow.times.len(), 1500);
     let mut per_k: Vec<Vec<(f64, f64)>> = vec![Vec::new(); 3];
     for &k in &picked {
         let m = crate::spectrum::moments(

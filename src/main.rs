@@ -444,15 +444,11 @@ fn run_sweep(
     }
     let settings = pipeline_settings(path, &target, args)?;
     // Fail on bad settings or an impossible target once, before the sweep.
-    if let Some(why) = TargetSpectrum::of(&target).failure {
+    let spectrum = TargetSpectrum::of(&target);
+    if let Some(why) = &spectrum.failure {
         return Err(bad(path, why));
     }
-    Designer::new(
-        &target,
-        &TargetSpectrum::of(&target),
-        DesignSettings::default(),
-    )
-    .map_err(|e| bad(path, e))?;
+    Designer::new(&target, &spectrum, DesignSettings::default()).map_err(|e| bad(path, e))?;
     prepare_output(out_dir)?;
     let bar = indicatif::ProgressBar::new(seeds.clone().count() as u64).with_style(
         indicatif::ProgressStyle::with_template(

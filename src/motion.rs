@@ -11,7 +11,7 @@ use std::cell::{Cell, RefCell};
 use ode_solvers::{DVector, Dopri5, System};
 use serde::Serialize;
 
-use crate::network::{Formation, Metric, NetworkModel};
+use crate::network::{Metric, NetworkModel, min_pair_distance};
 use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
 
 /// What a controller asks of the robots at one point.
@@ -378,8 +378,7 @@ impl PathStats {
         let mut min_distance = f64::INFINITY;
         let mut path_length = vec![0.0; n];
         for (k, state) in states.iter().enumerate() {
-            let f = Formation::new(d, state.clone()).expect("states keep their shape");
-            min_distance = min_distance.min(f.min_distance(model.metric).0);
+            min_distance = min_distance.min(min_pair_distance(state, d, model.metric).0);
             if k > 0 {
                 let prev = &states[k - 1];
                 for (i, len) in path_length.iter_mut().enumerate() {

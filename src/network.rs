@@ -299,16 +299,7 @@ impl Formation {
     /// assert_eq!(f.min_distance(Metric::L2), (1.0, 0, 2));
     /// ```
     pub fn min_distance(&self, metric: Metric) -> (f64, usize, usize) {
-        let mut best = (f64::INFINITY, 0, 1);
-        for i in 0..self.n() {
-            for j in (i + 1)..self.n() {
-                let dist = metric.distance(self.position(i), self.position(j));
-                if dist < best.0 {
-                    best = (dist, i, j);
-                }
-            }
-        }
-        best
+        min_pair_distance(&self.coords, self.dim, metric)
     }
 
     /// The first pair of robots at exactly the same position, if any.
@@ -316,4 +307,26 @@ impl Formation {
         let (dist, i, j) = self.min_distance(Metric::L1);
         (dist == 0.0).then_some((i, j))
     }
+}
+
+/// The closest pair of robots of stacked positions `x` (`dim` coordinates each) under
+/// `metric`: `(distance, i, j)` with `i < j`. For paths, where building a [`Formation`]
+/// per state would copy every state.
+///
+/// ```
+/// use spectral_design::network::{min_pair_distance, Metric};
+/// assert_eq!(min_pair_distance(&[0.0, 3.0, 1.0], 1, Metric::L2), (1.0, 0, 2));
+/// ```
+pub fn min_pair_distance(x: &[f64], dim: usize, metric: Metric) -> (f64, usize, usize) {
+    let n = x.len() / dim;
+    let mut best = (f64::INFINITY, 0, 1);
+    for i in 0..n {
+        for j in (i + 1)..n {
+            let dist = metric.distance(&x[i * dim..(i + 1) * dim], &x[j * dim..(j + 1) * dim]);
+            if dist < best.0 {
+                best = (dist, i, j);
+            }
+        }
+    }
+    best
 }

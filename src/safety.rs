@@ -173,22 +173,27 @@ impl SafetyFilter {
     ) -> Result<(Vec<f64>, bool), SafetyError> {
         let d = self.dim;
         let n = x.len() / d;
-        if let Some(e) = self.violation(x) {
-            return Err(e);
-        }
         let r2 = self.radius * self.radius;
         let v = self.max_speed;
         // Rows of the pair constraints −2 x_ijᵀ(u_i − u_j) ≤ γ h³. With ‖u_i‖ ≤ v a pair
         // can bind only if γh³ < 4v‖x_ij‖ (Cauchy–Schwarz), so the others are dropped:
         // the filtered velocity is the same, and the QP stays small for spread formations.
-        let mut pairs = Vec::new();
+        // The same pass finds the closest pair, for the safety check.
+        let mut pairs: Vec<(usize, usize, [f64; 3], f64)> = Vec::new();
+        let mut closest = (f64::INFINITY, 0, 1);
         let mut satisfied = u_hat
             .chunks(d)
             .all(|ui| ui.iter().map(|c| c * c).sum::<f64>().sqrt() <= v);
         for i in 0..n {
             for j in (i + 1)..n {
-                let xij: Vec<f64> = (0..d).map(|k| x[i * d + k] - x[j * d + k]).collect();
+                let mut xij = [0.0; 3];
+                for k in 0..d {
+                    xij[k] = x[i * d + k] - x[j * d + k];
+                }
                 let dist2: f64 = xij.iter().map(|c| c * c).sum();
+                if dist2 < closest.0 {
+                    closest = (dist2, i, j);
+                }
                 let h = dist2 - r2;
                 let bound = self.gain * h * h * h;
                 if bound >= 4.0 * v * dist2.sqrt() {
@@ -201,6 +206,14 @@ impl SafetyFilter {
                 pairs.push((i, j, xij, bound));
             }
         }
+        if closest.0 < r2 {
+            return Err(SafetyError::Unsafe {
+                i: closest.1,
+                j: closest.2,
+                distance: closest.0.sqrt(),
+                radius: self.radius,
+            });
+        }
         if satisfied {
             return Ok((u_hat.to_vec(), false));
         }
@@ -208,7 +221,7 @@ impl SafetyFilter {
         let (mut rows, mut cols, mut vals, mut b) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (m, (i, j, xij, bound)) in pairs.iter().enumerate() {
-            for (k, c) in xij.iter().enumerate() {
+            for (k, c) in xij[..d].iter().enumerate() {
                 rows.push(m);
                 cols.push(i * d + k);
                 vals.push(-2.0 * c);
@@ -262,19 +275,7 @@ fn settings(max_iterations: u32) -> DefaultSettings<f64> {
 /// The smallest Euclidean distance between two robots of stacked positions `x`, with the
 /// pair.
 pub fn min_euclidean_distance(x: &[f64], dim: usize) -> (f64, usize, usize) {
-    let n = x.len() / dim;
-    let mut best = (f64::INFINITY, 0, 1);
-    for i in 0..n {
-        for j in (i + 1)..n {
-            let d2: f64 = (0..dim)
-                .map(|k| (x[i * dim + k] - x[j * dim + k]).powi(2))
-                .sum();
-            if d2.sqrt() < best.0 {
-                best = (d2.sqrt(), i, j);
-            }
-        }
-    }
-    best
+    crate::network::min_pair_distance(x, dim, crate::network::Metric::L2)
 }
 
 /// What the filter did during one motion.
