@@ -93,6 +93,11 @@ pub struct TargetSpectrum {
     pub precision: Precision,
     /// Uncertainty of each moment, `moments_tolerance[k-1]` for `m_k`.
     pub moments_tolerance: Vec<f64>,
+    /// Uncertainty of each eigenvalue (same order as `eigenvalues`; empty without them).
+    /// Given eigenvalues carry their rounding; eigenvalues recovered from moments carry
+    /// the moments' uncertainty propagated through the inverse map
+    /// ([`eigenvalue_uncertainty`]), which is `∞` where it is not determined.
+    pub eigenvalues_tolerance: Vec<f64>,
     /// How the eigenvalues were obtained, when not given directly.
     pub note: Option<String>,
     /// Why no real spectrum could be found, for full-moment targets.
@@ -132,6 +137,7 @@ impl TargetSpectrum {
                     moments: m.clone(),
                     precision,
                     moments_tolerance: tol.clone(),
+                    eigenvalues_tolerance: Vec::new(),
                     note: None,
                     failure: None,
                 };
@@ -142,9 +148,14 @@ impl TargetSpectrum {
                     Ok(l) => {
                         out.note = Some(
                             "eigenvalues from the moments by Newton's identities and the roots \
-                             of the characteristic polynomial"
+                             of the characteristic polynomial; each carries the moments' \
+                             uncertainty propagated through that inverse map"
                                 .into(),
                         );
+                        out.eigenvalues_tolerance = eigenvalue_uncertainty(&l, &tol);
+                        out.note = out
+                            .note
+                            .map(|n| n + &undetermined(&out.eigenvalues_tolerance));
                         out.eigenvalues = Some(l);
                     }
                     Err(e) => {
@@ -155,6 +166,10 @@ impl TargetSpectrum {
                                  nearest real spectrum matches every moment within its \
                                  rounding (worst {worst:.2} of the tolerance) and is used"
                             ));
+                            out.eigenvalues_tolerance = eigenvalue_uncertainty(&l, &tol);
+                            out.note = out
+                                .note
+                                .map(|n| n + &undetermined(&out.eigenvalues_tolerance));
                             out.eigenvalues = Some(l);
                         } else {
                             out.failure = Some(format!(
@@ -186,6 +201,7 @@ impl TargetSpectrum {
             })
             .collect();
         TargetSpectrum {
+            eigenvalues_tolerance: vec![precision.delta; n],
             eigenvalues: Some(l),
             moments: m,
             precision,
@@ -194,6 +210,73 @@ impl TargetSpectrum {
             failure: None,
         }
     }
+}
+
+/// A clause for the note when the moments leave some eigenvalue undetermined (uncertain
+/// by more than 0.01): the eigenvalue conditions then cannot fail for it.
+fn undetermined(tolerance: &[f64]) -> String {
+    let loose = tolerance.iter().filter(|t| **t > 0.01).count();
+    if loose == 0 {
+        return String::new();
+    }
+    let worst = tolerance.iter().fold(0.0f64, |a, t| a.max(*t));
+    format!(
+        "; the moments leave {loose} of the {} eigenvalues uncertain by more than 0.01 \
+         (worst ±{worst:.1e}), so conditions on those are inconclusive",
+        tolerance.len()
+    )
+}
+
+/// How far each eigenvalue may move when the moments `m_1..m_n` move within `tolerance`,
+/// to first order: `|δλ_j| ≤ Σ_k |c_jk| (n/k) tolerance_k`, where `c_jk` is the coefficient
+/// of `t^{k−1}` in the Lagrange polynomial `L_j(t) = Π_{i≠j} (t − λ_i)/(λ_j − λ_i)`.
+///
+/// Why: `δm_k = (k/n) Σ_j λ_j^{k−1} δλ_j`, so `(n/k) δm_k = (M δλ)_k` with the Vandermonde
+/// matrix `M_kj = λ_j^{k−1}`, and row `j` of `M⁻¹` holds the coefficients of `L_j`
+/// (`L_j(λ_i) = δ_ij`). A simple eigenvalue is an analytic function of the moments, so the
+/// bound is the right size for it even when others are clustered; a cluster itself gets
+/// a huge (or infinite, for repeated values) bound, which is honest: there the moments in
+/// floating point barely determine the individual eigenvalues (docs/design.md).
+///
+/// ```
+/// use spectral_design::design::eigenvalue_uncertainty;
+/// // Two robots: m_2 = λ², so δλ = δm_2/(2λ) = 1e-6 at λ = ±0.5.
+/// let t = eigenvalue_uncertainty(&[-0.5, 0.5], &[0.0, 1e-6]);
+/// assert!((t[0] - 1e-6).abs() < 1e-15 && (t[1] - 1e-6).abs() < 1e-15);
+/// ```
+pub fn eigenvalue_uncertainty(eigenvalues: &[f64], tolerance: &[f64]) -> Vec<f64> {
+    let n = eigenvalues.len();
+    (0..n)
+        .map(|j| {
+            // Coefficients of Π_{i≠j} (t − λ_i), lowest degree first.
+            let mut coefficients = vec![1.0];
+            let mut denominator = 1.0;
+            for (i, &li) in eigenvalues.iter().enumerate() {
+                if i == j {
+                    continue;
+                }
+                let mut next = vec![0.0; coefficients.len() + 1];
+                for (k, &ck) in coefficients.iter().enumerate() {
+                    next[k + 1] += ck;
+                    next[k] -= li * ck;
+                }
+                coefficients = next;
+                denominator *= eigenvalues[j] - li;
+            }
+            let bound: f64 = coefficients
+                .iter()
+                .zip(tolerance)
+                .enumerate()
+                .map(|(k, (ck, tk))| ck.abs() * n as f64 / (k + 1) as f64 * tk)
+                .sum::<f64>()
+                / denominator.abs();
+            if bound.is_finite() {
+                bound
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect()
 }
 
 /// The outcome of the realizability check.
@@ -322,7 +405,7 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
                 tolerance: 0.0,
                 detail: format!("{} values for n = {n}", l.len()),
             });
-            spectrum_conditions(l, n, delta, &mut checks);
+            spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &mut checks);
         }
         (None, None) => {}
     }
@@ -372,7 +455,8 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
 }
 
 /// Conditions on a full, real spectrum `l` (ascending).
-fn spectrum_conditions(l: &[f64], n: usize, delta: f64, checks: &mut Vec<Condition>) {
+/// `tolerance[i]` is the uncertainty of `l[i]`.
+fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<Condition>) {
     let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs()));
     let num = NUMERICAL * (1.0 + rho);
     let lmax = l[n - 1];
@@ -380,25 +464,33 @@ fn spectrum_conditions(l: &[f64], n: usize, delta: f64, checks: &mut Vec<Conditi
     checks.push(Condition::new(
         "trace zero",
         0.0 - (sum / n as f64).abs(),
-        delta + num,
+        tolerance.iter().sum::<f64>() / n as f64 + num,
         format!("m_1 = Σλ/n = {:.3e} (a_ii = 0)", sum / n as f64),
     ));
     if n == 2 {
         checks.push(Condition::new(
             "Perron–Frobenius (n = 2)",
             -(l[0] + l[1]).abs(),
-            2.0 * delta + num,
+            tolerance[0] + tolerance[1] + num,
             format!(
                 "n = 2 forces the spectrum {{−a, a}}: λ_1 + λ_2 = {:.3e}",
                 l[0] + l[1]
             ),
         ));
     } else {
-        let second = l[..n - 1].iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        let (second_at, second) =
+            l[..n - 1]
+                .iter()
+                .map(|v| v.abs())
+                .enumerate()
+                .fold(
+                    (0, 0.0f64),
+                    |best, (i, v)| if v > best.1 { (i, v) } else { best },
+                );
         checks.push(Condition::new(
             "Perron–Frobenius",
             lmax - second - num,
-            2.0 * delta,
+            tolerance[n - 1] + tolerance[second_at],
             format!(
                 "λ_max = {lmax:.6} must be simple and exceed every other |λ_i| (largest {second:.6}), since A² > 0"
             ),
@@ -407,7 +499,7 @@ fn spectrum_conditions(l: &[f64], n: usize, delta: f64, checks: &mut Vec<Conditi
     checks.push(Condition::new(
         "I + A positive definite",
         l[0] + 1.0 - num,
-        delta,
+        tolerance[0],
         format!(
             "exp(−c‖·‖) is a positive-definite kernel, so λ_min = {:.6} > −1",
             l[0]
@@ -416,7 +508,7 @@ fn spectrum_conditions(l: &[f64], n: usize, delta: f64, checks: &mut Vec<Conditi
     checks.push(Condition::new(
         "entries below 1: λ_max",
         (n - 1) as f64 - lmax - num,
-        delta,
+        tolerance[n - 1],
         format!("0 < a_ij < 1 gives λ_max = {lmax:.6} < n − 1 = {}", n - 1),
     ));
 }
@@ -544,8 +636,8 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
     let Constraints { spacing, workspace } = &target.constraints;
     let m = &ts.moments;
     let tol = &ts.moments_tolerance;
-    let delta = ts.precision.delta;
     let lmax = ts.eigenvalues.as_ref().map(|l| l[n - 1]);
+    let lmax_tolerance = ts.eigenvalues_tolerance.last().copied().unwrap_or(0.0);
     // Entrywise 0 ≤ B ≤ A implies B^k ≤ A^k entrywise, so bounds on the entries bound
     // every moment through the complete graph's moments μ_k.
     let mut bound = |name: &str, q: f64, upper: bool, why: String| {
@@ -554,7 +646,7 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
         if let Some(lmax) = lmax {
             let b = (n - 1) as f64 * q;
             let margin = sign * (b - lmax);
-            let t = delta + NUMERICAL * (1.0 + b);
+            let t = lmax_tolerance + NUMERICAL * (1.0 + b);
             worst = (
                 margin,
                 format!("λ_max = {lmax:.6} vs (n−1)·{q:.4} = {b:.6}"),

@@ -252,3 +252,92 @@ fn bad_input_exits_2_with_one_line_naming_the_file() {
         "is a directory",
     );
 }
+
+/// Found by a 20 000-case stress run (2026-12-13): a 12-robot line whose ten lower
+/// eigenvalues crowd into [−0.99, −0.81] beside λ_max = 9.7. From its own moments the
+/// inverse map returns λ_min = −1.005; checked with the moments' tolerance as if it were
+/// an eigenvalue's, a real formation was called unrealizable.
+#[test]
+fn moments_of_a_real_formation_are_never_unrealizable_when_eigenvalues_are_clustered() {
+    use spectral_design::design::TargetSpectrum;
+    use spectral_design::spectrum::{eigenvalues, moments};
+    use spectral_design::{Metric, NetworkModel};
+    let c = 0.32838213718657994;
+    let model = NetworkModel::new(1, c, Metric::L1).unwrap();
+    let x = [
+        0.5050683905227247,
+        0.9065705793630854,
+        0.6103631026865733,
+        0.4167909136082178,
+        0.0,
+        0.1638980708099068,
+        0.8672553828074065,
+        0.3079764437598199,
+        0.20731914470123755,
+        0.9947745883659992,
+        0.7675679691129129,
+        0.7320624443894195,
+    ];
+    let l = eigenvalues(&model.adjacency(&x));
+    let json = format!(
+        r#"{{"dim": 1, "c": {c}, "metric": "l1", "n": 12, "moments": {:?}}}"#,
+        moments(&l, 12)
+    );
+    let t = Target::from_json(&json).unwrap();
+    let ts = TargetSpectrum::of(&t);
+    let recovered = ts.eigenvalues.as_ref().unwrap();
+    // The inverse map really is that far off, and the uncertainty covers it.
+    assert!(recovered[0] < -1.0, "{recovered:?}");
+    assert!((recovered[0] - l[0]).abs() <= ts.eigenvalues_tolerance[0]);
+    // λ_max is simple and well separated, so it stays sharply determined.
+    assert!(
+        ts.eigenvalues_tolerance[11] < 1e-8,
+        "{:?}",
+        ts.eigenvalues_tolerance
+    );
+    let report = check(&t);
+    assert_ne!(report.verdict, Verdict::Unrealizable, "{:?}", report.checks);
+    assert!(
+        report.notes.iter().any(|n| n.contains("inconclusive")),
+        "{:?}",
+        report.notes
+    );
+}
+
+#[test]
+fn eigenvalue_uncertainty_matches_perturbed_moments() {
+    use spectral_design::design::eigenvalue_uncertainty;
+    use spectral_design::spectrum::{moments, moments_to_eigenvalues};
+    // Well-separated eigenvalues: moving one moment by δ moves λ_j by about
+    // |[t^{k−1}] L_j|·(n/k)·δ, and the bound is the sum of those over k.
+    let l = [-0.9, -0.4, 0.1, 1.2];
+    let m = moments(&l, 4);
+    let delta = 1e-7;
+    let mut bound = [0.0; 4];
+    for k in 0..4 {
+        let mut tol = vec![0.0; 4];
+        tol[k] = delta;
+        let single = eigenvalue_uncertainty(&l, &tol);
+        let mut moved = m.clone();
+        moved[k] += delta;
+        let back = moments_to_eigenvalues(&moved).unwrap();
+        for j in 0..4 {
+            let shift = (back[j] - l[j]).abs();
+            // First order: equal up to O(δ²) and rounding.
+            assert!(
+                (shift - single[j]).abs() <= 1e-3 * single[j] + 1e-12,
+                "m_{} λ_{j}: moved {shift:e}, predicted {:e}",
+                k + 1,
+                single[j]
+            );
+            bound[j] += single[j];
+        }
+    }
+    let all = eigenvalue_uncertainty(&l, &[delta; 4]);
+    for j in 0..4 {
+        assert!((all[j] - bound[j]).abs() <= 1e-12 * bound[j]);
+    }
+    // A repeated eigenvalue is not determined at all.
+    let t = eigenvalue_uncertainty(&[-0.5, -0.5, 1.0], &[1e-9; 3]);
+    assert!(t[0].is_infinite() && t[1].is_infinite() && t[2].is_finite());
+}

@@ -1,5 +1,7 @@
 //! Costs and their analytic gradients: finite differences, invariances.
 
+mod common;
+
 use proptest::prelude::*;
 use spectral_design::costs::{Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate};
 use spectral_design::spectrum::{eigenvalues, moments};
@@ -72,10 +74,9 @@ fn costs(model: &NetworkModel, x: &[f64], other: &[f64]) -> Vec<(String, Box<dyn
     ]
 }
 
-fn finite_difference(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Vec<f64> {
+fn finite_difference(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost, h: f64) -> Vec<f64> {
     // Fourth-order central differences: the barrier's curvature ε/e⁴ makes the
     // second-order stencil's truncation error visible at the 1e-6 level.
-    let h = 1e-5;
     let at = |k: usize, t: f64| {
         let mut p = x.to_vec();
         p[k] += t;
@@ -86,25 +87,92 @@ fn finite_difference(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -
         .collect()
 }
 
+/// The smallest distance between two eigenvalues of `A(x)`.
+fn eigenvalue_gap(model: &NetworkModel, x: &[f64]) -> f64 {
+    let l = eigenvalues(&model.adjacency(x));
+    l.windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The step for central differences of `cost` at `x`, or `None` where no step resolves it.
+///
+/// Moment costs are polynomials in the weights and take h = 1e-5. The sorted-eigenvalue
+/// cost is smooth only between eigenvalue crossings: near an avoided crossing with gap g
+/// its derivatives grow like 1/g^k, so the stencil must stay well inside the gap
+/// (h = g/100). Below g = 1e-5 that step would drown in rounding (ε·|F|/h), so such
+/// points are left to the invariance tests.
+fn step_for(name: &str, model: &NetworkModel, x: &[f64]) -> Option<f64> {
+    if name != "eigenvalues" {
+        return Some(1e-5);
+    }
+    let gap = eigenvalue_gap(model, x);
+    (gap >= 1e-5).then(|| (gap / 100.0).min(1e-5))
+}
+
 fn norm(v: &[f64]) -> f64 {
     v.iter().map(|a| a * a).sum::<f64>().sqrt()
 }
 
+fn gradients_match(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), TestCaseError> {
+    for (name, cost) in costs(model, x, other) {
+        let Some(h) = step_for(&name, model, x) else {
+            continue;
+        };
+        let g = evaluate(model, x, cost.as_ref()).gradient;
+        let fd = finite_difference(model, x, cost.as_ref(), h);
+        let diff: Vec<f64> = g.iter().zip(&fd).map(|(a, b)| a - b).collect();
+        let scale = norm(&g).max(1e-8);
+        prop_assert!(
+            norm(&diff) / scale <= 1e-6,
+            "{name} ({:?}, d = {}): relative error {:.3e} (h = {h:e})",
+            model.metric,
+            model.dim,
+            norm(&diff) / scale
+        );
+    }
+    Ok(())
+}
+
+/// Found by CI (2026-12-13): two eigenvalues 1.5e-5 apart. With h = 1e-5 the stencil
+/// straddled the avoided crossing and missed by 1.1e-6; the analytic gradient was right
+/// (h = 1e-6 agrees to 1e-9).
+#[test]
+fn eigenvalue_gradient_near_an_avoided_crossing() {
+    let model = NetworkModel::new(1, 0.8837355480584289, Metric::L2).unwrap();
+    let x = [
+        0.9079842026814235,
+        1.0052876352638387,
+        0.67265436895745,
+        1.4605549429504863,
+        0.17280224170829903,
+        0.9593943189686615,
+        0.31511498093933815,
+        0.2243270059457369,
+        0.1246842422068889,
+    ];
+    let other = [
+        0.0,
+        0.9484568151963886,
+        0.009874348471742938,
+        1.3966412498300596,
+        0.6831082986393722,
+        0.6027148442172398,
+        0.4673039417829269,
+        0.6044029743102067,
+        1.1353320515689265,
+    ];
+    let gap = eigenvalue_gap(&model, &x);
+    assert!((1e-5..2e-5).contains(&gap), "gap {gap:e}");
+    gradients_match(&model, &x, &other).unwrap();
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(200))]
+    #![proptest_config(common::property_cases(200))]
 
     #[test]
     fn gradients_match_central_differences((model, x, other) in case()) {
-        for (name, cost) in costs(&model, &x, &other) {
-            let g = evaluate(&model, &x, cost.as_ref()).gradient;
-            let fd = finite_difference(&model, &x, cost.as_ref());
-            let diff: Vec<f64> = g.iter().zip(&fd).map(|(a, b)| a - b).collect();
-            let scale = norm(&g).max(1e-8);
-            prop_assert!(
-                norm(&diff) / scale <= 1e-6,
-                "{name} ({:?}, d = {}): relative error {:.3e}", model.metric, model.dim, norm(&diff) / scale
-            );
-        }
+        gradients_match(&model, &x, &other)?;
     }
 
     #[test]
@@ -196,18 +264,113 @@ fn moment_gradient_is_the_papers_lemma() {
     }
 }
 
+/// How far apart the powers and eigen routes may honestly be for a moment cost.
+///
+/// A backward-stable eigensolver gets each eigenvalue to about u·ρ (ρ the spectral
+/// radius, u the unit roundoff), so the eigen route's moments carry errors up to
+/// δm_k ≈ k·u·ρ^k. Near the target the residuals m_k − m*_k are small differences of
+/// large numbers, so these errors pass undamped into ∂F/∂m_k and are multiplied by
+/// (k/n)‖A^{k−1}‖ in the gradient. The bound propagates δm_k (with a factor n for the
+/// solver's constant) through the cost itself. It returns the propagated errors of the
+/// value and of ∂F/∂A; the test adds the relative 1e-10 and 1e-9 it always allowed.
+fn routes_tolerance(a: &nalgebra::DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, f64) {
+    use spectral_design::spectrum::moments_of_matrix;
+    let n = a.nrows();
+    let u = f64::EPSILON / 2.0;
+    let rho = eigenvalues(a).iter().fold(0.0f64, |r, l| r.max(l.abs()));
+    let m = moments_of_matrix(a, s);
+    let mut dm = vec![0.0; s];
+    cost.value_and_moment_derivative(&m, &mut dm);
+    // ‖A^{k−1}‖_F for k = 1..s.
+    let mut power_norms = Vec::with_capacity(s);
+    let mut power = nalgebra::DMatrix::<f64>::identity(n, n);
+    for _ in 0..s {
+        power_norms.push(power.norm());
+        power = &power * a;
+    }
+    let gradient_scale = |d: &[f64]| -> f64 {
+        d.iter()
+            .enumerate()
+            .map(|(j, v)| v.abs() * (j + 1) as f64 / n as f64 * power_norms[j])
+            .sum()
+    };
+    let (mut value_error, mut gradient_error) = (0.0, 0.0);
+    for k in 1..=s {
+        let delta = n as f64 * k as f64 * u * rho.powi(k as i32);
+        value_error += dm[k - 1].abs() * delta;
+        let worst = [-1.0, 1.0].map(|sign| {
+            let mut moved = m.clone();
+            moved[k - 1] += sign * delta;
+            let mut dm_moved = vec![0.0; s];
+            cost.value_and_moment_derivative(&moved, &mut dm_moved);
+            let change: Vec<f64> = dm_moved.iter().zip(&dm).map(|(p, q)| p - q).collect();
+            gradient_scale(&change)
+        });
+        gradient_error += worst[0].max(worst[1]);
+    }
+    (value_error, gradient_error)
+}
+
+fn routes_agree(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), TestCaseError> {
+    use spectral_design::costs::{POWERS_UP_TO, by_eigendecomposition, by_powers};
+    let a = model.adjacency(x);
+    for (name, cost) in costs(model, x, other) {
+        let Some(s) = cost.moment_order() else {
+            continue;
+        };
+        if s > POWERS_UP_TO {
+            continue;
+        }
+        let (v1, g1) = by_powers(&a, s, cost.as_ref());
+        let (v2, g2) = by_eigendecomposition(&a, cost.as_ref());
+        let (value_error, gradient_error) = routes_tolerance(&a, s, cost.as_ref());
+        let value_bound = 1e-10 * (1.0 + v1.abs()) + value_error;
+        let gradient_bound = 1e-9 * (1.0 + g1.norm()) + gradient_error;
+        prop_assert!(
+            (v1 - v2).abs() <= value_bound,
+            "{name}: {v1} vs {v2}, bound {value_bound:e}"
+        );
+        let gap = (&g1 - &g2).norm();
+        prop_assert!(
+            gap <= gradient_bound,
+            "{name}: ‖Δ∂F/∂A‖ = {gap:e}, bound {gradient_bound:e}"
+        );
+    }
+    Ok(())
+}
+
 proptest! {
+    #![proptest_config(common::property_cases(256))]
+
     #[test]
     fn powers_and_eigendecomposition_agree((model, x, other) in case()) {
-        use spectral_design::costs::{by_eigendecomposition, by_powers, POWERS_UP_TO};
-        let a = model.adjacency(&x);
-        for (name, cost) in costs(&model, &x, &other) {
-            let Some(s) = cost.moment_order() else { continue };
-            if s > POWERS_UP_TO { continue; }
-            let (v1, g1) = by_powers(&a, s, cost.as_ref());
-            let (v2, g2) = by_eigendecomposition(&a, cost.as_ref());
-            prop_assert!((v1 - v2).abs() <= 1e-10 * (1.0 + v1.abs()), "{name}: {v1} vs {v2}");
-            prop_assert!((&g1 - &g2).norm() <= 1e-9 * (1.0 + g1.norm()), "{name}");
-        }
+        routes_agree(&model, &x, &other)?;
     }
+}
+
+/// Found by CI (2026-12-13): seven robots on a line, moments up to s = n = 7, with
+/// λ_max = 4.34 so that ‖A⁶‖ ≈ 7·10³. The eigen route's gradient was 1.1e-8 off (checked
+/// in 50-digit arithmetic; the powers route was 8e-11 off), above the plain 9e-9 bound.
+#[test]
+fn routes_agree_when_high_powers_amplify_eigenvalue_error() {
+    let model = NetworkModel::new(1, 0.5313771569078041, Metric::L1).unwrap();
+    let x = [
+        1.3585527668849937,
+        0.874851924310064,
+        0.08688905783988014,
+        1.4829094305329955,
+        1.4125018464527423,
+        0.05242619871126422,
+        1.3609172651442378,
+    ];
+    let other = [
+        0.1674019118781294,
+        0.11325632051589701,
+        1.2526305526648933,
+        1.1510928021432927,
+        0.8644564449482846,
+        1.3784936209022924,
+        0.18456368455941383,
+    ];
+    routes_agree(&model, &x, &other).unwrap();
 }

@@ -1,5 +1,7 @@
 //! Property tests of the spectral mathematics and the necessary conditions.
 
+mod common;
+
 use nalgebra::DMatrix;
 use proptest::prelude::*;
 use spectral_design::design::{Verdict, check};
@@ -69,7 +71,7 @@ fn failed(t: &Target) -> Vec<String> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(200))]
+    #![proptest_config(common::property_cases(200))]
 
     #[test]
     fn moments_round_trip(mut l in prop::collection::vec(-1.0f64..3.0, 2..9)) {

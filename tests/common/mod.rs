@@ -70,3 +70,18 @@ pub fn assert_bad_input(out: &Output, file: &str, needle: &str) {
 pub fn truncate2(x: f64) -> f64 {
     (x * 100.0).trunc() / 100.0
 }
+
+/// Property-test settings with `cases` cases, unless `PROPTEST_CASES` asks for more (for
+/// stress runs: `PROPTEST_CASES=20000 cargo test --release --test costs`). The budget of
+/// rejected inputs grows with the cases, so a stress run is not aborted for rejecting
+/// the same fraction of inputs that a normal run rejects.
+pub fn property_cases(cases: u32) -> proptest::test_runner::Config {
+    let from_env = std::env::var("PROPTEST_CASES")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok());
+    let cases = from_env.map_or(cases, |e| e.max(cases));
+    let mut config = proptest::test_runner::Config::with_cases(cases);
+    config.max_global_rejects = config.max_global_rejects.max(4 * cases);
+    config.max_local_rejects = config.max_local_rejects.max(16 * cases);
+    config
+}
