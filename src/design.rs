@@ -212,8 +212,9 @@ impl TargetSpectrum {
     }
 }
 
-/// A clause for the note when the moments leave some eigenvalue undetermined (uncertain
-/// by more than 0.01): the eigenvalue conditions then cannot fail for it.
+/// A clause for the note when the moments leave some eigenvalue loosely determined
+/// (first-order uncertainty above 0.01): the eigenvalue conditions then cannot fail for it,
+/// while the Hankel and localizing conditions on the moments still can.
 fn undetermined(tolerance: &[f64]) -> String {
     let loose = tolerance.iter().filter(|t| **t > 0.01).count();
     if loose == 0 {
@@ -221,8 +222,10 @@ fn undetermined(tolerance: &[f64]) -> String {
     }
     let worst = tolerance.iter().fold(0.0f64, |a, t| a.max(*t));
     format!(
-        "; the moments leave {loose} of the {} eigenvalues uncertain by more than 0.01 \
-         (worst ±{worst:.1e}), so conditions on those are inconclusive",
+        "; the moments determine {loose} of the {} eigenvalues only loosely (first-order \
+         bound up to ±{worst:.1e}, infinite for repeated values and an overestimate for \
+         clustered ones), so the eigenvalue conditions cannot fail on those; the moment \
+         conditions still apply",
         tolerance.len()
     )
 }
@@ -312,7 +315,8 @@ pub struct Condition {
     /// How far inside (positive) or outside (negative) the bound the target lies, before
     /// the tolerance is applied.
     pub margin: f64,
-    /// The uncertainty allowed.
+    /// The uncertainty allowed; `∞` (`null` in JSON) when the target leaves the quantity
+    /// undetermined, e.g. a repeated eigenvalue recovered from moments.
     pub tolerance: f64,
     /// The numbers behind the verdict.
     pub detail: String,

@@ -298,7 +298,7 @@ fn moments_of_a_real_formation_are_never_unrealizable_when_eigenvalues_are_clust
     let report = check(&t);
     assert_ne!(report.verdict, Verdict::Unrealizable, "{:?}", report.checks);
     assert!(
-        report.notes.iter().any(|n| n.contains("inconclusive")),
+        report.notes.iter().any(|n| n.contains("only loosely")),
         "{:?}",
         report.notes
     );
@@ -340,4 +340,30 @@ fn eigenvalue_uncertainty_matches_perturbed_moments() {
     // A repeated eigenvalue is not determined at all.
     let t = eigenvalue_uncertainty(&[-0.5, -0.5, 1.0], &[1e-9; 3]);
     assert!(t[0].is_infinite() && t[1].is_infinite() && t[2].is_finite());
+}
+
+#[test]
+fn moment_conditions_still_reject_what_loose_eigenvalues_cannot() {
+    // A double eigenvalue below −1: from the moments its first-order uncertainty is
+    // infinite, so "I + A positive definite" cannot fail, but the localizing matrix for
+    // λ > −1 still does.
+    let l = [-1.2f64, -1.2, 0.4, 2.0];
+    let m: Vec<f64> = (1..=4)
+        .map(|k| l.iter().map(|v| v.powi(k)).sum::<f64>() / 4.0)
+        .collect();
+    let json = format!(r#"{{"dim": 2, "c": 1, "metric": "l2", "n": 4, "moments": {m:?}}}"#);
+    let report = check(&Target::from_json(&json).unwrap());
+    assert_eq!(report.verdict, Verdict::Unrealizable);
+    let failed: Vec<&str> = report
+        .checks
+        .iter()
+        .filter(|c| !c.passed)
+        .map(|c| c.name.as_str())
+        .collect();
+    assert_eq!(
+        failed,
+        ["localizing matrix for λ > −1"],
+        "{:?}",
+        report.checks
+    );
 }
