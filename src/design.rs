@@ -152,7 +152,8 @@ impl TargetSpectrum {
                              uncertainty propagated through that inverse map"
                                 .into(),
                         );
-                        out.eigenvalues_tolerance = eigenvalue_uncertainty(&l, &tol);
+                        out.eigenvalues_tolerance =
+                            eigenvalue_uncertainty(&l, &anchored(&l, m, &tol));
                         out.note = out
                             .note
                             .map(|n| n + &undetermined(&out.eigenvalues_tolerance));
@@ -166,7 +167,8 @@ impl TargetSpectrum {
                                  nearest real spectrum matches every moment within its \
                                  rounding (worst {worst:.2} of the tolerance) and is used"
                             ));
-                            out.eigenvalues_tolerance = eigenvalue_uncertainty(&l, &tol);
+                            out.eigenvalues_tolerance =
+                                eigenvalue_uncertainty(&l, &anchored(&l, m, &tol));
                             out.note = out
                                 .note
                                 .map(|n| n + &undetermined(&out.eigenvalues_tolerance));
@@ -212,6 +214,17 @@ impl TargetSpectrum {
     }
 }
 
+/// The moments' tolerance seen from a recovered spectrum `l`: it reproduces the target
+/// moments `m` only to its residual, so the propagation starts from there.
+fn anchored(l: &[f64], m: &[f64], tol: &[f64]) -> Vec<f64> {
+    moments(l, m.len())
+        .iter()
+        .zip(m)
+        .zip(tol)
+        .map(|((got, want), t)| t + (got - want).abs())
+        .collect()
+}
+
 /// A clause for the note when the moments leave some eigenvalue loosely determined
 /// (first-order uncertainty above 0.01): the eigenvalue conditions then cannot fail for it,
 /// while the Hankel and localizing conditions on the moments still can.
@@ -222,59 +235,69 @@ fn undetermined(tolerance: &[f64]) -> String {
     }
     let worst = tolerance.iter().fold(0.0f64, |a, t| a.max(*t));
     format!(
-        "; the moments determine {loose} of the {} eigenvalues only loosely (first-order \
-         bound up to ±{worst:.1e}, infinite for repeated values and an overestimate for \
-         clustered ones), so the eigenvalue conditions cannot fail on those; the moment \
-         conditions still apply",
+        "; the moments determine {loose} of the {} eigenvalues only loosely (uncertain by \
+         up to ±{worst:.1e}; ±inf where they are repeated or clustered), so the \
+         eigenvalue conditions cannot fail on those; the moment conditions still apply",
         tolerance.len()
     )
 }
 
-/// How far each eigenvalue may move when the moments `m_1..m_n` move within `tolerance`,
-/// to first order: `|δλ_j| ≤ Σ_k |c_jk| (n/k) tolerance_k`, where `c_jk` is the coefficient
-/// of `t^{k−1}` in the Lagrange polynomial `L_j(t) = Π_{i≠j} (t − λ_i)/(λ_j − λ_i)`.
+/// How far each eigenvalue may move when the moments `m_1..m_n` move within `tolerance`:
+/// twice the first-order bound `Σ_k |c_jk| (n/k) tolerance_k`, where `c_jk` is the
+/// coefficient of `t^{k−1}` in the Lagrange polynomial `L_j(t) = Π_{i≠j} (t − λ_i)/(λ_j − λ_i)`,
+/// and `∞` where first order cannot be trusted.
 ///
 /// Why: `δm_k = (k/n) Σ_j λ_j^{k−1} δλ_j`, so `(n/k) δm_k = (M δλ)_k` with the Vandermonde
 /// matrix `M_kj = λ_j^{k−1}`, and row `j` of `M⁻¹` holds the coefficients of `L_j`
 /// (`L_j(λ_i) = δ_ij`). A simple eigenvalue is an analytic function of the moments, so the
-/// bound is the right size for it even when others are clustered; a cluster itself gets
-/// a huge (or infinite, for repeated values) bound, which is honest: there the moments in
-/// floating point barely determine the individual eigenvalues (docs/design.md).
+/// bound has the right size for it even when others are clustered. First order holds only
+/// well inside the distance `g_j` to the nearest other eigenvalue: at a bound of `g_j/10`
+/// the true shift was measured at 1.13 times it, hence the factor 2, and beyond `g_j/10`
+/// (clusters, repeated values) the eigenvalue counts as undetermined (`∞`). The derivation
+/// is in docs/realizability.md.
 ///
 /// ```
 /// use spectral_design::design::eigenvalue_uncertainty;
-/// // Two robots: m_2 = λ², so δλ = δm_2/(2λ) = 1e-6 at λ = ±0.5.
+/// // Two robots: m_2 = λ², so to first order δλ = δm_2/(2|λ|) = 1e-6 at λ = ±0.5.
 /// let t = eigenvalue_uncertainty(&[-0.5, 0.5], &[0.0, 1e-6]);
-/// assert!((t[0] - 1e-6).abs() < 1e-15 && (t[1] - 1e-6).abs() < 1e-15);
+/// assert!((t[0] - 2e-6).abs() < 1e-15 && (t[1] - 2e-6).abs() < 1e-15);
+/// // A repeated eigenvalue is not determined by the moments to first order.
+/// let t = eigenvalue_uncertainty(&[-0.5, -0.5, 1.0], &[1e-9; 3]);
+/// assert!(t[0].is_infinite() && t[1].is_infinite() && t[2].is_finite());
 /// ```
 pub fn eigenvalue_uncertainty(eigenvalues: &[f64], tolerance: &[f64]) -> Vec<f64> {
     let n = eigenvalues.len();
     (0..n)
         .map(|j| {
-            // Coefficients of Π_{i≠j} (t − λ_i), lowest degree first.
+            let lj = eigenvalues[j];
+            // L_j's coefficients, lowest degree first, built one normalised factor
+            // (t − λ_i)/(λ_j − λ_i) at a time, so that neither a product of large factors
+            // nor one of small denominators overflows on its own (an overflowed
+            // denominator would turn the bound into a false 0).
             let mut coefficients = vec![1.0];
-            let mut denominator = 1.0;
+            let mut gap = f64::INFINITY;
             for (i, &li) in eigenvalues.iter().enumerate() {
                 if i == j {
                     continue;
                 }
+                let d = lj - li;
+                gap = gap.min(d.abs());
                 let mut next = vec![0.0; coefficients.len() + 1];
                 for (k, &ck) in coefficients.iter().enumerate() {
-                    next[k + 1] += ck;
-                    next[k] -= li * ck;
+                    next[k + 1] += ck / d;
+                    next[k] -= li * ck / d;
                 }
                 coefficients = next;
-                denominator *= eigenvalues[j] - li;
             }
-            let bound: f64 = coefficients
+            let first_order: f64 = coefficients
                 .iter()
                 .zip(tolerance)
                 .enumerate()
                 .map(|(k, (ck, tk))| ck.abs() * n as f64 / (k + 1) as f64 * tk)
-                .sum::<f64>()
-                / denominator.abs();
-            if bound.is_finite() {
-                bound
+                .sum();
+            // NaN (0/0 for repeated values) fails the comparison too.
+            if first_order <= 0.1 * gap {
+                2.0 * first_order
             } else {
                 f64::INFINITY
             }
@@ -482,32 +505,55 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
             ),
         ));
     } else {
-        let (second_at, second) =
-            l[..n - 1]
-                .iter()
-                .map(|v| v.abs())
-                .enumerate()
-                .fold(
-                    (0, 0.0f64),
-                    |best, (i, v)| if v > best.1 { (i, v) } else { best },
-                );
+        // Every other eigenvalue must stay below λ_max in modulus. The one reported is the
+        // closest to failing once its uncertainty counts, so that a loosely determined
+        // eigenvalue cannot hide a well-determined violation.
+        let candidates: Vec<(usize, f64, f64)> = (0..n - 1)
+            .map(|i| (i, lmax - l[i].abs() - num, tolerance[n - 1] + tolerance[i]))
+            .collect();
+        let (at, margin, slack) = closest_to_failing(&candidates);
+        let raw = nearest_without_tolerance(&candidates);
+        let which = if at == raw {
+            format!("largest {:.6}", l[at].abs())
+        } else {
+            format!(
+                "|λ_{}| = {:.6} once uncertainties count; the largest, |λ_{}| = {:.6}, is uncertain by ±{:.1e}",
+                at + 1,
+                l[at].abs(),
+                raw + 1,
+                l[raw].abs(),
+                tolerance[raw]
+            )
+        };
         checks.push(Condition::new(
             "Perron–Frobenius",
-            lmax - second - num,
-            tolerance[n - 1] + tolerance[second_at],
+            margin,
+            slack,
             format!(
-                "λ_max = {lmax:.6} must be simple and exceed every other |λ_i| (largest {second:.6}), since A² > 0"
+                "λ_max = {lmax:.6} must be simple and exceed every other |λ_i| ({which}), since A² > 0"
             ),
         ));
     }
+    let candidates: Vec<(usize, f64, f64)> = (0..n)
+        .map(|i| (i, l[i] + 1.0 - num, tolerance[i]))
+        .collect();
+    let (at, margin, slack) = closest_to_failing(&candidates);
+    let which = if at == 0 {
+        format!("λ_min = {:.6} > −1", l[0])
+    } else {
+        format!(
+            "λ_{} = {:.6} > −1 once uncertainties count; λ_min = {:.6} is uncertain by ±{:.1e}",
+            at + 1,
+            l[at],
+            l[0],
+            tolerance[0]
+        )
+    };
     checks.push(Condition::new(
         "I + A positive definite",
-        l[0] + 1.0 - num,
-        tolerance[0],
-        format!(
-            "exp(−c‖·‖) is a positive-definite kernel, so λ_min = {:.6} > −1",
-            l[0]
-        ),
+        margin,
+        slack,
+        format!("exp(−c‖·‖) is a positive-definite kernel, so {which}"),
     ));
     checks.push(Condition::new(
         "entries below 1: λ_max",
@@ -515,6 +561,29 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
         tolerance[n - 1],
         format!("0 < a_ij < 1 gives λ_max = {lmax:.6} < n − 1 = {}", n - 1),
     ));
+}
+
+/// The `(index, margin, tolerance)` with the smallest `margin + tolerance`: the one that
+/// decides whether the condition holds for every candidate. Ties (every tolerance `∞`)
+/// go to the smallest margin.
+fn closest_to_failing(candidates: &[(usize, f64, f64)]) -> (usize, f64, f64) {
+    let key = |c: &(usize, f64, f64)| (c.1 + c.2, c.1);
+    *candidates
+        .iter()
+        .min_by(|p, q| {
+            let (kp, kq) = (key(p), key(q));
+            kp.0.total_cmp(&kq.0).then(kp.1.total_cmp(&kq.1))
+        })
+        .expect("at least one candidate")
+}
+
+/// The index with the smallest margin, ignoring tolerances.
+fn nearest_without_tolerance(candidates: &[(usize, f64, f64)]) -> usize {
+    candidates
+        .iter()
+        .min_by(|p, q| p.1.total_cmp(&q.1))
+        .expect("at least one candidate")
+        .0
 }
 
 /// Conditions on the moments: positivity and the bound `m_2 < n − 1` from `a_ij < 1`, and

@@ -68,6 +68,15 @@ pub enum SpectrumError {
         /// Relative moment mismatch of the real parts.
         residual: f64,
     },
+    /// Neither eigenvalue solver converged on the characteristic polynomial.
+    #[error(
+        "the roots of the characteristic polynomial (degree {n}) could not be computed: the \
+         eigenvalue iteration on its companion matrix did not converge"
+    )]
+    RootsDidNotConverge {
+        /// Degree of the polynomial.
+        n: usize,
+    },
 }
 
 /// A target file that cannot be used, with the file it came from.

@@ -598,7 +598,11 @@ impl<'a> Designer<'a> {
                     None => break,
                 }
             } else {
-                let svd = jac.svd(true, true);
+                let Some(svd) =
+                    jac.try_svd(true, true, f64::EPSILON, crate::spectrum::SVD_ITERATIONS)
+                else {
+                    break;
+                };
                 let cutoff = 1e-10 * svd.singular_values.max();
                 match svd.solve(&nalgebra::DVector::from_column_slice(&r), cutoff) {
                     Ok(step) => step,

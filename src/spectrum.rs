@@ -215,7 +215,7 @@ pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
     if let Some(k) = m.iter().position(|v| !v.is_finite()) {
         return Err(SpectrumError::NonFinite { index: k + 1 });
     }
-    let roots = characteristic_roots(m);
+    let roots = characteristic_roots(m)?;
     let max_imag = roots.iter().map(|z| z.1.abs()).fold(0.0, f64::max);
     let mut values: Vec<f64> = roots.iter().map(|z| z.0).collect();
     values.sort_by(f64::total_cmp);
@@ -240,25 +240,44 @@ pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
     Ok(values)
 }
 
-/// Roots `(re, im)` of the characteristic polynomial with power sums `n·m`.
-fn characteristic_roots(m: &[f64]) -> Vec<(f64, f64)> {
+/// Iteration limit for nalgebra's SVD, whose default is no limit.
+pub(crate) const SVD_ITERATIONS: usize = 10_000;
+
+/// Roots `(re, im)` of the characteristic polynomial with power sums `n·m`, as the
+/// eigenvalues of its companion matrix.
+///
+/// faer's QR has an iteration limit and exceptional shifts; nalgebra's
+/// `complex_eigenvalues` has no limit and was seen to spin forever on the companion
+/// matrix of `t⁷(t² − 1.44)` (moments of `{−1.2, 0, …, 0, 1.2}`, n = 9). nalgebra's Schur
+/// with a limit is the fallback; if neither converges the moments are reported as such.
+fn characteristic_roots(m: &[f64]) -> Result<Vec<(f64, f64)>, SpectrumError> {
     let n = m.len();
     let e = elementary_from_moments(m);
     // Monic polynomial t^n + Σ_{k=1..n} (−1)^k e_k t^{n−k}; companion matrix with the
     // negated coefficients in its first row.
-    let mut companion = DMatrix::zeros(n, n);
-    for k in 1..=n {
-        let sign = if k % 2 == 1 { 1.0 } else { -1.0 };
-        companion[(0, k - 1)] = sign * e[k];
+    let entry = |i: usize, j: usize| match (i, j) {
+        (0, j) => {
+            let k = j + 1;
+            if k % 2 == 1 { e[k] } else { -e[k] }
+        }
+        (i, j) if j + 1 == i => 1.0,
+        _ => 0.0,
+    };
+    if let Ok(roots) = faer::Mat::<f64>::from_fn(n, n, entry).eigenvalues()
+        && roots.iter().all(|z| z.re.is_finite() && z.im.is_finite())
+    {
+        return Ok(roots.iter().map(|z| (z.re, z.im)).collect());
     }
-    for i in 1..n {
-        companion[(i, i - 1)] = 1.0;
-    }
-    companion
-        .complex_eigenvalues()
-        .iter()
-        .map(|z| (z.re, z.im))
-        .collect()
+    let companion = DMatrix::from_fn(n, n, entry);
+    nalgebra::linalg::Schur::try_new(companion, f64::EPSILON, 1000 * n.max(1))
+        .map(|schur| {
+            schur
+                .complex_eigenvalues()
+                .iter()
+                .map(|z| (z.re, z.im))
+                .collect()
+        })
+        .ok_or(SpectrumError::RootsDidNotConverge { n })
 }
 
 /// Largest relative mismatch between the moments of `values` and `m`, each moment scaled
@@ -289,7 +308,19 @@ pub fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
 /// assert!((l[0] + 1.0).abs() < 1e-6 && (l[1] - 1.0).abs() < 1e-6);
 /// ```
 pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
-    let roots = characteristic_roots(m);
+    let n = m.len();
+    // Without the roots, start from values spread like a spectrum with this m_2.
+    let roots = characteristic_roots(m).unwrap_or_else(|_| {
+        let r = (n as f64 * m.get(1).copied().unwrap_or(1.0).max(0.0)).sqrt();
+        (0..n)
+            .map(|i| {
+                (
+                    r * (std::f64::consts::PI * (i as f64 + 0.5) / n as f64).cos(),
+                    0.0,
+                )
+            })
+            .collect()
+    });
     // A conjugate pair a ± bi starts as two real values a ± t·b: equal starting values
     // would move together forever, the Jacobian having two identical columns. The valley
     // is flat for clustered spectra, so a few spreads are tried and the best kept.
@@ -338,7 +369,11 @@ fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64)
         for (i, c) in col.iter().enumerate() {
             jac.column_mut(i).scale_mut(1.0 / c);
         }
-        let svd = jac.svd(true, true);
+        // nalgebra's plain `svd` iterates without limit; a Jacobian it cannot decompose
+        // ends the polish with the best point so far.
+        let Some(svd) = jac.try_svd(true, true, f64::EPSILON, SVD_ITERATIONS) else {
+            break;
+        };
         let (u, vt) = (svd.u.as_ref().unwrap(), svd.v_t.as_ref().unwrap());
         let utr = u.transpose() * &r;
         let mut improved = false;

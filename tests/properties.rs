@@ -4,7 +4,7 @@ mod common;
 
 use nalgebra::DMatrix;
 use proptest::prelude::*;
-use spectral_design::design::{Verdict, check};
+use spectral_design::design::{Verdict, check, eigenvalue_uncertainty};
 use spectral_design::spectrum::{
     eigenvalues, elementary_from_moments, moments, moments_of_matrix, moments_to_eigenvalues,
 };
@@ -182,6 +182,10 @@ proptest! {
         l[0] = -(l[n - 1] + 0.05);
         let t = spectrum_target(&model, &l, "");
         prop_assert!(failed(&t).contains(&"Perron–Frobenius".to_string()), "{l:?}");
+        // Given as its moments, the violation is just as clear: λ_1 and λ_n are simple and
+        // well separated, so the moments determine both sharply.
+        let t = moment_target(&model, &l);
+        prop_assert!(failed(&t).contains(&"Perron–Frobenius".to_string()), "moments of {l:?}");
     }
 
     #[test]
@@ -194,6 +198,42 @@ proptest! {
         let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
         let t = spectrum_target(&model, &l, "");
         prop_assert!(failed(&t).contains(&"I + A positive definite".to_string()));
+        // As moments the n − 2 zeros come back as a loose cluster, but λ_min is simple.
+        let t = moment_target(&model, &l);
+        prop_assert!(failed(&t).contains(&"I + A positive definite".to_string()), "moments of {l:?}");
+    }
+
+    #[test]
+    fn eigenvalue_uncertainty_covers_perturbed_moments(
+        (model, f) in formation_case(),
+        relative in -12.0f64..-5.0,
+        signs in prop::collection::vec(prop::bool::ANY, 12),
+    ) {
+        // Move every moment of a real spectrum by its full tolerance, with random signs, and
+        // recover the eigenvalues: each one whose uncertainty is finite must stay within it.
+        let l = eigenvalues(&model.adjacency(f.coords()));
+        let n = l.len();
+        let m = moments(&l, n);
+        let tol: Vec<f64> = m.iter().map(|v| 10f64.powf(relative) * (1.0 + v.abs())).collect();
+        let moved: Vec<f64> = (0..n)
+            .map(|k| m[k] + if signs[k] { tol[k] } else { -tol[k] })
+            .collect();
+        let Ok(back) = moments_to_eigenvalues(&moved) else { return Ok(()) };
+        // The inverse map reproduces `moved` only to its own residual; count that as well.
+        let residual: Vec<f64> = moments(&back, n)
+            .iter()
+            .zip(&moved)
+            .zip(&tol)
+            .map(|((got, want), t)| t + (got - want).abs())
+            .collect();
+        let bound = eigenvalue_uncertainty(&l, &residual);
+        for j in 0..n {
+            prop_assert!(
+                (back[j] - l[j]).abs() <= bound[j],
+                "λ_{j} = {}: recovered {} from moments moved by 1e{relative:.1}, bound {:e}",
+                l[j], back[j], bound[j]
+            );
+        }
     }
 
     #[test]
@@ -257,6 +297,19 @@ proptest! {
         let t = Target::from_json(&json).unwrap();
         prop_assert!(failed(&t).contains(&"Hankel moment matrix PSD".to_string()));
     }
+}
+
+/// A full-moment target (`s = n`) for the spectrum `l`, its moments to full precision.
+fn moment_target(model: &NetworkModel, l: &[f64]) -> Target {
+    let json = format!(
+        r#"{{"dim": {}, "c": {}, "metric": "{}", "n": {}, "moments": {:?}}}"#,
+        model.dim,
+        model.c,
+        model.metric.name(),
+        l.len(),
+        moments(l, l.len())
+    );
+    Target::from_json(&json).unwrap()
 }
 
 fn spectrum_target(model: &NetworkModel, l: &[f64], extra: &str) -> Target {
