@@ -243,6 +243,10 @@ pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
 /// Iteration limit for nalgebra's SVD, whose default is no limit.
 pub(crate) const SVD_ITERATIONS: usize = 10_000;
 
+/// Convergence threshold for nalgebra's SVD: the `5ε` its unlimited `svd()` uses, so that
+/// adding the limit changes nothing else.
+pub(crate) const SVD_EPS: f64 = 5.0 * f64::EPSILON;
+
 /// Roots `(re, im)` of the characteristic polynomial with power sums `n·m`, as the
 /// eigenvalues of its companion matrix.
 ///
@@ -371,7 +375,7 @@ fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64)
         }
         // nalgebra's plain `svd` iterates without limit; a Jacobian it cannot decompose
         // ends the polish with the best point so far.
-        let Some(svd) = jac.try_svd(true, true, f64::EPSILON, SVD_ITERATIONS) else {
+        let Some(svd) = jac.try_svd(true, true, SVD_EPS, SVD_ITERATIONS) else {
             break;
         };
         let (u, vt) = (svd.u.as_ref().unwrap(), svd.v_t.as_ref().unwrap());
