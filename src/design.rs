@@ -152,12 +152,7 @@ impl TargetSpectrum {
                              uncertainty propagated through that inverse map"
                                 .into(),
                         );
-                        out.eigenvalues_tolerance =
-                            eigenvalue_uncertainty(&l, &anchored(&l, m, &tol));
-                        out.note = out
-                            .note
-                            .map(|n| n + &undetermined(&out.eigenvalues_tolerance));
-                        out.eigenvalues = Some(l);
+                        out.recovered(l);
                     }
                     Err(e) => {
                         let (l, worst) = nearest_real_spectrum(m, &tol);
@@ -167,12 +162,7 @@ impl TargetSpectrum {
                                  nearest real spectrum matches every moment within its \
                                  rounding (worst {worst:.2} of the tolerance) and is used"
                             ));
-                            out.eigenvalues_tolerance =
-                                eigenvalue_uncertainty(&l, &anchored(&l, m, &tol));
-                            out.note = out
-                                .note
-                                .map(|n| n + &undetermined(&out.eigenvalues_tolerance));
-                            out.eigenvalues = Some(l);
+                            out.recovered(l);
                         } else {
                             out.failure = Some(format!(
                                 "{e}; the nearest real spectrum misses a moment by {worst:.3e} \
@@ -214,15 +204,22 @@ impl TargetSpectrum {
     }
 }
 
-/// The moments' tolerance seen from a recovered spectrum `l`: it reproduces the target
-/// moments `m` only to its residual, so the propagation starts from there.
-fn anchored(l: &[f64], m: &[f64], tol: &[f64]) -> Vec<f64> {
-    moments(l, m.len())
-        .iter()
-        .zip(m)
-        .zip(tol)
-        .map(|((got, want), t)| t + (got - want).abs())
-        .collect()
+impl TargetSpectrum {
+    /// Adopt `l`, recovered from the moments, with each eigenvalue's uncertainty. `l`
+    /// reproduces the target moments only to its residual, so the propagation starts from
+    /// the moments' tolerance plus that residual.
+    fn recovered(&mut self, l: Vec<f64>) {
+        let anchored: Vec<f64> = moments(&l, self.moments.len())
+            .iter()
+            .zip(&self.moments)
+            .zip(&self.moments_tolerance)
+            .map(|((got, want), t)| t + (got - want).abs())
+            .collect();
+        self.eigenvalues_tolerance = eigenvalue_uncertainty(&l, &anchored);
+        let clause = undetermined(&self.eigenvalues_tolerance);
+        self.note = self.note.take().map(|n| n + &clause);
+        self.eigenvalues = Some(l);
+    }
 }
 
 /// A clause for the note when the moments leave some eigenvalue loosely determined

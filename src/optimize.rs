@@ -598,12 +598,7 @@ impl<'a> Designer<'a> {
                     None => break,
                 }
             } else {
-                let Some(svd) = jac.try_svd(
-                    true,
-                    true,
-                    crate::spectrum::SVD_EPS,
-                    crate::spectrum::SVD_ITERATIONS,
-                ) else {
+                let Some(svd) = crate::spectrum::bounded_svd(jac) else {
                     break;
                 };
                 let cutoff = 1e-10 * svd.singular_values.max();

@@ -6,7 +6,7 @@
 //! turn them into the coefficients of the characteristic polynomial, and its roots are the
 //! eigenvalues.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Dyn};
 
 use crate::error::SpectrumError;
 
@@ -240,12 +240,12 @@ pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
     Ok(values)
 }
 
-/// Iteration limit for nalgebra's SVD, whose default is no limit.
-pub(crate) const SVD_ITERATIONS: usize = 10_000;
-
-/// Convergence threshold for nalgebra's SVD: the `5ε` its unlimited `svd()` uses, so that
-/// adding the limit changes nothing else.
-pub(crate) const SVD_EPS: f64 = 5.0 * f64::EPSILON;
+/// nalgebra's SVD with an iteration limit (10 000; its plain `svd()` has none), `None`
+/// when it does not converge. The threshold is the `5ε` that `svd()` uses, so the limit
+/// changes nothing else.
+pub(crate) fn bounded_svd(m: DMatrix<f64>) -> Option<nalgebra::linalg::SVD<f64, Dyn, Dyn>> {
+    m.try_svd(true, true, 5.0 * f64::EPSILON, 10_000)
+}
 
 /// Roots `(re, im)` of the characteristic polynomial with power sums `n·m`, as the
 /// eigenvalues of its companion matrix.
@@ -375,7 +375,7 @@ fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64)
         }
         // nalgebra's plain `svd` iterates without limit; a Jacobian it cannot decompose
         // ends the polish with the best point so far.
-        let Some(svd) = jac.try_svd(true, true, SVD_EPS, SVD_ITERATIONS) else {
+        let Some(svd) = bounded_svd(jac) else {
             break;
         };
         let (u, vt) = (svd.u.as_ref().unwrap(), svd.v_t.as_ref().unwrap());
