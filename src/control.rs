@@ -1,5 +1,6 @@
 //! The control stage: the paper's closed loop `ẋ = u = −∇_x(f_s + b_s)` (its eq. (8)),
-//! integrated with an adaptive, error-controlled Dormand–Prince 5(4) method.
+//! integrated as the stiff system it is, by default with variable-order BDF
+//! ([`crate::motion`]).
 //!
 //! The problem (which cost, which target) is kept apart from the integration loop: a
 //! [`Controller`] holds the model and the cost, [`Controller::flow`] runs it.
@@ -7,6 +8,7 @@
 use std::cell::RefCell;
 use std::time::Instant;
 
+use nalgebra::DMatrix;
 use serde::Serialize;
 use thiserror::Error;
 
@@ -15,12 +17,12 @@ use crate::costs::{
 };
 use crate::design::TargetSpectrum;
 use crate::motion::{
-    Ending, Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField,
-    integrate,
+    DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport, Velocity,
+    VelocityField, integrate,
 };
 use crate::network::{Formation, NetworkModel};
-use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
-use crate::target::Target;
+use crate::safety::{SafetyError, SafetyFilter};
+use crate::target::{Target, Workspace};
 
 /// Which spectral cost the controller descends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -101,6 +103,7 @@ pub enum FlowError {
 /// assert_eq!(s.horizon(), 500.0);
 /// assert!(FlowSettings::default().with_horizon(0.0).is_err());
 /// assert!(FlowSettings::default().with_epsilon(-1.0).is_err());
+/// assert!(FlowSettings::default().with_samples(0).is_err());
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlowSettings {
@@ -112,7 +115,9 @@ pub struct FlowSettings {
     gradient_tolerance: f64,
     rtol: f64,
     atol: f64,
-    max_steps: u32,
+    max_steps: usize,
+    integrator: Integrator,
+    samples: usize,
 }
 
 impl Default for FlowSettings {
@@ -127,6 +132,8 @@ impl Default for FlowSettings {
             rtol: 1e-6,
             atol: 1e-8,
             max_steps: 1_000_000,
+            integrator: Integrator::Auto,
+            samples: DEFAULT_SAMPLES,
         }
     }
 }
@@ -138,11 +145,13 @@ impl FlowSettings {
         self
     }
 
-    /// Number of moments `s` matched (default: the target's `moments_to_match`). Checked
-    /// against `n` when the flow starts.
+    /// Number of moments `s` matched (default: [`Target::flow_moments`]). Checked against
+    /// `n` when the flow starts.
     pub fn with_moments(mut self, s: usize) -> Result<Self, FlowError> {
         if s == 0 {
-            return Err(FlowError::Setting("--moments must be at least 1".into()));
+            return Err(FlowError::Setting(
+                "the number of moments matched must be at least 1".into(),
+            ));
         }
         self.moments = Some(s);
         Ok(self)
@@ -183,18 +192,17 @@ impl FlowSettings {
         Ok(self)
     }
 
-    /// Relative and absolute error tolerances of the integrator (default `1e-6`, `1e-8`).
+    /// Relative and absolute error tolerances of the integrator (default `1e-6`, `1e-8`;
+    /// the relative one at most `1e-2`).
     pub fn with_integrator_tolerances(mut self, rtol: f64, atol: f64) -> Result<Self, FlowError> {
         if !(rtol > 0.0 && atol > 0.0 && rtol.is_finite() && atol.is_finite()) {
             return Err(FlowError::Setting(
                 "integrator tolerances must be finite and > 0".into(),
             ));
         }
-        // Steps into the barrier's outside are rejected through the error estimate
-        // (docs/safety.md); looser tolerances than this can let such a step through.
-        if rtol > 1e-3 {
+        if rtol > 1e-2 {
             return Err(FlowError::Setting(format!(
-                "the relative integrator tolerance must be at most 1e-3, got {rtol}"
+                "the relative integrator tolerance must be at most 1e-2, got {rtol}"
             )));
         }
         self.rtol = rtol;
@@ -203,13 +211,31 @@ impl FlowSettings {
     }
 
     /// Largest number of accepted integration steps (default 1 000 000).
-    pub fn with_max_steps(mut self, steps: u32) -> Result<Self, FlowError> {
+    pub fn with_max_steps(mut self, steps: usize) -> Result<Self, FlowError> {
         if steps == 0 {
             return Err(FlowError::Setting(
                 "the step limit must be at least 1".into(),
             ));
         }
         self.max_steps = steps;
+        Ok(self)
+    }
+
+    /// The integration method (default [`Integrator::Auto`]).
+    pub fn with_integrator(mut self, integrator: Integrator) -> Self {
+        self.integrator = integrator;
+        self
+    }
+
+    /// How many trajectory samples to keep besides the start and the end (default
+    /// [`DEFAULT_SAMPLES`], at least 1). Memory does not grow with the number of steps.
+    pub fn with_samples(mut self, samples: usize) -> Result<Self, FlowError> {
+        if samples == 0 {
+            return Err(FlowError::Setting(
+                "the number of trajectory samples must be at least 1".into(),
+            ));
+        }
+        self.samples = samples;
         Ok(self)
     }
 
@@ -222,12 +248,25 @@ impl FlowSettings {
     pub fn cost(&self) -> CostKind {
         self.cost
     }
+
+    /// The integration settings of the flow.
+    fn integration(&self) -> Integration {
+        Integration {
+            horizon: self.horizon,
+            rtol: self.rtol,
+            atol: self.atol,
+            max_steps: self.max_steps,
+            integrator: self.integrator,
+            samples: self.samples,
+        }
+    }
 }
 
 /// The closed-loop system for one target: the model and the cost to descend.
 pub struct Controller {
     model: NetworkModel,
     n: usize,
+    workspace: Option<Workspace>,
     cost: Box<dyn SpectralCost>,
     /// The cost without its barrier, for starts that cannot be brought into `F`.
     unbarred: Box<dyn SpectralCost>,
@@ -250,6 +289,8 @@ pub struct StartReport {
     pub remedy: Option<String>,
     /// Whether the barrier acts in this run.
     pub barrier_active: bool,
+    /// When the robots contracted into `F` first: the time the flow itself began.
+    pub flow_started_at: f64,
 }
 
 /// What a flow did.
@@ -274,7 +315,7 @@ pub struct FlowReport {
     /// Final spectrum, path, stopping reason and counts.
     #[serde(flatten)]
     pub motion: MotionReport,
-    /// Final value of the descended cost (with barrier).
+    /// Final value of the descended cost (with barrier, when it acted).
     pub final_cost: f64,
     /// Final gradient norm.
     pub final_gradient_norm: f64,
@@ -282,14 +323,14 @@ pub struct FlowReport {
     pub time_s: f64,
 }
 
-/// A flow's report and its recorded trajectory.
+/// A flow's report and its sampled trajectory.
 #[derive(Debug, Clone)]
 pub struct Flow {
     /// The summary.
     pub report: FlowReport,
-    /// Times of the recorded states.
+    /// Sample times (the start, the samples reached and the end).
     pub times: Vec<f64>,
-    /// Recorded stacked positions, one per time.
+    /// Stacked positions at the sample times.
     pub states: Vec<Vec<f64>>,
 }
 
@@ -297,8 +338,8 @@ pub struct Flow {
 struct GradientField<'a> {
     controller: &'a Controller,
     cost: &'a dyn SpectralCost,
-    /// The last point evaluated, its cost and gradient norm; Dormand–Prince evaluates
-    /// each accepted point last (first-same-as-last), so `done` finds them here.
+    /// The last point evaluated, its cost and gradient norm: the step loop evaluates each
+    /// accepted point last, so `done` finds them here.
     last: RefCell<(Vec<f64>, f64, f64)>,
 }
 
@@ -323,10 +364,10 @@ impl VelocityField for GradientField<'_> {
         let e = evaluate(&self.controller.model, x, self.cost);
         let norm = e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
         *self.last.borrow_mut() = (x.to_vec(), e.value, norm);
-        if e.value == f64::INFINITY {
-            Velocity::Outside
-        } else {
+        if e.value.is_finite() {
             Velocity::Move(e.gradient.iter().map(|g| -g).collect())
+        } else {
+            Velocity::Outside
         }
     }
 
@@ -358,11 +399,53 @@ impl VelocityField for GradientField<'_> {
             )
         })
     }
+}
 
-    fn contains(&self, x: &[f64]) -> bool {
-        self.at(x).0 < f64::INFINITY
+/// The contraction that brings a start into the barrier's set: every robot heads for the
+/// start's centroid, `u_i = −(x_i − c)`, which scales the formation by `e^{−t}` (through
+/// the safety filter when it is on), until every moment is at least `margin` above its
+/// target.
+struct Contraction<'a> {
+    controller: &'a Controller,
+    centroid: Vec<f64>,
+    margin: f64,
+}
+
+impl VelocityField for Contraction<'_> {
+    fn velocity(&self, x: &[f64]) -> Velocity {
+        let d = self.centroid.len();
+        Velocity::Move(
+            x.iter()
+                .enumerate()
+                .map(|(k, v)| self.centroid[k % d] - v)
+                .collect(),
+        )
+    }
+
+    fn done(&self, _x: &[f64], applied: &[f64]) -> Option<(String, Ending)> {
+        let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
+        (speed < 1e-9).then(|| {
+            (
+                "the safety filter holds the contracting robots at rest outside F".into(),
+                Ending::Deadlock,
+            )
+        })
+    }
+
+    fn arrived(&self, x: &[f64]) -> bool {
+        self.controller.feasible_margin(x) >= self.margin
+    }
+
+    fn jacobian(&self, _x: &[f64], out: &mut DMatrix<f64>) -> bool {
+        out.fill_with_identity();
+        out.neg_mut();
+        true
     }
 }
+
+/// How long the contraction into `F` may take: `e^{−25}` shrinks a formation by 10¹¹,
+/// past which no realizable target's moments lie.
+const CONTRACTION_HORIZON: f64 = 25.0;
 
 impl Controller {
     /// A controller for a target's resolved spectrum.
@@ -372,11 +455,12 @@ impl Controller {
         settings: FlowSettings,
     ) -> Result<Controller, FlowError> {
         let n = target.n;
-        let s = settings.moments.unwrap_or(target.moments_to_match);
+        let s = settings.moments.unwrap_or(target.flow_moments());
         let available = spectrum.moments.len();
         if s < 1 || s > available {
             return Err(FlowError::Setting(format!(
-                "--moments {s} is outside 1..={available} (n = {n})"
+                "{s} moments asked for: outside 1..={available}, the moments the target \
+                 determines (n = {n})"
             )));
         }
         let target_moments: Vec<f64> = spectrum.moments[..s].to_vec();
@@ -388,7 +472,10 @@ impl Controller {
         ) = match settings.cost {
             CostKind::Eigen => {
                 let l = spectrum.eigenvalues.clone().ok_or_else(|| {
-                    FlowError::NoSpectrum("the target gives only truncated moments".into())
+                    FlowError::NoSpectrum(match &spectrum.failure {
+                        Some(why) => why.clone(),
+                        None => "the target gives only truncated moments".into(),
+                    })
                 })?;
                 (
                     Box::new(EigenvalueCost::new(l.clone())),
@@ -422,6 +509,7 @@ impl Controller {
         Ok(Controller {
             model: target.model,
             n,
+            workspace: target.constraints.workspace.clone(),
             cost,
             unbarred,
             barrier,
@@ -458,53 +546,40 @@ impl Controller {
 
     /// Whether `x` lies in the barrier's set `F` (every `m_k(x) > m*_k`, `k = 2..s`).
     pub fn in_feasible_set(&self, x: &[f64]) -> bool {
-        let a = self.model.adjacency(x);
-        let m = crate::spectrum::moments_of_matrix(&a, self.s);
-        (2..=self.s).all(|k| m[k - 1] > self.target_moments[k - 1])
+        self.feasible_margin(x) > 0.0
     }
 
-    /// Whether `start` can be flowed: the target's number of robots and dimension, and no
-    /// two robots at one position.
+    /// `min_{k=2..s} (m_k(x) − m*_k)`: how far `x` is inside `F` (`+∞` for `s = 1`).
+    fn feasible_margin(&self, x: &[f64]) -> f64 {
+        let a = self.model.adjacency(x);
+        let m = crate::spectrum::moments_of_matrix(&a, self.s);
+        (2..=self.s)
+            .map(|k| m[k - 1] - self.target_moments[k - 1])
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Whether `start` can be flowed: see [`check_start`].
     pub fn check_start(&self, start: &Formation) -> Result<(), FlowError> {
-        if start.dim() != self.model.dim || start.n() != self.n {
-            return Err(FlowError::StartShape {
-                got_n: start.n(),
-                got_d: start.dim(),
-                n: self.n,
-                d: self.model.dim,
-            });
-        }
-        if let Some(k) = start.coords().iter().position(|v| v.abs() > 1e6) {
-            return Err(FlowError::FarStart {
-                robot: k / self.model.dim,
-                value: start.coords()[k],
-            });
-        }
-        if let Some((i, j)) = start.coincident_pair() {
-            return Err(FlowError::Coincident(i, j));
-        }
-        // The filter keeps a safe formation safe; it cannot repair an unsafe one.
-        if let Some(e) = self
-            .safety
-            .as_ref()
-            .and_then(|f| f.violation(start.coords()))
-        {
-            return Err(FlowError::UnsafeStart(e));
-        }
-        Ok(())
+        check_start_shape(self.model, self.n, self.safety.as_ref(), start)
     }
 
     /// Run the flow from `start`.
     pub fn flow(&self, start: &Formation) -> Result<Flow, FlowError> {
+        self.flow_with_progress(start, &|_| {})
+    }
+
+    /// Run the flow from `start`, calling `progress` with the controller time after every
+    /// accepted step (for a progress bar).
+    pub fn flow_with_progress(
+        &self,
+        start: &Formation,
+        progress: &dyn Fn(f64),
+    ) -> Result<Flow, FlowError> {
         let clock = Instant::now();
         self.check_start(start)?;
-        let mut times = vec![0.0];
-        let mut states = vec![start.coords().to_vec()];
-        let start_report = self.enter_feasible_set(start, &mut times, &mut states);
-        let t0 = *times.last().unwrap();
-        let x_start = states.last().unwrap().clone();
-        let before_flow = states.len();
-
+        let (entry, start_report) = self.enter_feasible_set(start);
+        let x_start = entry.as_ref().map_or(start.coords(), |m| m.last()).to_vec();
+        let t0 = start_report.flow_started_at;
         // A start that no contraction brings into F runs without the barrier, which would
         // be infinite along its whole path.
         let cost: &dyn SpectralCost = if start_report.barrier_active || self.barrier.is_none() {
@@ -518,68 +593,58 @@ impl Controller {
             last: RefCell::new((Vec::new(), f64::INFINITY, f64::INFINITY)),
         };
         let settings = &self.settings;
-        let motion = integrate(
+        let flow = integrate(
             &field,
             self.safety.as_ref(),
+            &self.model,
+            self.workspace.as_ref(),
             t0,
             &x_start,
-            Integration {
-                horizon: settings.horizon,
-                rtol: settings.rtol,
-                atol: settings.atol,
-                max_steps: settings.max_steps,
-                max_step: settings.horizon,
-            },
+            settings.integration(),
+            progress,
         );
-        for (t, y) in motion.times.iter().zip(&motion.states).skip(1) {
-            if !y.iter().all(|v| v.is_finite()) {
-                return Err(FlowError::NonFinite { t: *t });
-            }
-            times.push(*t);
-            states.push(y.clone());
-        }
-        if motion.ending == Ending::NonFinite {
-            return Err(FlowError::NonFinite {
-                t: *times.last().unwrap(),
-            });
-        }
-        let (stop_reason, ending, steps, evaluations) = (
-            motion.stop_reason,
-            motion.ending,
-            motion.steps,
-            motion.evaluations,
-        );
-        let mut safety = motion.safety;
-        if let Some(report) = safety.as_mut() {
-            // Include the contraction before the flow (the motion measured the rest).
-            report.min_euclidean_distance = states[..before_flow]
-                .iter()
-                .map(|x| min_euclidean_distance(x, self.model.dim).0)
-                .fold(report.min_euclidean_distance, f64::min);
-        }
-        let x_final = states.last().unwrap().clone();
-        let final_eval = self.evaluate(&x_final);
+        let motion = match entry {
+            Some(entry) => entry.then(flow),
+            None => flow,
+        };
+        let x_final = motion.last();
+        let final_eval = evaluate(&self.model, x_final, cost);
         if !final_eval.value.is_finite() || final_eval.gradient.iter().any(|g| !g.is_finite()) {
             return Err(FlowError::NonFinite {
-                t: *times.last().unwrap(),
+                t: *motion.times.last().expect("a motion has a time"),
             });
         }
-        let report = self.report(
-            &times,
-            &states,
-            final_eval,
-            start_report,
-            stop_reason,
-            ending,
-            steps,
-            evaluations,
-            safety,
-            clock.elapsed().as_secs_f64(),
-        );
+        let report = FlowReport {
+            cost: self.settings.cost,
+            moments_matched: self.s,
+            barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
+            moment_scale: moment_scale(self.n, self.s),
+            start: start_report,
+            final_formation: x_final
+                .chunks(self.model.dim)
+                .map(<[f64]>::to_vec)
+                .collect(),
+            target_eigenvalues: self.target_eigenvalues.clone(),
+            target_moments: self.target_moments.clone(),
+            motion: MotionReport::of(
+                &self.model,
+                &motion,
+                self.target_eigenvalues.as_deref(),
+                &self.target_moments,
+            ),
+            final_cost: final_eval.value,
+            final_gradient_norm: final_eval
+                .gradient
+                .iter()
+                .map(|g| g * g)
+                .sum::<f64>()
+                .sqrt(),
+            time_s: clock.elapsed().as_secs_f64(),
+        };
         Ok(Flow {
             report,
-            times,
-            states,
+            times: motion.times,
+            states: motion.states,
         })
     }
 
@@ -587,21 +652,25 @@ impl Controller {
     /// every weight (closed walks have positive weight), and contracting a formation about
     /// its centroid increases every weight, towards the complete graph whose moments
     /// exceed any realizable target's. So contracting far enough always enters `F`. The
-    /// robots make that contraction as a straight-line motion over `t ∈ [0, 1]`, recorded
-    /// in the trajectory, before the flow starts.
-    fn enter_feasible_set(
-        &self,
-        start: &Formation,
-        times: &mut Vec<f64>,
-        states: &mut Vec<Vec<f64>>,
-    ) -> StartReport {
+    /// robots make that contraction as a motion, `u_i = −(x_i − c)` (a straight line
+    /// towards the centroid each, through the safety filter when it is on, so that they
+    /// slide past each other rather than closer than the radius), recorded in the
+    /// trajectory, until every moment is `ε^{1/4}` above its target: the distance at which
+    /// the barrier's push balances the cost's pull, so that the flow does not start
+    /// against the wall.
+    fn enter_feasible_set(&self, start: &Formation) -> (Option<Motion>, StartReport) {
         let x0 = start.coords();
-        if self.barrier.is_none() || self.in_feasible_set(x0) {
-            return StartReport {
-                in_feasible_set: true,
-                remedy: None,
-                barrier_active: self.barrier.is_some(),
-            };
+        let margin = self.settings.epsilon.powf(0.25);
+        if self.barrier.is_none() || self.feasible_margin(x0) > 0.0 {
+            return (
+                None,
+                StartReport {
+                    in_feasible_set: true,
+                    remedy: None,
+                    barrier_active: self.barrier.is_some(),
+                    flow_started_at: 0.0,
+                },
+            );
         }
         let d = self.model.dim;
         let n = self.n;
@@ -611,112 +680,123 @@ impl Controller {
                 centroid[r] += x0[i * d + r] / n as f64;
             }
         }
-        let scaled = |phi: f64| -> Vec<f64> {
-            x0.iter()
-                .enumerate()
-                .map(|(k, v)| centroid[k % d] + phi * (v - centroid[k % d]))
-                .collect()
+        let field = Contraction {
+            controller: self,
+            centroid,
+            margin,
         };
-        // With the safety filter on, the contraction may not bring two robots closer than
-        // its radius.
-        let phi_min = self
-            .safety
-            .as_ref()
-            .map_or(0.0, |f| f.radius / min_euclidean_distance(x0, d).0);
-        let mut phi = 1.0;
-        for _ in 0..400 {
-            phi *= 0.95;
-            if phi < phi_min {
-                break;
-            }
-            if self.in_feasible_set(&scaled(phi)) {
-                for step in 1..=10 {
-                    let u = step as f64 / 10.0;
-                    times.push(u);
-                    states.push(scaled(1.0 + u * (phi - 1.0)));
-                }
-                return StartReport {
-                    in_feasible_set: false,
-                    remedy: Some(format!(
-                        "the start is outside F = {{m_k > m*_k, k = 2..{}}}; the robots first \
-                         contract about their centroid by a factor {phi:.4} over t ∈ [0, 1], \
-                         which enters F",
-                        self.s
-                    )),
-                    barrier_active: true,
-                };
-            }
-        }
-        let why = if phi < phi_min {
-            "no contraction that keeps the safety radius enters it"
-        } else {
-            "no contraction enters it (the target moments are at least the complete graph's)"
-        };
-        StartReport {
-            in_feasible_set: false,
-            remedy: Some(format!(
-                "the start is outside F = {{m_k > m*_k, k = 2..{}}} and {why}; the flow runs \
-                 from the given start without the barrier",
-                self.s
-            )),
-            barrier_active: false,
-        }
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn report(
-        &self,
-        times: &[f64],
-        states: &[Vec<f64>],
-        final_eval: crate::costs::Evaluation,
-        start: StartReport,
-        stop_reason: String,
-        ending: Ending,
-        steps: u32,
-        rhs_evaluations: u64,
-        safety: Option<SafetyReport>,
-        time_s: f64,
-    ) -> FlowReport {
-        let d = self.model.dim;
-        let n = self.n;
-        let x = states.last().unwrap();
-        let path = PathStats::of(&self.model, times, states);
-        let outcome = SpectralOutcome::of(
+        let mut settings = self.settings.integration();
+        settings.horizon = CONTRACTION_HORIZON;
+        let motion = integrate(
+            &field,
+            self.safety.as_ref(),
             &self.model,
-            x,
-            self.target_eigenvalues.as_deref(),
-            &self.target_moments,
+            self.workspace.as_ref(),
+            0.0,
+            x0,
+            settings,
+            &|_| {},
         );
-        FlowReport {
-            cost: self.settings.cost,
-            moments_matched: self.s,
-            barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
-            moment_scale: moment_scale(n, self.s),
-            start,
-            final_formation: x.chunks(d).map(<[f64]>::to_vec).collect(),
-            target_eigenvalues: self.target_eigenvalues.clone(),
-            target_moments: self.target_moments.clone(),
-            motion: MotionReport {
-                outcome,
-                path,
-                safety,
-                t_final: *times.last().unwrap(),
-                stop_reason,
-                converged: ending == Ending::Converged,
-                ended_by: ending,
-                steps,
-                rhs_evaluations,
-            },
-            final_cost: final_eval.value,
-            final_gradient_norm: final_eval
-                .gradient
-                .iter()
-                .map(|g| g * g)
-                .sum::<f64>()
-                .sqrt(),
-            time_s,
+        let t = *motion.times.last().expect("a motion has a time");
+        let inside = self.feasible_margin(motion.last()) > 0.0;
+        let s = self.s;
+        let report = if motion.ending == Ending::Converged && inside {
+            StartReport {
+                in_feasible_set: false,
+                remedy: Some(format!(
+                    "the start is outside F = {{m_k > m*_k, k = 2..{s}}}; the robots first \
+                     contract towards their centroid over t ∈ [0, {t:.4}]{}, until every \
+                     moment is ε^(1/4) = {margin:.1e} above its target",
+                    if self.safety.is_some() {
+                        " through the safety filter"
+                    } else {
+                        ""
+                    }
+                )),
+                barrier_active: true,
+                flow_started_at: t,
+            }
+        } else {
+            let why = if inside {
+                "the contraction stopped just inside it"
+            } else if self.safety.is_some() {
+                "no contraction that keeps the safety radius enters it"
+            } else {
+                "no contraction enters it (the target moments are at least the complete graph's)"
+            };
+            StartReport {
+                in_feasible_set: false,
+                remedy: Some(format!(
+                    "the start is outside F = {{m_k > m*_k, k = 2..{s}}} and {why}; the \
+                     robots contracted over t ∈ [0, {t:.4}] and the flow runs from there \
+                     without the barrier"
+                )),
+                barrier_active: false,
+                flow_started_at: t,
+            }
+        };
+        (Some(motion), report)
+    }
+}
+
+/// Whether `start` can be driven for `target`: the target's number of robots and
+/// dimension, coordinates within ±1e6, no two robots at one position, and, when a safety
+/// filter is on, the safety radius and the filter's workspace. The filter keeps a safe
+/// formation safe; it cannot repair an unsafe one.
+///
+/// ```
+/// use spectral_design::{control::check_start, Formation, Target};
+/// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
+///     "formation": [[0], [1], [3]]}"#).unwrap();
+/// let ok = Formation::new(1, vec![0.0, 0.5, 2.0]).unwrap();
+/// assert!(check_start(&t, None, &ok).is_ok());
+/// let wrong = Formation::new(1, vec![0.0, 0.5]).unwrap();
+/// assert!(check_start(&t, None, &wrong).is_err());
+/// ```
+pub fn check_start(
+    target: &Target,
+    safety: Option<&SafetyFilter>,
+    start: &Formation,
+) -> Result<(), FlowError> {
+    check_start_shape(target.model, target.n, safety, start)
+}
+
+fn check_start_shape(
+    model: NetworkModel,
+    n: usize,
+    safety: Option<&SafetyFilter>,
+    start: &Formation,
+) -> Result<(), FlowError> {
+    if start.dim() != model.dim || start.n() != n {
+        return Err(FlowError::StartShape {
+            got_n: start.n(),
+            got_d: start.dim(),
+            n,
+            d: model.dim,
+        });
+    }
+    if let Some(k) = start.coords().iter().position(|v| v.abs() > 1e6) {
+        return Err(FlowError::FarStart {
+            robot: k / model.dim,
+            value: start.coords()[k],
+        });
+    }
+    if let Some((i, j)) = start.coincident_pair() {
+        return Err(FlowError::Coincident(i, j));
+    }
+    if let Some(f) = safety {
+        if f.dim() != model.dim {
+            return Err(FlowError::Setting(format!(
+                "the safety filter is for dim = {}, the target has dim = {}",
+                f.dim(),
+                model.dim
+            )));
+        }
+        if let Some(e) = f.violation(start.coords()) {
+            return Err(FlowError::UnsafeStart(e));
         }
     }
+    Ok(())
 }
 
 /// A random start as in the paper: `n` robots uniform in the unit square (cube, segment),

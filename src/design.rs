@@ -14,72 +14,7 @@ use crate::network::{Formation, Metric};
 use crate::spectrum::{self, moments, moments_to_eigenvalues, nearest_real_spectrum};
 use crate::target::{Constraints, Spec, Target};
 
-/// Relative floor for comparisons of exactly given numbers: what floating point can
-/// resolve in an eigendecomposition of a small matrix, with room to spare.
-const NUMERICAL: f64 = 1e-9;
-
-/// How precisely the target's numbers are known.
-///
-/// ```
-/// use spectral_design::design::Precision;
-/// let p = Precision::infer(&[-0.51, 0.05, 1.7]);
-/// assert_eq!(p.decimals, Some(2));
-/// assert_eq!(p.delta, 0.01);
-/// assert_eq!(Precision::infer(&[std::f64::consts::PI]).decimals, None);
-/// ```
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Precision {
-    /// Decimal places the values are written to, if they look rounded (at most 6).
-    pub decimals: Option<u32>,
-    /// Uncertainty of each value: `10^-decimals` (covers both rounding and the paper's
-    /// truncation), or 0 for values given to full precision.
-    pub delta: f64,
-}
-
-impl Precision {
-    /// Values given to full precision.
-    pub const EXACT: Precision = Precision {
-        decimals: None,
-        delta: 0.0,
-    };
-
-    /// The fewest decimals (up to 6) that write every value exactly.
-    pub fn infer(values: &[f64]) -> Precision {
-        let decimals_of = |x: f64| {
-            (0..=6u32).find(|&d| {
-                let scaled = x * 10f64.powi(d as i32);
-                (scaled - scaled.round()).abs() <= 1e-8 * scaled.abs().max(1.0)
-            })
-        };
-        let mut worst = 0;
-        for &v in values {
-            match decimals_of(v) {
-                Some(d) => worst = worst.max(d),
-                None => return Precision::EXACT,
-            }
-        }
-        Precision {
-            decimals: Some(worst),
-            delta: 10f64.powi(-(worst as i32)),
-        }
-    }
-
-    /// A sentence for the report.
-    pub fn explanation(&self, what: &str) -> String {
-        match self.decimals {
-            Some(d) => format!(
-                "the {what} are written to {d} decimal place(s), so each is taken as known to \
-                 ±{:e} (rounded or truncated, as the paper prints them); every condition \
-                 allows that uncertainty, propagated to the moments",
-                self.delta
-            ),
-            None => format!(
-                "the {what} are given to full precision; conditions allow only a relative \
-                 numerical tolerance of {NUMERICAL:e}"
-            ),
-        }
-    }
-}
+pub use crate::target::{NUMERICAL, Precision};
 
 /// The spectrum and moments a target asks for, resolved from whichever form it was given
 /// in.
@@ -125,9 +60,9 @@ impl TargetSpectrum {
                 let l = spectrum::eigenvalues(&target.model.adjacency(f.coords()));
                 Self::from_eigenvalues(l, Precision::EXACT, None)
             }
-            Spec::Eigenvalues(l) => Self::from_eigenvalues(l.clone(), Precision::infer(l), None),
+            Spec::Eigenvalues(l) => Self::from_eigenvalues(l.clone(), target.precision, None),
             Spec::Moments(m) => {
-                let precision = Precision::infer(m);
+                let precision = target.precision;
                 let tol: Vec<f64> = m
                     .iter()
                     .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
@@ -156,7 +91,7 @@ impl TargetSpectrum {
                     }
                     Err(e) => {
                         let (l, worst) = nearest_real_spectrum(m, &tol);
-                        if precision.decimals.is_some() && worst <= 1.0 {
+                        if precision.delta > 0.0 && worst <= 1.0 {
                             out.note = Some(format!(
                                 "the rounded moments have no exactly real spectrum ({e}); the \
                                  nearest real spectrum matches every moment within its \
@@ -800,8 +735,67 @@ pub fn packing_condition(n: usize, r: f64, sides: &[f64], metric: Metric) -> Con
     )
 }
 
-/// A realizability certificate check for a formation against a target: its spectrum,
-/// the largest eigenvalue error and the worst constraint violation. Used by the
+/// What the spectral error of a formation measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+#[non_exhaustive]
+pub enum ErrorMeasure {
+    /// `max_i |λ_i − λ*_i|` over sorted eigenvalues: the target spectrum is known.
+    Eigenvalues,
+    /// `max_k |m_k − m*_k|`, `k = 2..s`: a truncated-moment target (or moments with no
+    /// real spectrum). `m_1` is left out: it is 0 for every formation (`a_ii = 0`), and a
+    /// target with `m*_1 ≠ 0` already fails the check's trace condition.
+    Moments,
+}
+
+impl ErrorMeasure {
+    /// The measure's name for tables: "max eigenvalue error" or "max moment error".
+    pub fn label(self) -> &'static str {
+        match self {
+            ErrorMeasure::Eigenvalues => "max eigenvalue error",
+            ErrorMeasure::Moments => "max moment error",
+        }
+    }
+}
+
+impl TargetSpectrum {
+    /// What [`TargetSpectrum::error`] measures for this target.
+    pub fn error_measure(&self) -> ErrorMeasure {
+        match self.eigenvalues {
+            Some(_) => ErrorMeasure::Eigenvalues,
+            None => ErrorMeasure::Moments,
+        }
+    }
+
+    /// The spectral error of a formation with ascending eigenvalues `got`: against the
+    /// target eigenvalues when known, else against the moments `m_2..m_s`
+    /// ([`ErrorMeasure`]).
+    ///
+    /// ```
+    /// use spectral_design::{design::TargetSpectrum, Target};
+    /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
+    ///     "eigenvalues": [-0.5, 0.5]}"#).unwrap();
+    /// assert!((TargetSpectrum::of(&t).error(&[-0.4, 0.4]) - 0.1).abs() < 1e-15);
+    /// ```
+    pub fn error(&self, got: &[f64]) -> f64 {
+        match &self.eigenvalues {
+            Some(l) => got
+                .iter()
+                .zip(l)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max),
+            None => moments(got, self.moments.len())
+                .iter()
+                .zip(&self.moments)
+                .skip(1)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max),
+        }
+    }
+}
+
+/// A realizability certificate check for a formation against a target: the spectral
+/// error ([`TargetSpectrum::error`]) and the worst constraint violation. Used by the
 /// optimizer to upgrade an `unknown` verdict.
 ///
 /// ```
@@ -814,21 +808,10 @@ pub fn packing_condition(n: usize, r: f64, sides: &[f64], metric: Metric) -> Con
 /// ```
 pub fn certify(target: &Target, ts: &TargetSpectrum, f: &Formation) -> (f64, f64) {
     let got = spectrum::eigenvalues(&target.model.adjacency(f.coords()));
-    let err = match &ts.eigenvalues {
-        Some(l) => got
-            .iter()
-            .zip(l)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max),
-        None => {
-            let mm = moments(&got, ts.moments.len());
-            mm.iter()
-                .zip(&ts.moments)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max)
-        }
-    };
-    (err, target.constraints.violation(f, target.model.metric))
+    (
+        ts.error(&got),
+        target.constraints.violation(f, target.model.metric),
+    )
 }
 
 #[cfg(test)]

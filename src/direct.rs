@@ -17,8 +17,7 @@ use pathfinding::matrix::Matrix;
 use serde::Serialize;
 
 use crate::motion::{
-    Ending, Integration, MotionReport, PathStats, SpectralOutcome, Velocity, VelocityField,
-    integrate,
+    Ending, Integration, Integrator, MotionReport, Velocity, VelocityField, integrate,
 };
 use crate::network::{Metric, NetworkModel};
 use crate::safety::SafetyFilter;
@@ -352,6 +351,12 @@ impl VelocityField for GoToGoal<'_> {
             )
         })
     }
+
+    fn jacobian(&self, _x: &[f64], out: &mut nalgebra::DMatrix<f64>) -> bool {
+        out.fill_with_identity();
+        *out *= -self.gain;
+        true
+    }
 }
 
 /// What driving the robots to the designed formation did.
@@ -378,26 +383,29 @@ pub struct DirectReport {
 pub struct Direct {
     /// The summary.
     pub report: DirectReport,
-    /// Times of the recorded states.
+    /// Sample times.
     pub times: Vec<f64>,
-    /// Recorded stacked positions.
+    /// Stacked positions at the sample times.
     pub states: Vec<Vec<f64>>,
 }
 
 /// Drive robots at `x0` to the designed formation `designed` (both stacked): align, then
-/// go to goal with gain 1, through `safety` when given, for at most `horizon`.
-/// `target_moments` are the moments the errors are reported for.
+/// go to goal with gain 1, through `safety` when given, for at most `horizon`, with the
+/// given integration method. `target_moments` are the moments the errors are reported
+/// for.
 ///
 /// ```
 /// use spectral_design::{Metric, NetworkModel};
 /// use spectral_design::direct::drive;
+/// use spectral_design::motion::Integrator;
 /// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
 /// let designed = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0];
 /// let start = [3.0, 3.0, 3.5, 3.0, 3.0, 4.0];
-/// let run = drive(&model, None, &start, &designed, &[0.0], None, 100.0);
+/// let run = drive(&model, None, &start, &designed, &[0.0], None, 100.0, Integrator::Bdf);
 /// assert!(run.report.motion.converged);
 /// assert!(run.report.motion.outcome.max_eigenvalue_error.unwrap() < 1e-9);
 /// ```
+#[allow(clippy::too_many_arguments)]
 pub fn drive(
     model: &NetworkModel,
     workspace: Option<&Workspace>,
@@ -406,6 +414,7 @@ pub fn drive(
     target_moments: &[f64],
     safety: Option<&SafetyFilter>,
     horizon: f64,
+    integrator: Integrator,
 ) -> Direct {
     let clock = Instant::now();
     let alignment = align(model, workspace, x0, designed);
@@ -416,40 +425,19 @@ pub fn drive(
         gain: 1.0,
         tolerance: 1e-11 * scale,
     };
-    let motion = integrate(
-        &field,
-        safety,
-        0.0,
-        x0,
-        Integration {
-            horizon,
-            rtol: 1e-8,
-            atol: 1e-12 * scale,
-            max_steps: 1_000_000,
-            // Near the goal the error estimate lets the step grow to the edge of the
-            // method's stability region for ẋ = −k(x − g), where the error stops
-            // shrinking (it stalled near 1e-9); steps of at most 0.5/k keep contracting.
-            max_step: 0.5 / field.gain,
-        },
-    );
-    let x = motion.states.last().expect("a motion has a state");
+    let mut settings = Integration::new(horizon, 1e-8, 1e-12 * scale);
+    settings.integrator = integrator;
+    let motion = integrate(&field, safety, model, workspace, 0.0, x0, settings, &|_| {});
     let target_eigenvalues = crate::spectrum::eigenvalues(&model.adjacency(designed));
-    let outcome = SpectralOutcome::of(model, x, Some(&target_eigenvalues), target_moments);
     let report = DirectReport {
         gain: 1.0,
-        final_formation: x.chunks(model.dim).map(<[f64]>::to_vec).collect(),
+        final_formation: motion
+            .last()
+            .chunks(model.dim)
+            .map(<[f64]>::to_vec)
+            .collect(),
+        motion: MotionReport::of(model, &motion, Some(&target_eigenvalues), target_moments),
         target_eigenvalues,
-        motion: MotionReport {
-            outcome,
-            path: PathStats::of(model, &motion.times, &motion.states),
-            safety: motion.safety,
-            t_final: *motion.times.last().expect("a motion has a time"),
-            stop_reason: motion.stop_reason,
-            converged: motion.converged,
-            ended_by: motion.ending,
-            steps: motion.steps,
-            rhs_evaluations: motion.evaluations,
-        },
         time_s: clock.elapsed().as_secs_f64(),
         alignment,
     };

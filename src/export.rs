@@ -379,11 +379,43 @@ fn thinned(len: usize, limit: usize) -> Vec<usize> {
     picked
 }
 
+/// A recorded motion of the pipeline, for the plots.
+struct Drawn<'a> {
+    label: &'a str,
+    times: &'a [f64],
+    states: &'a [Vec<f64>],
+    dashed: bool,
+    colour: usize,
+}
+
+/// The motions a pipeline run recorded: the flow and design-then-go, when they ran.
+fn drawn(run: &crate::pipeline::PipelineRun) -> Vec<Drawn<'_>> {
+    let mut out = Vec::new();
+    if let Some(f) = &run.flow {
+        out.push(Drawn {
+            label: "gradient flow",
+            times: &f.times,
+            states: &f.states,
+            dashed: false,
+            colour: 0,
+        });
+    }
+    if let Some(d) = &run.direct {
+        out.push(Drawn {
+            label: "design then go",
+            times: &d.times,
+            states: &d.states,
+            dashed: true,
+            colour: 1,
+        });
+    }
+    out
+}
+
 /// Both sets of trajectories over the workspace (the first two coordinates; position
 /// against time in one dimension), with the start and final positions marked.
-fn trajectories_svg(run: &crate::pipeline::PipelineRun) -> String {
+fn trajectories_svg(run: &crate::pipeline::PipelineRun, d: usize) -> String {
     use crate::plot::{Chart, Series};
-    let d = run.designed.model.dim;
     let (x_label, y_label) = if d == 1 { ("t", "x") } else { ("x", "y") };
     let title = if d == 3 {
         "Trajectories (projected on x, y): flow solid, design-then-go dashed"
@@ -398,12 +430,11 @@ fn trajectories_svg(run: &crate::pipeline::PipelineRun) -> String {
             (x[i * d], x[i * d + 1])
         }
     };
-    let n = run.designed.n;
-    for (times, states, dashed, label) in [
-        (&run.flow.times, &run.flow.states, false, "flow"),
-        (&run.direct.times, &run.direct.states, true, "direct"),
-    ] {
-        let picked = thinned(times.len(), 600);
+    let start: Vec<f64> = run.report.start.concat();
+    let n = start.len() / d;
+    for m in drawn(run) {
+        let label = if m.dashed { "direct" } else { "flow" };
+        let picked = thinned(m.times.len(), 600);
         for i in 0..n {
             chart = chart.series(Series {
                 name: if i == 0 {
@@ -413,28 +444,26 @@ fn trajectories_svg(run: &crate::pipeline::PipelineRun) -> String {
                 },
                 points: picked
                     .iter()
-                    .map(|&k| point(times[k], &states[k], i))
+                    .map(|&k| point(m.times[k], &m.states[k], i))
                     .collect(),
                 markers: false,
-                dashed,
+                dashed: m.dashed,
                 colour: i % crate::plot::PALETTE.len(),
             });
         }
-        let last = states.last().expect("a motion has a state");
+        let last = m.states.last().expect("a motion has a state");
+        let t_last = *m.times.last().expect("a motion has a time");
         chart = chart.series(Series {
             name: format!("{label} final"),
-            points: (0..n)
-                .map(|i| point(*times.last().unwrap(), last, i))
-                .collect(),
+            points: (0..n).map(|i| point(t_last, last, i)).collect(),
             markers: true,
             dashed: false,
-            colour: if dashed { 7 } else { 6 },
+            colour: if m.dashed { 7 } else { 6 },
         });
     }
-    let start = &run.flow.states[0];
     chart = chart.series(Series {
         name: "start".into(),
-        points: (0..n).map(|i| point(0.0, start, i)).collect(),
+        points: (0..n).map(|i| point(0.0, &start, i)).collect(),
         markers: true,
         dashed: false,
         colour: 8,
@@ -442,11 +471,14 @@ fn trajectories_svg(run: &crate::pipeline::PipelineRun) -> String {
     chart.to_svg()
 }
 
-/// The max eigenvalue error against time for both motions (log–log).
-fn spectral_error_svg(run: &crate::pipeline::PipelineRun) -> String {
+/// The max eigenvalue error against time for both motions (log–log), against the
+/// spectrum `target` both aim at.
+fn spectral_error_svg(
+    run: &crate::pipeline::PipelineRun,
+    model: &crate::NetworkModel,
+    target: &[f64],
+) -> String {
     use crate::plot::{Chart, Series};
-    let model = &run.designed.model;
-    let target = &run.report.direct.target_eigenvalues;
     let error = |x: &[f64]| {
         crate::spectrum::eigenvalues(&model.adjacency(x))
             .iter()
@@ -461,26 +493,23 @@ fn spectral_error_svg(run: &crate::pipeline::PipelineRun) -> String {
     )
     .log_x()
     .log_y();
-    for (times, states, name, colour) in [
-        (&run.flow.times, &run.flow.states, "gradient flow", 0),
-        (&run.direct.times, &run.direct.states, "design then go", 1),
-    ] {
+    for m in drawn(run) {
         chart = chart.series(Series {
-            name: name.into(),
-            points: thinned(times.len(), 1500)
+            name: m.label.into(),
+            points: thinned(m.times.len(), 1500)
                 .into_iter()
-                .map(|k| (times[k], error(&states[k])))
+                .map(|k| (m.times[k], error(&m.states[k])))
                 .collect(),
             markers: false,
             dashed: false,
-            colour,
+            colour: m.colour,
         });
     }
     chart.to_svg()
 }
 
 /// Target against achieved eigenvalues of both motions.
-fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun) -> String {
+fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun, designed: &[f64]) -> String {
     use crate::plot::{Chart, Series};
     // Each series is shifted a little sideways so coinciding markers stay visible.
     let indexed = |v: &[f64], shift: f64| -> Vec<(f64, f64)> {
@@ -504,50 +533,78 @@ fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun) -> String {
             colour: 3,
         });
     }
-    for (name, v, colour, shift) in [
-        ("designed (target)", &r.direct.target_eigenvalues, 2, -0.05),
+    chart = chart.series(Series {
+        name: "designed (target)".into(),
+        points: indexed(designed, -0.05),
+        markers: true,
+        dashed: false,
+        colour: 2,
+    });
+    let finals = [
         (
             "gradient flow",
-            &r.flow.motion.outcome.final_eigenvalues,
+            r.flow.as_ref().map(|f| &f.motion.outcome.final_eigenvalues),
             0,
             0.05,
         ),
         (
             "design then go",
-            &r.direct.motion.outcome.final_eigenvalues,
+            r.direct
+                .as_ref()
+                .map(|d| &d.motion.outcome.final_eigenvalues),
             1,
             0.15,
         ),
-    ] {
-        chart = chart.series(Series {
-            name: name.into(),
-            points: indexed(v, shift),
-            markers: true,
-            dashed: false,
-            colour,
-        });
+    ];
+    for (name, v, colour, shift) in finals {
+        if let Some(v) = v {
+            chart = chart.series(Series {
+                name: name.into(),
+                points: indexed(v, shift),
+                markers: true,
+                dashed: false,
+                colour,
+            });
+        }
     }
     chart.to_svg()
 }
 
-/// The comparison as a Markdown report that shows the plots written beside it.
+/// The pipeline report as Markdown: every stage, the comparison, and the plots written
+/// beside it.
 pub fn comparison_markdown(run: &crate::pipeline::PipelineRun) -> String {
     use std::fmt::Write as _;
     let r = &run.report;
-    let c = &r.comparison;
     let mut s = String::new();
     let _ = writeln!(s, "# {} — gradient flow against design then go\n", r.target);
     let _ = writeln!(
         s,
-        "Seed {}; check verdict **{}**; design error {:.3e} ({} of {} starts succeeded). \
-         Errors are measured against {}.\n",
+        "Seed {}; check verdict **{}**.\n",
         r.seed,
-        r.check.verdict.name(),
-        r.design.max_eigenvalue_error,
-        r.design.successes,
-        r.design.starts,
-        c.target_spectrum
+        r.check.verdict.name()
     );
+    let _ = writeln!(s, "| stage | status | note |\n|---|---|---|");
+    for st in &r.stages {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} |",
+            st.stage,
+            st.status.name(),
+            st.reason.as_deref().unwrap_or("")
+        );
+    }
+    let _ = writeln!(s);
+    if let Some(d) = &r.design {
+        let _ = writeln!(
+            s,
+            "Design error {:.3e} ({} of {} starts succeeded).\n",
+            d.max_error, d.successes, d.starts
+        );
+    }
+    let Some(c) = &r.comparison else {
+        return s;
+    };
+    let _ = writeln!(s, "Errors are measured against {}.\n", c.target_spectrum);
     if let Some(radius) = c.safety_radius {
         let _ = writeln!(s, "Safety filter on, radius {radius}.\n");
     }
@@ -567,48 +624,59 @@ pub fn comparison_markdown(run: &crate::pipeline::PipelineRun) -> String {
     s
 }
 
-/// The files the pipeline's `--out` writes: the report (JSON and Markdown), the three
-/// plots, both trajectories, and the designed formation as a target file.
+/// The files the pipeline's `--out` writes: the report (JSON and Markdown) always; the
+/// three plots, the trajectories of the motions that ran and the designed formation as a
+/// target file when there is a design.
 pub fn pipeline_files(run: &crate::pipeline::PipelineRun) -> Vec<(String, Vec<u8>)> {
-    let d = run.designed.model.dim;
-    let designed = match &run.designed.spec {
-        crate::target::Spec::Formation(f) => f.clone(),
-        _ => unreachable!("the designed target is a formation"),
-    };
     let json = serde_json::to_value(&run.report).expect("reports serialize");
-    vec![
+    let mut files = vec![
         ("report.json".into(), to_json_pretty(&json).into_bytes()),
         (
             "comparison.md".into(),
             comparison_markdown(run).into_bytes(),
         ),
-        (
-            "trajectories.svg".into(),
-            trajectories_svg(run).into_bytes(),
-        ),
-        (
-            "spectral_error.svg".into(),
-            spectral_error_svg(run).into_bytes(),
-        ),
-        (
-            "eigenvalues.svg".into(),
-            pipeline_eigenvalues_svg(run).into_bytes(),
-        ),
-        (
+    ];
+    let Some(designed) = &run.designed else {
+        return files;
+    };
+    let d = designed.model.dim;
+    let formation = match &designed.spec {
+        crate::target::Spec::Formation(f) => f.clone(),
+        _ => unreachable!("the designed target is a formation"),
+    };
+    let designed_eigenvalues =
+        crate::spectrum::eigenvalues(&designed.model.adjacency(formation.coords()));
+    files.push((
+        "trajectories.svg".into(),
+        trajectories_svg(run, d).into_bytes(),
+    ));
+    files.push((
+        "spectral_error.svg".into(),
+        spectral_error_svg(run, &designed.model, &designed_eigenvalues).into_bytes(),
+    ));
+    files.push((
+        "eigenvalues.svg".into(),
+        pipeline_eigenvalues_svg(run, &designed_eigenvalues).into_bytes(),
+    ));
+    if let Some(f) = &run.flow {
+        files.push((
             "flow_trajectory.csv".into(),
-            trajectory_csv(&run.flow.times, &run.flow.states, d).into_bytes(),
-        ),
-        (
+            trajectory_csv(&f.times, &f.states, d).into_bytes(),
+        ));
+    }
+    if let Some(m) = &run.direct {
+        files.push((
             "direct_trajectory.csv".into(),
-            trajectory_csv(&run.direct.times, &run.direct.states, d).into_bytes(),
-        ),
-        (
-            "designed_formation.json".into(),
-            to_json_pretty(&run.designed.formation_json(
-                &designed,
-                run.designed.name.as_deref().unwrap_or("designed formation"),
-            ))
-            .into_bytes(),
-        ),
-    ]
+            trajectory_csv(&m.times, &m.states, d).into_bytes(),
+        ));
+    }
+    files.push((
+        "designed_formation.json".into(),
+        to_json_pretty(&designed.formation_json(
+            &formation,
+            designed.name.as_deref().unwrap_or("designed formation"),
+        ))
+        .into_bytes(),
+    ));
+    files
 }

@@ -12,8 +12,9 @@ use spectral_design::Target;
 use spectral_design::control::{Controller, CostKind, FlowError, FlowSettings, random_start};
 use spectral_design::design::{self, CheckReport, TargetSpectrum};
 use spectral_design::export;
+use spectral_design::motion::Integrator;
 
-use spectral_design::optimize::{DesignSettings, Designer, SearchCost};
+use spectral_design::optimize::{DesignError, DesignSettings, Designer, SearchCost};
 use spectral_design::pipeline::{self, PipelineError, PipelineSettings};
 use spectral_design::safety::SafetyFilter;
 use spectral_design::target::load_formation;
@@ -84,6 +85,43 @@ struct PipelineArgs {
     /// Barrier gain γ of the safety filter [default: 100].
     #[arg(long, value_name = "GAMMA", allow_negative_numbers = true)]
     safety_gain: Option<f64>,
+    #[command(flatten)]
+    motion: MotionArgs,
+}
+
+/// How motions are integrated and recorded.
+#[derive(Args, Clone)]
+struct MotionArgs {
+    /// Integration method of the motions: auto (BDF, handing over to Dormand–Prince where
+    /// the velocity field is not smooth), BDF, ESDIRK34 or TR-BDF2 (implicit), or the
+    /// explicit Dormand–Prince 5(4).
+    #[arg(long, value_enum, default_value_t = IntegratorArg::Auto)]
+    integrator: IntegratorArg,
+    /// Trajectory samples kept per motion (log-spaced early, uniform later), besides the
+    /// start and the end.
+    #[arg(long, value_name = "N", default_value_t = spectral_design::motion::DEFAULT_SAMPLES)]
+    samples: usize,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy)]
+enum IntegratorArg {
+    Auto,
+    Bdf,
+    Esdirk34,
+    TrBdf2,
+    Dopri5,
+}
+
+impl IntegratorArg {
+    fn method(self) -> Integrator {
+        match self {
+            IntegratorArg::Auto => Integrator::Auto,
+            IntegratorArg::Bdf => Integrator::Bdf,
+            IntegratorArg::Esdirk34 => Integrator::Esdirk34,
+            IntegratorArg::TrBdf2 => Integrator::TrBdf2,
+            IntegratorArg::Dopri5 => Integrator::Dopri5,
+        }
+    }
 }
 
 #[derive(Args, Clone, Copy)]
@@ -101,7 +139,8 @@ struct FlowArgs {
     /// Seed of the random start, uniform in the unit square/cube as in the paper.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Number of moments matched, 1..=n (default: the target's `moments_to_match`).
+    /// Number of moments matched, 1..=n [default: the target's `moments_to_match`, else
+    /// min(4, n)].
     #[arg(long, value_name = "S")]
     moments: Option<usize>,
     /// Cost descended: the paper's moments, relative (weighted) moments, or eigenvalues.
@@ -116,6 +155,8 @@ struct FlowArgs {
     /// Write the trajectory, final formation and plots into this directory.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    #[command(flatten)]
+    motion: MotionArgs,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy)]
@@ -245,14 +286,23 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     let target = load(path)?;
     let spectrum = TargetSpectrum::of(&target);
     if let Some(why) = &spectrum.failure {
-        return Err(bad(path, why));
+        // The moment costs need only the moments; the eigenvalue cost refuses below.
+        eprintln!(
+            "note: {}: {why}; the target is unrealizable, and the flow descends its moment \
+             cost anyway",
+            path.display()
+        );
     }
     let cost = match args.cost {
         CostArg::Moments => CostKind::Moments,
         CostArg::Weighted => CostKind::Weighted,
         CostArg::Eigen => CostKind::Eigen,
     };
-    let mut settings = FlowSettings::default().with_cost(cost);
+    let mut settings = FlowSettings::default()
+        .with_cost(cost)
+        .with_integrator(args.motion.integrator.method())
+        .with_samples(args.motion.samples)
+        .map_err(|e| bad(path, e))?;
     if let Some(h) = args.horizon {
         settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
     }
@@ -299,11 +349,26 @@ fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Res
             SearchArg::Weighted => SearchCost::Weighted,
         });
     }
-    if let Some(why) = &spectrum.failure {
-        return Err(bad(path, why));
-    }
     let check = design::check_spectrum(&target, &spectrum);
-    let designer = Designer::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
+    let designer = match Designer::new(&target, &spectrum, settings) {
+        Ok(d) => d,
+        // Robots that cannot all fit: a target that cannot be met, not bad input.
+        Err(e @ DesignError::Infeasible(_)) => {
+            if out.json {
+                let value = serde_json::json!({
+                    "verdict": check.verdict,
+                    "unrealizable_because": [e.to_string()],
+                    "check": check,
+                });
+                println!("{}", serde_json::to_string_pretty(&value)?);
+            } else {
+                print!("{}", report::check_table(&check));
+                println!("optimize: nothing to search: {e}");
+            }
+            return Ok(());
+        }
+        Err(e) => return Err(bad(path, e)),
+    };
     prepare_output(args.out.as_deref())?;
     let report = designer.run(&check);
     if let Some(dir) = &args.out {
@@ -325,7 +390,9 @@ fn pipeline_settings(
 ) -> Result<PipelineSettings> {
     let mut settings = PipelineSettings::for_target(target)
         .with_starts(args.starts)
-        .map_err(|e| bad(path, e))?;
+        .and_then(|s| s.with_samples(args.motion.samples))
+        .map_err(|e| bad(path, e))?
+        .with_integrator(args.motion.integrator.method());
     if let Some(s) = args.moments {
         settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
     }
@@ -336,7 +403,13 @@ fn pipeline_settings(
         args.safety_radius.is_some() || (!args.no_safety && settings.safety().is_some());
     let filter = if wants_filter {
         let base = match args.safety_radius {
-            Some(r) => SafetyFilter::new(r, target.model.dim),
+            // The filter keeps the robots in the target's workspace too.
+            Some(r) => SafetyFilter::new(r, target.model.dim).and_then(|f| {
+                match &target.constraints.workspace {
+                    Some(w) => f.with_workspace(w.clone()),
+                    None => Ok(f),
+                }
+            }),
             None => Ok(settings.safety().expect("on by the target").clone()),
         };
         let mut f = base.map_err(|e| bad(path, e))?;
@@ -382,11 +455,7 @@ fn run_pipeline(
             | (PipelineError::Flow(FlowError::UnsafeStart(_)), Some(p)) => p.as_path(),
             _ => path,
         };
-        if e.is_bad_input() {
-            bad(file, e)
-        } else {
-            anyhow::anyhow!("{}: {e}", path.display())
-        }
+        bad(file, e)
     })?;
     if let Some(dir) = &run.out {
         write_output(dir, &export::pipeline_files(&result))?;
@@ -395,6 +464,16 @@ fn run_pipeline(
         println!("{}", serde_json::to_string_pretty(&result.report)?);
     } else {
         print!("{}", report::pipeline_table(&result.report));
+    }
+    // Every stage is reported above; a stage that failed on its own (not because the
+    // target cannot be met) is an internal failure, exit code 1.
+    if let Some(stage) = result.report.failure() {
+        return Err(anyhow::anyhow!(
+            "{}: the {} stage failed: {}",
+            path.display(),
+            stage.stage,
+            stage.reason.as_deref().unwrap_or("")
+        ));
     }
     Ok(())
 }
@@ -443,12 +522,12 @@ fn run_sweep(
         ));
     }
     let settings = pipeline_settings(path, &target, args)?;
-    // Fail on bad settings or an impossible target once, before the sweep.
+    // Fail on bad settings once, before the sweep.
     let spectrum = TargetSpectrum::of(&target);
-    if let Some(why) = &spectrum.failure {
-        return Err(bad(path, why));
+    match Designer::new(&target, &spectrum, DesignSettings::default()) {
+        Ok(_) | Err(DesignError::Infeasible(_)) => {}
+        Err(e) => return Err(bad(path, e)),
     }
-    Designer::new(&target, &spectrum, DesignSettings::default()).map_err(|e| bad(path, e))?;
     prepare_output(out_dir)?;
     let bar = indicatif::ProgressBar::new(seeds.clone().count() as u64).with_style(
         indicatif::ProgressStyle::with_template(

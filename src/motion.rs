@@ -3,29 +3,46 @@
 //! ([`crate::safety`]) between the controller and the robots, and the path statistics
 //! both report.
 //!
-//! A controller is a [`VelocityField`]; [`integrate`] runs it with the adaptive
-//! Dormand–Prince 5(4) method of `ode_solvers`.
+//! A controller is a [`VelocityField`]; [`integrate`] runs it with one of diffsol's
+//! error-controlled methods ([`Integrator`]): by default variable-order BDF, which the
+//! paper's flow needs because it is stiff (docs/controller.md). Every method runs through
+//! the same step loop, which
+//!
+//! - rejects any step whose end point the controller refuses (outside the barrier's set
+//!   `F`) or that brings two robots closer than the safety radius or out of the
+//!   workspace, and retries it shorter;
+//! - records at most a fixed number of samples from the dense output, so memory does not
+//!   grow with the number of steps;
+//! - measures the path (closest approach, path lengths, workspace) over every accepted
+//!   step, with the closest approach of each pair on each straight segment in closed
+//!   form.
 
 use std::cell::{Cell, RefCell};
 
-use ode_solvers::{DVector, Dopri5, System};
+use diffsol::{
+    FaerLU, FaerMat, OdeBuilder, OdeEquations, OdeSolverConfig, OdeSolverMethod, OdeSolverState,
+    OdeSolverStopReason, Tableau, TableauMat, TableauVec, Vector,
+};
+use nalgebra::DMatrix;
 use serde::Serialize;
 
-use crate::network::{Metric, NetworkModel, min_pair_distance};
-use crate::safety::{SafetyError, SafetyFilter, SafetyReport, min_euclidean_distance};
+use crate::network::{Metric, NetworkModel};
+use crate::safety::{SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE};
+use crate::target::Workspace;
 
 /// What a controller asks of the robots at one point.
 pub enum Velocity {
     /// Move with these stacked velocities.
     Move(Vec<f64>),
-    /// The point is outside the controller's domain (the barrier's set `F`); the step that
-    /// reached it is rejected.
+    /// The point is outside the controller's domain (the barrier's set `F`); a step that
+    /// reaches it is rejected.
     Outside,
 }
 
 /// How a motion ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
+#[non_exhaustive]
 pub enum Ending {
     /// The controller's own stopping rule: it reached its goal.
     Converged,
@@ -33,17 +50,15 @@ pub enum Ending {
     Deadlock,
     /// The time horizon.
     Horizon,
-    /// The integrator's step limit.
+    /// The step limit.
     StepLimit,
     /// A safety-QP failure: the robots stopped.
     SafetyStop,
-    /// An accepted state left the controller's domain or the safe set. The rejection
-    /// device cannot catch this with loose integrator tolerances; the motion is cut there.
-    LeftDomain,
-    /// The integrator gave up (step size underflow).
+    /// Every step from some point on left the controller's domain or the safe set, however
+    /// short: the motion cannot go on from there.
+    Blocked,
+    /// The integrator gave up (steps too small, Newton iterations failing).
     IntegratorError,
-    /// The state became NaN or infinite.
-    NonFinite,
 }
 
 impl Ending {
@@ -55,9 +70,8 @@ impl Ending {
             Ending::Horizon => "horizon",
             Ending::StepLimit => "step limit",
             Ending::SafetyStop => "safety stop",
-            Ending::LeftDomain => "left its domain",
-            Ending::IntegratorError => "integrator error",
-            Ending::NonFinite => "non-finite state",
+            Ending::Blocked => "blocked",
+            Ending::IntegratorError => "integrator failure",
         }
     }
 }
@@ -66,14 +80,71 @@ impl Ending {
 pub trait VelocityField {
     /// The velocity the controller asks for at stacked positions `x`.
     fn velocity(&self, x: &[f64]) -> Velocity;
+
     /// Called at each accepted point with the velocity actually applied; `Some` ends the
     /// motion, with its reason and how it ended.
     fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, Ending)>;
-    /// Whether `x` lies in the controller's domain (checked at every accepted point).
-    fn contains(&self, _x: &[f64]) -> bool {
-        true
+
+    /// A region the motion ends on entering, located on the dense output between two
+    /// accepted steps to a relative `1e-6` of the step (used to stop a contraction exactly
+    /// where it enters the barrier's set). `false` everywhere by default.
+    fn arrived(&self, _x: &[f64]) -> bool {
+        false
+    }
+
+    /// The Jacobian `∂u/∂x` of the velocity at `x`, column-major into `out` (`nd × nd`),
+    /// when the controller knows it in closed form; `false` (the default) lets the
+    /// integrator take forward differences of [`VelocityField::velocity`].
+    fn jacobian(&self, _x: &[f64], _out: &mut DMatrix<f64>) -> bool {
+        false
     }
 }
+
+/// The integration method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+#[non_exhaustive]
+pub enum Integrator {
+    /// [`Integrator::Bdf`], handing over to [`Integrator::Dopri5`] for the rest of the
+    /// motion if BDF stalls (its Newton iterations failing step after step while the time
+    /// barely advances): a velocity field that jumps, such as the ℓ1 gradient where two
+    /// robots share a coordinate, has no implicit step that converges across the jump. The
+    /// default.
+    Auto,
+    /// diffsol's variable-order BDF (NDF variant, orders 1–5), Newton with a
+    /// finite-difference or analytic Jacobian reused across steps. The default: the
+    /// paper's flow is stiff.
+    Bdf,
+    /// diffsol's ESDIRK34 (L-stable, order 3, four implicit stages).
+    Esdirk34,
+    /// diffsol's TR-BDF2 (L-stable, order 2).
+    TrBdf2,
+    /// Dormand–Prince 5(4), explicit, with its order-4 dense output (Hairer's DOPRI5
+    /// coefficients on diffsol's explicit Runge–Kutta driver). Kept for comparison: on
+    /// the paper's stiff flow it needs orders of magnitude more steps.
+    Dopri5,
+}
+
+impl Integrator {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Integrator::Auto => "auto",
+            Integrator::Bdf => "bdf",
+            Integrator::Esdirk34 => "esdirk34",
+            Integrator::TrBdf2 => "tr-bdf2",
+            Integrator::Dopri5 => "dopri5",
+        }
+    }
+
+    /// Whether the method solves implicit stages (and so uses a Jacobian).
+    pub fn is_implicit(self) -> bool {
+        !matches!(self, Integrator::Dopri5)
+    }
+}
+
+/// The default number of trajectory samples.
+pub const DEFAULT_SAMPLES: usize = 2000;
 
 /// Integration settings shared by every controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -84,240 +155,1076 @@ pub struct Integration {
     pub rtol: f64,
     /// Absolute tolerance.
     pub atol: f64,
-    /// Largest number of steps, accepted or rejected.
-    pub max_steps: u32,
-    /// Largest step.
-    pub max_step: f64,
+    /// Largest number of accepted steps.
+    pub max_steps: usize,
+    /// The method.
+    pub integrator: Integrator,
+    /// How many trajectory samples to keep (besides the start and the end).
+    pub samples: usize,
 }
 
-/// A recorded motion.
+impl Integration {
+    /// Settings with the default method ([`Integrator::Auto`]), a step limit of 10⁶ and
+    /// [`DEFAULT_SAMPLES`] samples.
+    ///
+    /// ```
+    /// use spectral_design::motion::{Integration, Integrator};
+    /// let s = Integration::new(10.0, 1e-6, 1e-9);
+    /// assert_eq!(s.integrator, Integrator::Auto);
+    /// ```
+    pub fn new(horizon: f64, rtol: f64, atol: f64) -> Integration {
+        Integration {
+            horizon,
+            rtol,
+            atol,
+            max_steps: 1_000_000,
+            integrator: Integrator::Auto,
+            samples: DEFAULT_SAMPLES,
+        }
+    }
+}
+
+/// The sample times of a motion from `t0` over `horizon`: half of `count` spaced
+/// logarithmically from `horizon·10⁻⁶` after `t0` (the fast transient, where the paper's
+/// flow does its moving), half uniformly, merged, with `t0` first. Times beyond where the
+/// motion ends are simply not reached.
+///
+/// ```
+/// use spectral_design::motion::sample_times;
+/// let t = sample_times(0.0, 2000.0, 2000);
+/// assert_eq!(t[0], 0.0);
+/// assert!(t.len() <= 2001 && *t.last().unwrap() == 2000.0);
+/// // The early transient is resolved: more than a hundred samples before t = 1.
+/// assert!(t.iter().filter(|&&v| v < 1.0).count() > 100);
+/// ```
+pub fn sample_times(t0: f64, horizon: f64, count: usize) -> Vec<f64> {
+    let mut t = vec![t0];
+    if count == 0 || horizon <= 0.0 {
+        return t;
+    }
+    let logs = count / 2;
+    let uniform = count - logs;
+    let first = horizon * 1e-6;
+    for k in 0..logs {
+        let f = if logs > 1 {
+            k as f64 / (logs - 1) as f64
+        } else {
+            1.0
+        };
+        t.push(t0 + first * (horizon / first).powf(f));
+    }
+    for k in 1..=uniform {
+        t.push(t0 + horizon * k as f64 / uniform as f64);
+    }
+    t.sort_by(f64::total_cmp);
+    // Merge samples closer than a relative 1e-9 (the log and uniform grids share their
+    // end point).
+    t.dedup_by(|b, a| (*b - *a).abs() <= 1e-9 * (1.0 + a.abs()));
+    t
+}
+
+/// Distances and path lengths along a motion, over every accepted step.
+#[derive(Debug, Clone, Serialize)]
+pub struct PathStats {
+    /// Smallest distance between two robots along the path, in the target's metric: the
+    /// exact closest approach of every pair on every straight segment between accepted
+    /// states.
+    pub min_distance: f64,
+    /// Euclidean path length of each robot (the polygon through the accepted states).
+    pub path_length: Vec<f64>,
+    /// Sum of the path lengths.
+    pub total_path_length: f64,
+    /// Largest path length.
+    pub max_path_length: f64,
+    /// Settling time: the first sampled time after which no robot strays more than 0.1%
+    /// of the final formation's diameter from its final position.
+    pub settling_time: f64,
+    /// The farthest any robot was outside the workspace along the path (0 when every
+    /// robot stayed inside, or when the target has no workspace).
+    pub max_workspace_violation: f64,
+    /// The farthest a robot is outside the workspace at the end.
+    pub final_workspace_violation: f64,
+}
+
+/// The closest approach of two points moving in straight lines, `p(s) = p0 + s·(p1 − p0)`
+/// and `q(s) = q0 + s·(q1 − q0)` for `s ∈ [0, 1]`, under `metric`.
+///
+/// For ℓ2 the squared distance is a quadratic in `s`, minimised at
+/// `s* = −r₀·Δr / |Δr|²` clamped to `[0, 1]`. For ℓ1 it is convex and piecewise linear,
+/// so its minimum is at an end point or where one coordinate of the difference crosses
+/// zero.
+///
+/// ```
+/// use spectral_design::motion::segment_distance;
+/// use spectral_design::Metric;
+/// // Two robots swapping places on a line pass through each other.
+/// assert_eq!(segment_distance(Metric::L2, &[0.0], &[1.0], &[1.0], &[0.0]), 0.0);
+/// // Passing side by side one unit apart.
+/// let d = segment_distance(Metric::L1, &[0.0, 0.0], &[2.0, 0.0], &[2.0, 1.0], &[0.0, 1.0]);
+/// assert!((d - 1.0).abs() < 1e-15);
+/// ```
+pub fn segment_distance(metric: Metric, p0: &[f64], p1: &[f64], q0: &[f64], q1: &[f64]) -> f64 {
+    let d = p0.len();
+    let mut r0 = [0.0; 3];
+    let mut dr = [0.0; 3];
+    for k in 0..d {
+        r0[k] = p0[k] - q0[k];
+        dr[k] = (p1[k] - q1[k]) - r0[k];
+    }
+    let at = |s: f64| -> f64 {
+        let mut v = [0.0; 3];
+        for k in 0..d {
+            v[k] = r0[k] + s * dr[k];
+        }
+        metric.distance(&v[..d], &[0.0; 3][..d])
+    };
+    match metric {
+        Metric::L2 => {
+            let dd: f64 = dr[..d].iter().map(|v| v * v).sum();
+            if dd == 0.0 {
+                return at(0.0);
+            }
+            let s = -(0..d).map(|k| r0[k] * dr[k]).sum::<f64>() / dd;
+            at(s.clamp(0.0, 1.0))
+        }
+        Metric::L1 => {
+            let mut best = at(0.0).min(at(1.0));
+            for k in 0..d {
+                if dr[k] != 0.0 {
+                    let s = -r0[k] / dr[k];
+                    if s > 0.0 && s < 1.0 {
+                        best = best.min(at(s));
+                    }
+                }
+            }
+            best
+        }
+    }
+}
+
+/// Measures a path step by step: closest approaches on segments, path lengths and the
+/// workspace, without keeping the states.
+#[derive(Debug, Clone)]
+struct PathMeter {
+    dim: usize,
+    metric: Metric,
+    workspace: Option<Workspace>,
+    min_distance: f64,
+    min_euclidean: f64,
+    path_length: Vec<f64>,
+    max_outside: f64,
+}
+
+impl PathMeter {
+    fn new(dim: usize, metric: Metric, workspace: Option<&Workspace>, x0: &[f64]) -> PathMeter {
+        let n = x0.len() / dim;
+        let mut meter = PathMeter {
+            dim,
+            metric,
+            workspace: workspace.cloned(),
+            min_distance: f64::INFINITY,
+            min_euclidean: f64::INFINITY,
+            path_length: vec![0.0; n],
+            max_outside: 0.0,
+        };
+        meter.add_segment(x0, x0);
+        meter
+    }
+
+    /// The closest approach of any pair on the straight segment from `a` to `b`, in the
+    /// metric and in Euclidean distance.
+    fn segment_minimum(&self, a: &[f64], b: &[f64]) -> (f64, f64) {
+        let d = self.dim;
+        let n = a.len() / d;
+        let (mut metric_min, mut euclidean_min) = (f64::INFINITY, f64::INFINITY);
+        for i in 0..n {
+            let (pa, pb) = (&a[i * d..(i + 1) * d], &b[i * d..(i + 1) * d]);
+            for j in (i + 1)..n {
+                let (qa, qb) = (&a[j * d..(j + 1) * d], &b[j * d..(j + 1) * d]);
+                let e = segment_distance(Metric::L2, pa, pb, qa, qb);
+                euclidean_min = euclidean_min.min(e);
+                metric_min = metric_min.min(match self.metric {
+                    Metric::L2 => e,
+                    Metric::L1 => segment_distance(Metric::L1, pa, pb, qa, qb),
+                });
+            }
+        }
+        (metric_min, euclidean_min)
+    }
+
+    fn add_segment(&mut self, a: &[f64], b: &[f64]) {
+        let (m, e) = self.segment_minimum(a, b);
+        self.min_distance = self.min_distance.min(m);
+        self.min_euclidean = self.min_euclidean.min(e);
+        let d = self.dim;
+        for (i, len) in self.path_length.iter_mut().enumerate() {
+            *len += Metric::L2.distance(&a[i * d..(i + 1) * d], &b[i * d..(i + 1) * d]);
+        }
+        if let Some(w) = &self.workspace {
+            // A box is convex: a segment is furthest outside at an end point.
+            self.max_outside = self.max_outside.max(w.furthest_outside(b).1);
+        }
+    }
+
+    fn stats(&self, times: &[f64], states: &[Vec<f64>]) -> PathStats {
+        let final_outside = match (&self.workspace, states.last()) {
+            (Some(w), Some(x)) => w.furthest_outside(x).1.max(0.0),
+            _ => 0.0,
+        };
+        PathStats {
+            min_distance: self.min_distance,
+            total_path_length: self.path_length.iter().sum(),
+            max_path_length: self.path_length.iter().copied().fold(0.0, f64::max),
+            path_length: self.path_length.clone(),
+            settling_time: settling_time(self.dim, times, states),
+            max_workspace_violation: self.max_outside.max(0.0),
+            final_workspace_violation: final_outside,
+        }
+    }
+
+    /// This path followed by `next` (which starts where this one ends).
+    fn then(&mut self, next: &PathMeter) {
+        self.min_distance = self.min_distance.min(next.min_distance);
+        self.min_euclidean = self.min_euclidean.min(next.min_euclidean);
+        for (a, b) in self.path_length.iter_mut().zip(&next.path_length) {
+            *a += b;
+        }
+        self.max_outside = self.max_outside.max(next.max_outside);
+    }
+}
+
+/// The first sampled time after which no robot strays more than 0.1% of the final
+/// formation's diameter from its final position.
+fn settling_time(d: usize, times: &[f64], states: &[Vec<f64>]) -> f64 {
+    let Some(last) = states.last() else {
+        return 0.0;
+    };
+    let n = last.len() / d;
+    let mut diameter: f64 = 0.0;
+    for i in 0..n {
+        for j in (i + 1)..n {
+            diameter = diameter
+                .max(Metric::L2.distance(&last[i * d..(i + 1) * d], &last[j * d..(j + 1) * d]));
+        }
+    }
+    let band = 1e-3 * diameter;
+    let far = |x: &Vec<f64>| {
+        (0..n)
+            .any(|i| Metric::L2.distance(&x[i * d..(i + 1) * d], &last[i * d..(i + 1) * d]) > band)
+    };
+    match states.iter().rposition(far) {
+        Some(k) => times[(k + 1).min(times.len() - 1)],
+        None => times[0],
+    }
+}
+
+/// A motion: sampled trajectory, how it ended, and what it cost.
 #[derive(Debug, Clone)]
 pub struct Motion {
-    /// Times of the recorded states.
+    /// Sample times: the start, the samples reached, and the end.
     pub times: Vec<f64>,
     /// Stacked positions at those times.
     pub states: Vec<Vec<f64>>,
-    /// Why the integration stopped.
+    /// Why the motion stopped, in plain words.
     pub stop_reason: String,
-    /// Whether the controller's own rule ended it.
-    pub converged: bool,
     /// How it ended.
     pub ending: Ending,
     /// Accepted steps.
-    pub steps: u32,
-    /// Velocity evaluations.
+    pub steps: usize,
+    /// Steps the loop itself rejected and retried shorter: their end point was outside
+    /// the controller's domain, unsafe or outside the workspace.
+    pub rejected_steps: usize,
+    /// Velocity evaluations, including those for finite-difference Jacobians.
     pub evaluations: u64,
+    /// Jacobians computed.
+    pub jacobians: u64,
+    /// The integration method.
+    pub integrator: Integrator,
+    /// With [`Integrator::Auto`]: when BDF stalled and Dopri5 took over.
+    pub switched_to_explicit_at: Option<f64>,
     /// What the safety filter did, when it was on.
     pub safety: Option<SafetyReport>,
+    meter: PathMeter,
 }
 
-/// The velocity reported for a stage outside the domain, or closer than the safety
-/// radius: enormous but finite, so the error estimate rejects the step and the integrator
-/// retries a shorter one. Accepted states therefore never leave the domain: the
-/// Dormand–Prince step evaluates its new point (first-same-as-last) before accepting it.
-const REJECT_VELOCITY: f64 = 1e30;
+impl Motion {
+    /// The path statistics (closest approach, path lengths, workspace) over every accepted
+    /// step, and the settling time over the samples.
+    pub fn path(&self) -> PathStats {
+        self.meter.stats(&self.times, &self.states)
+    }
 
+    /// Whether the controller's own rule ended the motion.
+    pub fn converged(&self) -> bool {
+        self.ending == Ending::Converged
+    }
+
+    /// The final state.
+    pub fn last(&self) -> &[f64] {
+        self.states.last().expect("a motion has a state")
+    }
+
+    /// This motion followed by `next`, which starts where this one ends: samples, counts
+    /// and path statistics joined; `next`'s ending is the ending.
+    pub fn then(mut self, next: Motion) -> Motion {
+        self.times.extend(next.times.iter().skip(1));
+        self.states.extend(next.states.iter().skip(1).cloned());
+        self.meter.then(&next.meter);
+        self.safety = match (self.safety, next.safety) {
+            (Some(mut a), Some(b)) => {
+                a.min_euclidean_distance = a.min_euclidean_distance.min(b.min_euclidean_distance);
+                a.qp_solves += b.qp_solves;
+                a.passed_unchanged += b.passed_unchanged;
+                a.failure = a.failure.or(b.failure);
+                Some(a)
+            }
+            (a, b) => a.or(b),
+        };
+        Motion {
+            times: self.times,
+            states: self.states,
+            stop_reason: next.stop_reason,
+            ending: next.ending,
+            steps: self.steps + next.steps,
+            rejected_steps: self.rejected_steps + next.rejected_steps,
+            evaluations: self.evaluations + next.evaluations,
+            jacobians: self.jacobians + next.jacobians,
+            integrator: next.integrator,
+            switched_to_explicit_at: next.switched_to_explicit_at,
+            safety: self.safety,
+            meter: self.meter,
+        }
+    }
+}
+
+/// The controller with the safety filter between it and the robots, and the counters of
+/// one run.
 struct ClosedLoop<'a> {
     field: &'a dyn VelocityField,
     safety: Option<&'a SafetyFilter>,
-    state: &'a LoopState,
-}
-
-/// Counters and outcomes of a run, outside the system that `Dopri5` takes by value.
-#[derive(Default)]
-struct LoopState {
     evaluations: Cell<u64>,
+    jacobians: Cell<u64>,
     qp_solves: Cell<u64>,
     passed: Cell<u64>,
-    /// The first safety-QP failure: its time and message.
-    failure: RefCell<Option<(f64, String)>>,
-    stop: RefCell<Option<(String, Ending)>>,
+    /// The first safety-QP failure: its message.
+    failure: RefCell<Option<String>>,
+    /// The Jacobian at the last point asked for, reused for every column diffsol requests
+    /// there.
+    jacobian: RefCell<(Vec<f64>, DMatrix<f64>)>,
+    /// What the right-hand side returns where no step may end (see [`integrate`]).
+    refused: Cell<f64>,
 }
 
-impl System<f64, DVector<f64>> for ClosedLoop<'_> {
-    fn system(&self, t: f64, y: &DVector<f64>, dy: &mut DVector<f64>) {
-        let state = self.state;
-        state.evaluations.set(state.evaluations.get() + 1);
-        let x = y.as_slice();
+impl ClosedLoop<'_> {
+    /// The applied velocity at `x`, or `None` where no step may end: outside the
+    /// controller's domain, closer than the safety radius or outside the filter's
+    /// workspace. A failed safety QP stops the robots (zero velocity is always safe) and
+    /// is recorded.
+    fn applied(&self, x: &[f64]) -> Option<Vec<f64>> {
+        self.evaluations.set(self.evaluations.get() + 1);
+        if x.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
         let u = match self.field.velocity(x) {
-            Velocity::Outside => {
-                dy.fill(REJECT_VELOCITY);
-                return;
-            }
+            Velocity::Outside => return None,
             Velocity::Move(u) => u,
         };
+        if u.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
         let Some(filter) = self.safety else {
-            dy.copy_from_slice(&u);
-            return;
+            return Some(u);
         };
         match filter.filter_counted(x, &u) {
             Ok((v, solved)) => {
                 let counter = if solved {
-                    &state.qp_solves
+                    &self.qp_solves
                 } else {
-                    &state.passed
+                    &self.passed
                 };
                 counter.set(counter.get() + 1);
-                dy.copy_from_slice(&v);
+                Some(v)
             }
-            // A stage closer than the radius: reject the step, like a stage outside F.
-            Err(SafetyError::Unsafe { .. }) => dy.fill(REJECT_VELOCITY),
+            Err(SafetyError::Unsafe { .. } | SafetyError::OutsideWorkspace { .. }) => None,
             Err(e) => {
-                // The robots stop: zero velocity is always safe.
-                state.failure.borrow_mut().get_or_insert((t, e.to_string()));
-                dy.fill(0.0);
+                self.failure.borrow_mut().get_or_insert(e.to_string());
+                Some(vec![0.0; x.len()])
             }
         }
     }
 
-    fn solout(&mut self, t: f64, y: &DVector<f64>, dy: &DVector<f64>) -> bool {
-        let state = self.state;
-        if !y.iter().chain(dy.iter()).all(|v| v.is_finite()) {
-            *state.stop.borrow_mut() =
-                Some((format!("non-finite state at t = {t}"), Ending::NonFinite));
-            return true;
+    /// The Jacobian of the controller's velocity at `x` (the filter's projection left
+    /// out: it serves as Newton's iteration matrix, which need not be exact, and the
+    /// filtered field is only piecewise smooth), analytic when the controller has one,
+    /// else by forward differences, backward where a forward point leaves the domain.
+    fn jacobian_at(&self, x: &[f64]) {
+        let mut cache = self.jacobian.borrow_mut();
+        if cache.0.as_slice() == x {
+            return;
         }
-        if let Some((tf, e)) = state.failure.borrow().as_ref() {
-            *state.stop.borrow_mut() = Some((
-                format!("safety filter failed at t = {tf:.6}: {e}; the robots stopped"),
-                Ending::SafetyStop,
-            ));
-            return true;
+        self.jacobians.set(self.jacobians.get() + 1);
+        let nd = x.len();
+        let jac = &mut cache.1;
+        if jac.nrows() != nd {
+            *jac = DMatrix::zeros(nd, nd);
         }
-        // The rejection device should make these impossible; if loose tolerances let a
-        // step through anyway, the motion ends rather than continue from a bad state.
-        let outside = if !self.field.contains(y.as_slice()) {
-            Some("the controller's domain".to_string())
-        } else {
-            self.safety
-                .and_then(|f| f.violation(y.as_slice()))
-                .map(|e| format!("the safe set ({e})"))
-        };
-        if let Some(what) = outside {
-            *state.stop.borrow_mut() = Some((
-                format!("an accepted step at t = {t} left {what}; the motion is cut there"),
-                Ending::LeftDomain,
-            ));
-            return true;
+        if !self.field.jacobian(x, jac) {
+            let velocity = |y: &[f64]| -> Option<Vec<f64>> {
+                self.evaluations.set(self.evaluations.get() + 1);
+                match self.field.velocity(y) {
+                    Velocity::Move(u) if u.iter().all(|v| v.is_finite()) => Some(u),
+                    _ => None,
+                }
+            };
+            match velocity(x) {
+                None => jac.fill(f64::NAN),
+                Some(u0) => {
+                    let mut y = x.to_vec();
+                    for j in 0..nd {
+                        let h = 1e-7 * (1.0 + x[j].abs());
+                        y[j] = x[j] + h;
+                        let (uj, step) = match velocity(&y) {
+                            Some(u) => (Some(u), h),
+                            None => {
+                                y[j] = x[j] - h;
+                                (velocity(&y), -h)
+                            }
+                        };
+                        y[j] = x[j];
+                        match uj {
+                            Some(uj) => {
+                                for i in 0..nd {
+                                    jac[(i, j)] = (uj[i] - u0[i]) / step;
+                                }
+                            }
+                            None => jac.column_mut(j).fill(f64::NAN),
+                        }
+                    }
+                }
+            }
         }
-        if let Some(stop) = self.field.done(y.as_slice(), dy.as_slice()) {
-            *state.stop.borrow_mut() = Some(stop);
-            return true;
+        // Through the safety filter: its active constraints hold some directions still.
+        if let Some(f) = self.safety
+            && let Velocity::Move(u_hat) = self.field.velocity(x)
+        {
+            self.evaluations.set(self.evaluations.get() + 1);
+            match f.jacobian(x, &u_hat, jac) {
+                Some(filtered) => *jac = filtered,
+                None => jac.fill(f64::NAN),
+            }
         }
-        false
+        cache.0 = x.to_vec();
     }
 }
 
-/// Integrate `field` from `x0` at time `t0`, through `safety` when given.
+/// Integrate `field` from `x0` at time `t0`, through `safety` when given, measuring the
+/// path with `model`'s metric and against `workspace`. `progress` is called with the time
+/// after every accepted step.
 ///
-/// Returns the recorded motion; its first state is `x0`. When the safety filter fails,
-/// the motion ends at the last state recorded before the failure.
+/// Returns the sampled motion; its first state is `x0`. When the safety filter fails,
+/// the motion ends at the last accepted state before the failure.
 ///
 /// ```
 /// use spectral_design::motion::{integrate, Ending, Integration, Velocity, VelocityField};
 /// use spectral_design::safety::SafetyFilter;
+/// use spectral_design::{Metric, NetworkModel};
 /// // Two robots on a line driven into each other; the filter keeps them 0.5 apart.
 /// struct Squeeze;
 /// impl VelocityField for Squeeze {
 ///     fn velocity(&self, x: &[f64]) -> Velocity { Velocity::Move(vec![1.0, -1.0]) }
 ///     fn done(&self, _: &[f64], _: &[f64]) -> Option<(String, Ending)> { None }
 /// }
+/// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
 /// let filter = SafetyFilter::new(0.5, 1).unwrap();
-/// let settings = Integration { horizon: 5.0, rtol: 1e-6, atol: 1e-9, max_steps: 100_000, max_step: 0.1 };
-/// let m = integrate(&Squeeze, Some(&filter), 0.0, &[0.0, 2.0], settings);
-/// let last = m.states.last().unwrap();
+/// let settings = Integration::new(5.0, 1e-6, 1e-9);
+/// let m = integrate(&Squeeze, Some(&filter), &model, None, 0.0, &[0.0, 2.0], settings, &|_| {});
+/// let last = m.last();
 /// assert!(last[1] - last[0] >= 0.5 && last[1] - last[0] < 0.6);
+/// assert!(m.path().min_distance >= 0.5);
 /// assert!(m.safety.unwrap().min_euclidean_distance >= 0.5);
 /// ```
+#[allow(clippy::too_many_arguments)]
 pub fn integrate(
     field: &dyn VelocityField,
     safety: Option<&SafetyFilter>,
+    model: &NetworkModel,
+    workspace: Option<&Workspace>,
     t0: f64,
     x0: &[f64],
     settings: Integration,
+    progress: &dyn Fn(f64),
 ) -> Motion {
-    let state = LoopState::default();
-    let system = ClosedLoop {
+    let nd = x0.len();
+    let loop_ = ClosedLoop {
         field,
         safety,
-        state: &state,
+        evaluations: Cell::new(0),
+        jacobians: Cell::new(0),
+        qp_solves: Cell::new(0),
+        passed: Cell::new(0),
+        failure: RefCell::new(None),
+        jacobian: RefCell::new((Vec::new(), DMatrix::zeros(0, 0))),
+        refused: Cell::new(f64::NAN),
     };
-    let mut stepper = Dopri5::from_param(
-        system,
-        t0,
-        t0 + settings.horizon,
-        0.0,
-        DVector::from_column_slice(x0),
-        settings.rtol,
-        settings.atol,
-        0.9,
-        0.04,
-        0.2,
-        10.0,
-        settings.max_step,
-        0.0,
-        settings.max_steps,
-        // Stiffness detection would abort the run; near the barrier's equilibrium the
-        // flow is mildly stiff by nature, so the step limit governs instead.
-        u32::MAX,
-        ode_solvers::OutputType::Sparse,
-    );
-    let result = stepper.integrate();
-    let mut times = stepper.x_out().clone();
-    let mut states: Vec<Vec<f64>> = stepper
-        .y_out()
-        .iter()
-        .map(|y| y.as_slice().to_vec())
-        .collect();
-    if times.is_empty() {
-        times.push(t0);
-        states.push(x0.to_vec());
-    }
-    let system = &state;
-    let (stop_reason, ending) = match (&result, system.stop.borrow().clone()) {
-        (_, Some(s)) => s,
-        (Ok(_), None) => ("horizon reached".to_string(), Ending::Horizon),
-        (Err(e @ ode_solvers::dop_shared::IntegrationError::MaxNumStepReached { .. }), None) => {
-            (format!("integrator stopped: {e}"), Ending::StepLimit)
+    // Where no step may end, the implicit methods get NaN, which fails their Newton
+    // iteration and makes them retry a shorter step: a huge finite value instead can pass
+    // Newton's test, scaled as it is by the iterate itself, and then wreck the step size.
+    // diffsol's explicit driver keeps a NaN stage in its buffers after the rejection, so
+    // it gets a huge finite velocity, which its error estimate rejects. Either way the
+    // barrier's +∞ never enters the arithmetic, and the loop below re-checks every
+    // accepted state.
+    let rhs = |x: &[f64], _p: &[f64], _t: f64, y: &mut [f64]| match loop_.applied(x) {
+        Some(u) => y.copy_from_slice(&u),
+        None => y.fill(loop_.refused.get()),
+    };
+    let jac = |x: &[f64], _p: &[f64], _t: f64, v: &[f64], y: &mut [f64]| {
+        // diffsol probes with NaN states when it looks for sparsity; NaN in, NaN out.
+        if x.iter().any(|c| !c.is_finite()) {
+            y.fill(f64::NAN);
+            return;
         }
-        (Err(e), None) => (format!("integrator stopped: {e}"), Ending::IntegratorError),
+        loop_.jacobian_at(x);
+        let cache = loop_.jacobian.borrow();
+        for (i, yi) in y.iter_mut().enumerate() {
+            *yi = (0..nd).map(|j| cache.1[(i, j)] * v[j]).sum();
+        }
     };
-    if ending == Ending::LeftDomain {
-        // Drop the offending state.
-        times.pop();
-        states.pop();
-    }
-    let steps = match &result {
-        Ok(stats) => stats.accepted_steps,
-        Err(_) => times.len().saturating_sub(1) as u32,
+    let rhs = &rhs;
+    let jac = &jac;
+    // The problem from a state: the start, or where a switch of method takes over.
+    let problem_from = |t: f64, x: &[f64]| {
+        let start = x.to_vec();
+        OdeBuilder::<FaerMat<f64>>::new()
+            .t0(t)
+            .rtol(settings.rtol)
+            .atol([settings.atol])
+            // A first step of a millionth of the horizon; the controller grows it.
+            .h0((settings.horizon * 1e-6).max(1e-12))
+            .rhs_implicit(
+                move |x: &[f64], p: &[f64], t: f64, y: &mut [f64]| rhs(x, p, t, y),
+                move |x: &[f64], p: &[f64], t: f64, v: &[f64], y: &mut [f64]| jac(x, p, t, v, y),
+            )
+            .init(move |_p, _t, y| y.copy_from_slice(&start), nd)
+            .build()
     };
-    if let Some((tf, _)) = system.failure.borrow().as_ref() {
-        // The step that met the failure used a zero velocity at one stage; keep only the
-        // states reached before it.
-        let keep = times.iter().take_while(|t| *t < tf).count().max(1);
-        times.truncate(keep);
-        states.truncate(keep);
+    let mut run = Run::new(&loop_, model, workspace, t0, x0, settings);
+    let method = match settings.integrator {
+        Integrator::Auto => Integrator::Bdf,
+        other => other,
+    };
+    let stalled = run.drive_with(
+        &problem_from,
+        method,
+        settings.integrator == Integrator::Auto,
+        progress,
+    );
+    if stalled {
+        // BDF's Newton iterations keep failing: the field is not smooth where the robots
+        // are (ℓ1 distances between robots that share a coordinate are the usual cause),
+        // and no implicit step can converge across such a jump. Dopri5 takes it from here.
+        run.switched = Some(run.t);
+        run.drive_with(&problem_from, Integrator::Dopri5, false, progress);
     }
-    let safety = safety.map(|f| SafetyReport {
-        filter: f.clone(),
-        min_euclidean_distance: states
-            .iter()
-            .map(|x| min_euclidean_distance(x, f.dim()).0)
-            .fold(f64::INFINITY, f64::min),
-        qp_solves: system.qp_solves.get(),
-        passed_unchanged: system.passed.get(),
-        failure: system.failure.borrow().as_ref().map(|(_, e)| e.clone()),
-    });
-    Motion {
-        times,
-        states,
-        stop_reason,
-        converged: ending == Ending::Converged,
-        ending,
-        steps,
-        evaluations: system.evaluations.get(),
-        safety,
+    run.finish(safety)
+}
+
+/// Consecutive rejected retries after which a motion counts as blocked: each retry
+/// quarters the step, so 30 of them shrink it by 10¹⁸.
+const MAX_RETRIES: usize = 30;
+
+/// The state of one run of the step loop.
+struct Run<'a, 'b> {
+    loop_: &'b ClosedLoop<'a>,
+    settings: Integration,
+    t_end: f64,
+    samples: Vec<f64>,
+    next_sample: usize,
+    times: Vec<f64>,
+    states: Vec<Vec<f64>>,
+    meter: PathMeter,
+    t: f64,
+    x: Vec<f64>,
+    steps: usize,
+    rejected: usize,
+    ending: Option<(Ending, String)>,
+    /// When an automatic switch from BDF to Dopri5 happened.
+    switched: Option<f64>,
+}
+
+/// A BDF run counts as stalled when over its last `STALL_WINDOW` accepted steps the time
+/// advanced by less than `1e-4` of the horizon while Newton failed at least once every
+/// four steps.
+const STALL_WINDOW: usize = 200;
+
+impl<'a, 'b> Run<'a, 'b> {
+    fn new(
+        loop_: &'b ClosedLoop<'a>,
+        model: &NetworkModel,
+        workspace: Option<&Workspace>,
+        t0: f64,
+        x0: &[f64],
+        settings: Integration,
+    ) -> Self {
+        let mut samples = sample_times(t0, settings.horizon, settings.samples);
+        samples.remove(0);
+        Run {
+            loop_,
+            settings,
+            t_end: t0 + settings.horizon,
+            samples,
+            next_sample: 0,
+            times: vec![t0],
+            states: vec![x0.to_vec()],
+            meter: PathMeter::new(model.dim, model.metric, workspace, x0),
+            t: t0,
+            x: x0.to_vec(),
+            steps: 0,
+            rejected: 0,
+            ending: None,
+            switched: None,
+        }
     }
+
+    /// Drive the motion with `method` on the problem from the current state. With
+    /// `watch_stall`, returns `true` (and leaves the motion open) when BDF stalls.
+    fn drive_with<'p, P, Eqn>(
+        &mut self,
+        problem_from: &P,
+        method: Integrator,
+        watch_stall: bool,
+        progress: &dyn Fn(f64),
+    ) -> bool
+    where
+        P: Fn(f64, &[f64]) -> Result<diffsol::OdeSolverProblem<Eqn>, diffsol::DiffsolError>,
+        Eqn: diffsol::OdeEquationsImplicit<
+                T = f64,
+                V = diffsol::FaerVec<f64>,
+                M = FaerMat<f64>,
+                C = diffsol::FaerContext,
+            > + 'p,
+    {
+        self.loop_
+            .refused
+            .set(if method.is_implicit() { f64::NAN } else { 1e30 });
+        let problem = match problem_from(self.t, &self.x) {
+            Ok(p) => p,
+            Err(e) => {
+                self.fail(
+                    Ending::IntegratorError,
+                    format!("the integrator could not be set up ({e})"),
+                );
+                return false;
+            }
+        };
+        match method {
+            Integrator::Bdf | Integrator::Auto => {
+                self.drive(problem.bdf::<FaerLU<f64>>(), watch_stall, progress)
+            }
+            Integrator::Esdirk34 => self.drive(problem.esdirk34::<FaerLU<f64>>(), false, progress),
+            Integrator::TrBdf2 => self.drive(problem.tr_bdf2::<FaerLU<f64>>(), false, progress),
+            Integrator::Dopri5 => {
+                let tableau = dopri5_tableau();
+                let solver = problem
+                    .rk_state(&tableau)
+                    .and_then(|state| problem.explicit_rk_solver(state, tableau));
+                self.drive(solver, false, progress)
+            }
+        }
+    }
+
+    fn fail(&mut self, ending: Ending, why: String) {
+        self.ending = Some((ending, why));
+    }
+
+    /// Why a step along the polygon `path` (from the last accepted state, through the
+    /// samples inside the step, to its end) cannot be accepted.
+    fn refuse(&self, path: &[Vec<f64>]) -> Option<&'static str> {
+        if path.iter().flatten().any(|v| !v.is_finite()) {
+            return Some("non-finite");
+        }
+        if let Some(f) = self.loop_.safety {
+            let mut from = &self.x;
+            for to in path {
+                let (_, euclidean) = self.meter.segment_minimum(from, to);
+                if euclidean < f.radius {
+                    return Some("unsafe");
+                }
+                from = to;
+            }
+            if let Some(w) = &f.workspace {
+                let limit = 2.0 * WORKSPACE_TOLERANCE * (1.0 + w.scale());
+                if path.iter().any(|y| w.furthest_outside(y).1 > limit) {
+                    return Some("outside the workspace");
+                }
+            }
+        }
+        None
+    }
+
+    fn drive<'s, Eqn, S>(
+        &mut self,
+        solver: Result<S, diffsol::DiffsolError>,
+        watch_stall: bool,
+        progress: &dyn Fn(f64),
+    ) -> bool
+    where
+        Eqn: OdeEquations<T = f64, V = diffsol::FaerVec<f64>> + 's,
+        S: OdeSolverMethod<'s, Eqn>,
+    {
+        let mut solver = match solver {
+            Ok(s) => s,
+            Err(e) => {
+                self.fail(
+                    Ending::IntegratorError,
+                    format!("the integrator could not start ({e})"),
+                );
+                return false;
+            }
+        };
+        let mut history: std::collections::VecDeque<(f64, usize)> =
+            std::collections::VecDeque::with_capacity(STALL_WINDOW + 1);
+        {
+            let config = solver.config_mut();
+            let base = config.as_base_mut();
+            *base.maximum_number_timesteps = usize::MAX;
+        }
+        if let Err(e) = solver.set_stop_time(self.t_end) {
+            self.fail(
+                Ending::IntegratorError,
+                format!("the horizon is invalid ({e})"),
+            );
+            return false;
+        }
+        // The first accepted point's velocity: the start must be a valid point.
+        if self.loop_.applied(&self.x).is_none() {
+            self.fail(
+                Ending::Blocked,
+                format!(
+                    "the start at t = {} is outside the controller's domain or the safe set",
+                    self.t
+                ),
+            );
+            return false;
+        }
+        let mut retries = 0;
+        let mut y = diffsol::FaerVec::zeros(self.x.len(), Default::default());
+        while self.ending.is_none() {
+            if self.steps >= self.settings.max_steps {
+                let why = format!(
+                    "the step limit ({} steps) was reached at t = {:.6} before the horizon",
+                    self.settings.max_steps, self.t
+                );
+                self.fail(Ending::StepLimit, why);
+                break;
+            }
+            let saved = solver.state_clone();
+            let result = solver.step();
+            if self.loop_.failure.borrow().is_some() {
+                let e = self.loop_.failure.borrow().clone().unwrap_or_default();
+                let why = format!(
+                    "the safety filter failed after t = {:.6}: {e}; the robots stopped",
+                    self.t
+                );
+                self.fail(Ending::SafetyStop, why);
+                break;
+            }
+            let reason = match result {
+                Ok(reason) => reason,
+                Err(e) => {
+                    let why = plain_words(&e, self.t);
+                    self.fail(Ending::IntegratorError, why);
+                    break;
+                }
+            };
+            let state = solver.state();
+            let t_new = state.t;
+            let x_new: Vec<f64> = state.y.clone_as_vec();
+            // The samples inside the step, from the dense output, before the next step
+            // moves it: they are points of the motion too, so they are checked and
+            // measured with it.
+            let mut inside: Vec<(f64, Vec<f64>)> = Vec::new();
+            for &ts in self.samples[self.next_sample..]
+                .iter()
+                .take_while(|&&ts| ts < t_new)
+            {
+                if solver.interpolate_inplace(ts, &mut y).is_ok() {
+                    inside.push((ts, y.clone_as_vec()));
+                }
+            }
+            let mut path: Vec<Vec<f64>> = inside.iter().map(|(_, x)| x.clone()).collect();
+            path.push(x_new.clone());
+            let applied = match self.refuse(&path) {
+                None => self.loop_.applied(&x_new),
+                Some(_) => None,
+            };
+            let Some(applied) = applied.filter(|_| t_new > self.t) else {
+                // Roll back to the last accepted state and retry a quarter of the step (a
+                // step that did not advance the time is a failed one too).
+                retries += 1;
+                self.rejected += 1;
+                if retries > MAX_RETRIES {
+                    let why = if t_new <= self.t {
+                        format!(
+                            "the steps fell below the resolution of the time axis at t = {:.6}",
+                            self.t
+                        )
+                    } else {
+                        format!(
+                            "every step from t = {:.6} left the controller's domain or the safe \
+                             set, however short: the motion cannot go on from there",
+                            self.t
+                        )
+                    };
+                    self.fail(Ending::Blocked, why);
+                    break;
+                }
+                let h = saved.as_ref().h;
+                solver.set_state(saved);
+                *solver.state_mut().h = 0.25 * h;
+                continue;
+            };
+            retries = 0;
+            self.steps += 1;
+            let arrival = self
+                .loop_
+                .field
+                .arrived(&x_new)
+                .then(|| self.locate_arrival(&solver, t_new, &x_new));
+            let t_end = arrival.as_ref().map_or(t_new, |a| a.0);
+            while self
+                .samples
+                .get(self.next_sample)
+                .is_some_and(|&ts| ts <= t_new)
+            {
+                self.next_sample += 1;
+            }
+            for (ts, xs) in inside.into_iter().filter(|(ts, _)| *ts < t_end) {
+                self.meter.add_segment(&self.x, &xs);
+                self.x = xs.clone();
+                self.times.push(ts);
+                self.states.push(xs);
+            }
+            if let Some((ta, xa)) = arrival {
+                self.accept(ta, xa);
+                self.fail(Ending::Converged, format!("arrived at t = {ta:.6}"));
+                break;
+            }
+            self.accept(t_new, x_new.clone());
+            progress(t_new);
+            if let Some((why, ending)) = self.loop_.field.done(&x_new, &applied) {
+                self.fail(ending, why);
+                break;
+            }
+            if matches!(reason, OdeSolverStopReason::TstopReached) || t_new >= self.t_end {
+                self.fail(Ending::Horizon, "horizon reached".into());
+                break;
+            }
+            if watch_stall {
+                let fails = solver.get_statistics().number_of_nonlinear_solver_fails;
+                history.push_back((t_new, fails));
+                if history.len() > STALL_WINDOW {
+                    let (t_old, fails_old) = history.pop_front().expect("a full window");
+                    if t_new - t_old < 1e-4 * self.settings.horizon
+                        && fails - fails_old >= STALL_WINDOW / 4
+                    {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// The first time in `(t, t_new]` where the field counts as arrived, by bisection on
+    /// the dense output.
+    fn locate_arrival<'s, Eqn, S>(&self, solver: &S, t_new: f64, x_new: &[f64]) -> (f64, Vec<f64>)
+    where
+        Eqn: OdeEquations<T = f64, V = diffsol::FaerVec<f64>> + 's,
+        S: OdeSolverMethod<'s, Eqn>,
+    {
+        let (mut lo, mut hi) = (self.t, t_new);
+        let mut best = x_new.to_vec();
+        let mut y = diffsol::FaerVec::zeros(x_new.len(), Default::default());
+        while hi - lo > 1e-6 * (t_new - self.t) {
+            let mid = 0.5 * (lo + hi);
+            if solver.interpolate_inplace(mid, &mut y).is_err() {
+                break;
+            }
+            let xm = y.clone_as_vec();
+            if self.loop_.field.arrived(&xm) && self.refuse(std::slice::from_ref(&xm)).is_none() {
+                hi = mid;
+                best = xm;
+            } else {
+                lo = mid;
+            }
+        }
+        (hi, best)
+    }
+
+    fn accept(&mut self, t: f64, x: Vec<f64>) {
+        self.meter.add_segment(&self.x, &x);
+        self.t = t;
+        self.x = x;
+    }
+
+    fn finish(mut self, safety: Option<&SafetyFilter>) -> Motion {
+        if self.times.last() != Some(&self.t) {
+            self.times.push(self.t);
+            self.states.push(self.x.clone());
+        }
+        let (ending, stop_reason) = self
+            .ending
+            .take()
+            .unwrap_or((Ending::Horizon, "horizon reached".into()));
+        let l = self.loop_;
+        Motion {
+            times: self.times,
+            states: self.states,
+            stop_reason,
+            ending,
+            steps: self.steps,
+            rejected_steps: self.rejected,
+            evaluations: l.evaluations.get(),
+            jacobians: l.jacobians.get(),
+            integrator: self.settings.integrator,
+            switched_to_explicit_at: self.switched,
+            safety: safety.map(|f| SafetyReport {
+                filter: f.clone(),
+                min_euclidean_distance: self.meter.min_euclidean,
+                qp_solves: l.qp_solves.get(),
+                passed_unchanged: l.passed.get(),
+                failure: l.failure.borrow().clone(),
+            }),
+            meter: self.meter,
+        }
+    }
+}
+
+/// An integrator failure in plain words, with the time it happened.
+fn plain_words(e: &diffsol::DiffsolError, t: f64) -> String {
+    use diffsol::error::OdeSolverError as E;
+    let what = match e {
+        diffsol::DiffsolError::OdeSolverError(E::StepSizeTooSmall { .. }) => {
+            "its steps shrank below the smallest it allows: the flow is too stiff there for \
+             the error tolerance, or every step leaves the barrier's set"
+        }
+        diffsol::DiffsolError::OdeSolverError(E::TooManyNonlinearSolverFailures { .. }) => {
+            "the Newton iteration of its implicit steps kept failing however short the step"
+        }
+        diffsol::DiffsolError::OdeSolverError(E::TooManyErrorTestFailures { .. }) => {
+            "its error test kept failing however short the step"
+        }
+        diffsol::DiffsolError::LaError(_) => {
+            "a linear solve in its Newton iteration failed (a singular iteration matrix)"
+        }
+        _ => "it reported an internal error",
+    };
+    format!("the integrator could not continue past t = {t:.6}: {what}")
+}
+
+/// The Dormand–Prince 5(4) tableau with its order-4 continuous extension (Hairer and
+/// Wanner's DOPRI5), in diffsol's layout: `d = b − b̂` are the error weights and
+/// `beta[i, k]` the coefficient of `θ^(k+1)` in stage `i`'s dense-output weight `b_i(θ)`.
+fn dopri5_tableau() -> Tableau<f64> {
+    let c = [0.0, 0.2, 0.3, 0.8, 8.0 / 9.0, 1.0, 1.0];
+    let b = [
+        35.0 / 384.0,
+        0.0,
+        500.0 / 1113.0,
+        125.0 / 192.0,
+        -2187.0 / 6784.0,
+        11.0 / 84.0,
+        0.0,
+    ];
+    let d = [
+        71.0 / 57600.0,
+        0.0,
+        -71.0 / 16695.0,
+        71.0 / 1920.0,
+        -17253.0 / 339200.0,
+        22.0 / 525.0,
+        -1.0 / 40.0,
+    ];
+    let rows: [&[f64]; 7] = [
+        &[],
+        &[0.2],
+        &[3.0 / 40.0, 9.0 / 40.0],
+        &[44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0],
+        &[
+            19372.0 / 6561.0,
+            -25360.0 / 2187.0,
+            64448.0 / 6561.0,
+            -212.0 / 729.0,
+        ],
+        &[
+            9017.0 / 3168.0,
+            -355.0 / 33.0,
+            46732.0 / 5247.0,
+            49.0 / 176.0,
+            -5103.0 / 18656.0,
+        ],
+        &b[..6],
+    ];
+    let mut a = TableauMat::zeros(7, 7);
+    for (i, row) in rows.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            a[(i, j)] = *v;
+        }
+    }
+    // b_i(θ) = Σ_k beta[i, k] θ^(k+1), from Hairer's contd5 (exact rationals, rounded).
+    let beta_rows: [[f64; 4]; 7] = [
+        [
+            1.0,
+            -8048581381.0 / 2820520608.0,
+            8663915743.0 / 2820520608.0,
+            -12715105075.0 / 11282082432.0,
+        ],
+        [0.0; 4],
+        [
+            0.0,
+            131558114200.0 / 32700410799.0,
+            -68118460800.0 / 10900136933.0,
+            87487479700.0 / 32700410799.0,
+        ],
+        [
+            0.0,
+            -1754552775.0 / 470086768.0,
+            14199869525.0 / 1410260304.0,
+            -10690763975.0 / 1880347072.0,
+        ],
+        [
+            0.0,
+            127303824393.0 / 49829197408.0,
+            -318862633887.0 / 49829197408.0,
+            701980252875.0 / 199316789632.0,
+        ],
+        [
+            0.0,
+            -282668133.0 / 205662961.0,
+            2019193451.0 / 616988883.0,
+            -1453857185.0 / 822651844.0,
+        ],
+        [
+            0.0,
+            40617522.0 / 29380423.0,
+            -110615467.0 / 29380423.0,
+            69997945.0 / 29380423.0,
+        ],
+    ];
+    let mut beta = TableauMat::zeros(7, 4);
+    for (i, row) in beta_rows.iter().enumerate() {
+        for (k, v) in row.iter().enumerate() {
+            beta[(i, k)] = *v;
+        }
+    }
+    Tableau::new(
+        a,
+        TableauVec::from_slice(&b),
+        TableauVec::from_slice(&c),
+        TableauVec::from_slice(&d),
+        5,
+        Some(beta),
+    )
 }
 
 /// What every motion reports, whichever controller drove it.
@@ -326,7 +1233,7 @@ pub struct MotionReport {
     /// Final eigenvalues and moments, and their errors.
     #[serde(flatten)]
     pub outcome: SpectralOutcome,
-    /// Distances and path lengths along the recorded path.
+    /// Distances and path lengths along the path.
     #[serde(flatten)]
     pub path: PathStats,
     /// What the safety filter did, when it was on.
@@ -340,77 +1247,47 @@ pub struct MotionReport {
     pub converged: bool,
     /// How it ended.
     pub ended_by: Ending,
+    /// The integration method.
+    pub integrator: Integrator,
+    /// With the automatic method: when BDF stalled and Dopri5 took over.
+    pub switched_to_explicit_at: Option<f64>,
     /// Accepted integration steps.
-    pub steps: u32,
-    /// Evaluations of the right-hand side (for the flow, one gradient each).
+    pub steps: usize,
+    /// Steps rejected because their end point was outside the domain or unsafe.
+    pub rejected_steps: usize,
+    /// Evaluations of the right-hand side (for the flow, one gradient each), including
+    /// those for finite-difference Jacobians.
     pub rhs_evaluations: u64,
+    /// Jacobians computed (implicit methods).
+    pub jacobians: u64,
+    /// Trajectory samples kept.
+    pub samples: usize,
 }
 
-/// Distances and path lengths along a recorded motion.
-#[derive(Debug, Clone, Serialize)]
-pub struct PathStats {
-    /// Smallest distance between two robots along the path, in the target's metric.
-    pub min_distance: f64,
-    /// Euclidean path length of each robot.
-    pub path_length: Vec<f64>,
-    /// Sum of the path lengths.
-    pub total_path_length: f64,
-    /// Largest path length.
-    pub max_path_length: f64,
-    /// Settling time: the first recorded time after which no robot strays more than 0.1%
-    /// of the final formation's diameter from its final position.
-    pub settling_time: f64,
-}
-
-impl PathStats {
-    /// The statistics of `states` (at `times`) under `model`.
-    ///
-    /// ```
-    /// use spectral_design::{Metric, NetworkModel};
-    /// use spectral_design::motion::PathStats;
-    /// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
-    /// let p = PathStats::of(&model, &[0.0, 1.0], &[vec![0.0, 3.0], vec![1.0, 3.0]]);
-    /// assert_eq!((p.min_distance, p.total_path_length, p.settling_time), (2.0, 1.0, 1.0));
-    /// ```
-    pub fn of(model: &NetworkModel, times: &[f64], states: &[Vec<f64>]) -> PathStats {
-        let d = model.dim;
-        let n = states[0].len() / d;
-        let mut min_distance = f64::INFINITY;
-        let mut path_length = vec![0.0; n];
-        for (k, state) in states.iter().enumerate() {
-            min_distance = min_distance.min(min_pair_distance(state, d, model.metric).0);
-            if k > 0 {
-                let prev = &states[k - 1];
-                for (i, len) in path_length.iter_mut().enumerate() {
-                    *len +=
-                        Metric::L2.distance(&state[i * d..(i + 1) * d], &prev[i * d..(i + 1) * d]);
-                }
-            }
-        }
-        let last = states.last().expect("a motion has a state");
-        let mut diameter: f64 = 0.0;
-        for i in 0..n {
-            for j in (i + 1)..n {
-                diameter = diameter
-                    .max(Metric::L2.distance(&last[i * d..(i + 1) * d], &last[j * d..(j + 1) * d]));
-            }
-        }
-        let band = 1e-3 * diameter;
-        let far = |x: &Vec<f64>| {
-            (0..n).any(|i| {
-                Metric::L2.distance(&x[i * d..(i + 1) * d], &last[i * d..(i + 1) * d]) > band
-            })
-        };
-        let settling_time = match states.iter().rposition(far) {
-            Some(k) => times[(k + 1).min(times.len() - 1)],
-            None => times[0],
-        };
-        PathStats {
-            min_distance,
-            total_path_length: path_length.iter().sum(),
-            max_path_length: path_length.iter().copied().fold(0.0, f64::max),
-            path_length,
-            settling_time,
+impl MotionReport {
+    /// The report of `motion` under `model`, its final spectrum measured against the
+    /// target eigenvalues (when known) and moments.
+    pub fn of(
+        model: &NetworkModel,
+        motion: &Motion,
+        target_eigenvalues: Option<&[f64]>,
+        target_moments: &[f64],
+    ) -> MotionReport {
+        MotionReport {
+            outcome: SpectralOutcome::of(model, motion.last(), target_eigenvalues, target_moments),
+            path: motion.path(),
+            safety: motion.safety.clone(),
+            t_final: *motion.times.last().expect("a motion has a time"),
+            stop_reason: motion.stop_reason.clone(),
+            converged: motion.converged(),
+            ended_by: motion.ending,
+            integrator: motion.integrator,
+            switched_to_explicit_at: motion.switched_to_explicit_at,
+            steps: motion.steps,
+            rejected_steps: motion.rejected_steps,
+            rhs_evaluations: motion.evaluations,
+            jacobians: motion.jacobians,
+            samples: motion.times.len(),
         }
     }
 }
@@ -459,6 +1336,62 @@ impl SpectralOutcome {
             moment_errors: target_moments.iter().zip(&m).map(|(t, v)| v - t).collect(),
             final_eigenvalues: l,
             final_moments: m,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dopri5_dense_output_reproduces_the_step_and_its_weights() {
+        let t = dopri5_tableau();
+        // b_i(1) = b_i.
+        let beta = t.beta_t().unwrap();
+        for i in 0..7 {
+            let at_one: f64 = (0..4).map(|k| beta[(k, i)]).sum();
+            assert!((at_one - t.b()[i]).abs() < 1e-14, "stage {i}: {at_one}");
+        }
+        // Row sums of a are c.
+        for i in 0..7 {
+            let s: f64 = (0..7).map(|j| t.a(i, j)).sum();
+            assert!((s - t.c()[i]).abs() < 1e-14);
+        }
+    }
+
+    #[test]
+    fn segment_distance_finds_the_closest_approach_inside_the_segment() {
+        // Crossing at right angles through the same point at s = 0.5.
+        let d = segment_distance(
+            Metric::L2,
+            &[-1.0, 0.0],
+            &[1.0, 0.0],
+            &[0.0, -1.0],
+            &[0.0, 1.0],
+        );
+        assert!(d < 1e-15);
+        // Parallel, one unit apart.
+        let d = segment_distance(
+            Metric::L2,
+            &[0.0, 0.0],
+            &[3.0, 0.0],
+            &[0.0, 1.0],
+            &[3.0, 1.0],
+        );
+        assert!((d - 1.0).abs() < 1e-15);
+        // Closest at an end point.
+        let d = segment_distance(Metric::L2, &[0.0], &[1.0], &[3.0], &[3.5]);
+        assert!((d - 2.5).abs() < 1e-15);
+    }
+
+    #[test]
+    fn samples_are_bounded_and_resolve_the_transient() {
+        for count in [0, 1, 2, 10, 2000] {
+            let t = sample_times(5.0, 100.0, count);
+            assert!(t.len() <= count + 1);
+            assert!(t.windows(2).all(|w| w[0] < w[1]));
+            assert_eq!(t[0], 5.0);
         }
     }
 }

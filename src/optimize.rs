@@ -309,8 +309,14 @@ pub struct DesignReport {
     pub eigenvalues: Vec<f64>,
     /// Target eigenvalues, when known.
     pub target_eigenvalues: Option<Vec<f64>>,
-    /// Largest eigenvalue error of the best formation (moment error for truncated targets).
-    pub max_eigenvalue_error: f64,
+    /// The spectral error of the best formation: `max |λ_i − λ*_i|`, or the largest moment
+    /// error for targets without a known spectrum (see `error_measure`).
+    pub max_error: f64,
+    /// What `max_error` measures.
+    pub error_measure: crate::design::ErrorMeasure,
+    /// When the check proves the target unrealizable: the conditions that fail. The
+    /// formation is then the nearest the search found.
+    pub unrealizable_because: Vec<String>,
     /// Its moments `m_1..m_n`.
     pub moments: Vec<f64>,
     /// Smallest distance between two robots (target metric).
@@ -363,7 +369,10 @@ impl<'a> Designer<'a> {
         } else {
             SearchCost::Moments
         });
-        let s = target.moments_to_match.min(spectrum.moments.len());
+        let s = target
+            .moments_to_match
+            .unwrap_or(target.moments_available())
+            .min(spectrum.moments.len());
         let moments = spectrum.moments[..s].to_vec();
         let sigma = crate::costs::moment_scale(target.n, s);
         let cost: Box<dyn SpectralCost> = match kind {
@@ -405,23 +414,10 @@ impl<'a> Designer<'a> {
         }
     }
 
-    /// The spectral error of a formation: eigenvalues when the target spectrum is known,
-    /// else the truncated moments.
+    /// The spectral error of a formation ([`TargetSpectrum::error`]).
     pub fn error(&self, x: &[f64]) -> f64 {
-        let l = spectrum::eigenvalues(&self.target.model.adjacency(x));
-        match &self.spectrum.eigenvalues {
-            Some(t) => l
-                .iter()
-                .zip(t)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max),
-            None => spectrum::moments(&l, self.spectrum.moments.len())
-                .iter()
-                .zip(&self.spectrum.moments)
-                .skip(1)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max),
-        }
+        self.spectrum
+            .error(&spectrum::eigenvalues(&self.target.model.adjacency(x)))
     }
 
     /// The side of the box random starts are drawn from: the typical distance at which
@@ -674,7 +670,14 @@ impl<'a> Designer<'a> {
             moments: spectrum::moments(&eigenvalues, self.target.n),
             eigenvalues,
             target_eigenvalues: self.spectrum.eigenvalues.clone(),
-            max_eigenvalue_error: best.error,
+            max_error: best.error,
+            error_measure: self.spectrum.error_measure(),
+            unrealizable_because: check
+                .checks
+                .iter()
+                .filter(|c| !c.passed)
+                .map(|c| format!("{}: {}", c.name, c.detail))
+                .collect(),
             min_distance: formation.min_distance(model.metric).0,
             violation: best.violation,
             starts: runs.len(),

@@ -17,15 +17,13 @@ use thiserror::Error;
 use crate::control::{Controller, Flow, FlowError, FlowReport, FlowSettings, random_start};
 use crate::design::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
 use crate::direct::{Direct, DirectReport, drive};
-use crate::motion::MotionReport;
+use crate::motion::{Integrator, MotionReport};
 use crate::network::{Formation, Metric};
 use crate::optimize::{DesignError, DesignReport, DesignSettings, Designer, SUCCESS_TOLERANCE};
 use crate::safety::{SafetyError, SafetyFilter};
 use crate::target::{Spec, Target, Workspace};
 
-/// The number of moments the pipeline's flow matches unless told otherwise: the paper's
-/// relaxation of its Example 1 (cheaper, and numerically far better behaved than `s = n`).
-pub const DEFAULT_FLOW_MOMENTS: usize = 4;
+pub use crate::target::DEFAULT_FLOW_MOMENTS;
 
 /// The default safety radius as a fraction of the target's spacing. Designed formations
 /// usually have pairs exactly at the spacing; with the radius equal to it, the last
@@ -36,9 +34,6 @@ pub const SAFETY_MARGIN: f64 = 0.9;
 /// Why the pipeline could not run.
 #[derive(Debug, Error)]
 pub enum PipelineError {
-    /// The target resolves to no usable spectrum.
-    #[error("{0}")]
-    Target(String),
     /// The designer cannot run (infeasible constraints, bad settings).
     #[error("{0}")]
     Design(#[from] DesignError),
@@ -51,14 +46,6 @@ pub enum PipelineError {
     /// No random start could be drawn.
     #[error("{0}")]
     Start(String),
-}
-
-impl PipelineError {
-    /// Whether the user's input (target, start, settings) is at fault, rather than the
-    /// computation.
-    pub fn is_bad_input(&self) -> bool {
-        !matches!(self, PipelineError::Flow(FlowError::NonFinite { .. }))
-    }
 }
 
 /// Settings of a pipeline run, validated by their `with_*` builders.
@@ -80,6 +67,8 @@ pub struct PipelineSettings {
     horizon: f64,
     starts: usize,
     safety: Option<SafetyFilter>,
+    integrator: Integrator,
+    samples: usize,
 }
 
 impl PipelineSettings {
@@ -102,8 +91,28 @@ impl PipelineSettings {
             starts: 16,
             safety: (r > 0.0)
                 .then(|| SafetyFilter::new(radius, target.model.dim).ok())
-                .flatten(),
+                .flatten()
+                .map(|f| match &target.constraints.workspace {
+                    Some(w) => f.clone().with_workspace(w.clone()).unwrap_or(f),
+                    None => f,
+                }),
+            integrator: Integrator::Auto,
+            samples: crate::motion::DEFAULT_SAMPLES,
         }
+    }
+
+    /// The integration method of both motions (default [`Integrator::Auto`]).
+    pub fn with_integrator(mut self, integrator: Integrator) -> Self {
+        self.integrator = integrator;
+        self
+    }
+
+    /// How many trajectory samples each motion keeps (default
+    /// [`crate::motion::DEFAULT_SAMPLES`], at least 1).
+    pub fn with_samples(mut self, samples: usize) -> Result<Self, PipelineError> {
+        FlowSettings::default().with_samples(samples)?;
+        self.samples = samples;
+        Ok(self)
     }
 
     /// Seed of the random start and of the designer's starts.
@@ -229,8 +238,70 @@ pub struct Comparison {
     pub notes: Vec<String>,
 }
 
+/// What became of one stage of the pipeline.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct StageStatus {
+    /// `check`, `design`, `flow`, `direct` or `comparison`.
+    pub stage: String,
+    /// Whether it ran, failed or was skipped.
+    pub status: StageOutcome,
+    /// Why it failed or was skipped.
+    pub reason: Option<String>,
+}
+
+/// How a stage ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+#[non_exhaustive]
+pub enum StageOutcome {
+    /// It ran and its report is in the pipeline report.
+    Ran,
+    /// It could not produce a result; `reason` says why. The other stages are kept.
+    Failed,
+    /// It was not run, because of an earlier stage's outcome.
+    Skipped,
+}
+
+impl StageOutcome {
+    /// `ran`, `failed` or `skipped`.
+    pub fn name(self) -> &'static str {
+        match self {
+            StageOutcome::Ran => "ran",
+            StageOutcome::Failed => "failed",
+            StageOutcome::Skipped => "skipped",
+        }
+    }
+}
+
+impl StageStatus {
+    fn ran(stage: &str, reason: Option<String>) -> Self {
+        StageStatus {
+            stage: stage.into(),
+            status: StageOutcome::Ran,
+            reason,
+        }
+    }
+
+    fn failed(stage: &str, reason: &str) -> Self {
+        StageStatus {
+            stage: stage.into(),
+            status: StageOutcome::Failed,
+            reason: Some(reason.into()),
+        }
+    }
+
+    fn skipped(stage: &str, reason: &str) -> Self {
+        StageStatus {
+            stage: stage.into(),
+            status: StageOutcome::Skipped,
+            reason: Some(reason.into()),
+        }
+    }
+}
+
 /// The report of one pipeline run; its JSON is what `spectral-design TARGET --json`
-/// prints.
+/// prints. A stage that did not run has `null` in its place, and [`Self::stages`] says
+/// why.
 #[derive(Debug, Clone, Serialize)]
 pub struct PipelineReport {
     /// The target's name.
@@ -242,13 +313,29 @@ pub struct PipelineReport {
     /// Realizability of the requested spectrum.
     pub check: CheckReport,
     /// The offline design.
-    pub design: DesignReport,
+    pub design: Option<DesignReport>,
     /// The gradient flow.
-    pub flow: FlowReport,
+    pub flow: Option<FlowReport>,
     /// The design-then-go motion.
-    pub direct: DirectReport,
+    pub direct: Option<DirectReport>,
     /// Both measured the same way.
-    pub comparison: Comparison,
+    pub comparison: Option<Comparison>,
+    /// Every stage, in order, with what became of it.
+    pub stages: Vec<StageStatus>,
+}
+
+impl PipelineReport {
+    /// The first stage that failed, with its reason.
+    pub fn failure(&self) -> Option<&StageStatus> {
+        self.stages
+            .iter()
+            .find(|s| s.status == StageOutcome::Failed)
+    }
+
+    /// The first stage that failed or was skipped, with its reason.
+    pub fn first_incomplete(&self) -> Option<&StageStatus> {
+        self.stages.iter().find(|s| s.status != StageOutcome::Ran)
+    }
 }
 
 /// A pipeline run with its trajectories, for plots and files.
@@ -256,12 +343,12 @@ pub struct PipelineReport {
 pub struct PipelineRun {
     /// The summary.
     pub report: PipelineReport,
-    /// The flow with its trajectory.
-    pub flow: Flow,
-    /// The design-then-go motion with its trajectory.
-    pub direct: Direct,
-    /// The designed formation as a target (what both motions aim at).
-    pub designed: Target,
+    /// The flow with its trajectory, when it ran.
+    pub flow: Option<Flow>,
+    /// The design-then-go motion with its trajectory, when it ran.
+    pub direct: Option<Direct>,
+    /// The designed formation as a target (what both motions aim at), when designed.
+    pub designed: Option<Target>,
 }
 
 /// The pipeline's random start, from `seed`: uniform in the workspace when the target
@@ -339,6 +426,12 @@ pub fn random_safe_start(
 
 /// Run the pipeline on `target` from `start` (default: a random start from the seed).
 ///
+/// Bad input or settings (a start that does not fit, a moment count above `n`) is an
+/// `Err`. Everything else is reported: every stage appears in
+/// [`PipelineReport::stages`], a stage that fails is reported as that stage's failure
+/// with the others kept, and after a verdict of `unrealizable` the run stops after the
+/// check and says why.
+///
 /// ```
 /// use spectral_design::Target;
 /// use spectral_design::pipeline::{run, PipelineSettings};
@@ -346,8 +439,9 @@ pub fn random_safe_start(
 ///     "formation": [[0, 0], [1, 0], [0, 1]]}"#).unwrap();
 /// let settings = PipelineSettings::for_target(&t).with_horizon(50.0).unwrap();
 /// let r = run(&t, None, &settings).unwrap().report;
-/// assert!(r.comparison.requested_met);
-/// assert!(r.comparison.direct.max_eigenvalue_error < 1e-9);
+/// let c = r.comparison.unwrap();
+/// assert!(c.requested_met);
+/// assert!(c.direct.max_eigenvalue_error < 1e-9);
 /// ```
 pub fn run(
     target: &Target,
@@ -355,22 +449,20 @@ pub fn run(
     settings: &PipelineSettings,
 ) -> Result<PipelineRun, PipelineError> {
     let spectrum = TargetSpectrum::of(target);
-    if let Some(why) = &spectrum.failure {
-        return Err(PipelineError::Target(why.clone()));
-    }
-    let s = settings
-        .moments
-        .unwrap_or(DEFAULT_FLOW_MOMENTS.min(target.moments_to_match));
+    let s = settings.moments.unwrap_or(target.flow_moments());
     if s > target.n {
         return Err(FlowError::Setting(format!(
-            "--moments {s} is outside 1..={} (n = {})",
+            "{s} moments asked for: outside 1..={}, the moments the target determines \
+             (n = {})",
             target.n, target.n
         ))
         .into());
     }
     let flow_settings = FlowSettings::default()
         .with_horizon(settings.horizon)?
-        .with_moments(s)?;
+        .with_moments(s)?
+        .with_integrator(settings.integrator)
+        .with_samples(settings.samples)?;
     let design_settings = DesignSettings::default()
         .with_starts(settings.starts)?
         .with_seed(settings.seed);
@@ -385,19 +477,54 @@ pub fn run(
         )
         .map_err(PipelineError::Start)?,
     };
-
-    // Refuse a bad start before the design's work. (One moment suffices to check a start;
-    // the flow itself targets the designed formation, which has all n.)
-    let mut screen = Controller::new(target, &spectrum, FlowSettings::default().with_moments(1)?)?;
-    if let Some(f) = &settings.safety {
-        screen = screen.with_safety(f.clone())?;
-    }
-    screen.check_start(&start)?;
+    // Refuse a bad start before any work: its shape, its coordinates, and the safety
+    // radius and workspace when the filter is on.
+    crate::control::check_start(target, settings.safety.as_ref(), &start)?;
 
     let check = check_spectrum(target, &spectrum);
-    let designer = Designer::new(target, &spectrum, design_settings)?;
-    let design = designer.run(&check);
+    let mut stages = vec![StageStatus::ran("check", None)];
+    let mut run = PipelineRun {
+        report: PipelineReport {
+            target: target.display_name(),
+            seed: settings.seed,
+            start: start.rows(),
+            check,
+            design: None,
+            flow: None,
+            direct: None,
+            comparison: None,
+            stages: Vec::new(),
+        },
+        flow: None,
+        direct: None,
+        designed: None,
+    };
+    if run.report.check.verdict == Verdict::Unrealizable {
+        let why = format!(
+            "the check proves the requested spectrum unrealizable ({}); no formation can \
+             have it, so nothing is designed or driven",
+            failed_conditions(&run.report.check)
+        );
+        for stage in ["design", "flow", "direct", "comparison"] {
+            stages.push(StageStatus::skipped(stage, &why));
+        }
+        run.report.stages = stages;
+        return Ok(run);
+    }
 
+    let design = match Designer::new(target, &spectrum, design_settings) {
+        Ok(designer) => designer.run(&run.report.check),
+        Err(e) => {
+            stages.push(StageStatus::failed("design", &e.to_string()));
+            let why = "there is no designed formation to drive to";
+            for stage in ["flow", "direct", "comparison"] {
+                stages.push(StageStatus::skipped(stage, why));
+            }
+            run.report.stages = stages;
+            return Ok(run);
+        }
+    };
+    stages.push(StageStatus::ran("design", None));
     let designed_x: Vec<f64> = design.formation.concat();
     let designed_formation =
         Formation::new(target.model.dim, designed_x.clone()).expect("the design keeps the shape");
@@ -406,16 +533,21 @@ pub fn run(
         model: target.model,
         n: target.n,
         spec: Spec::Formation(designed_formation),
-        moments_to_match: s,
+        moments_to_match: Some(s),
         constraints: target.constraints.clone(),
+        precision: crate::target::Precision::EXACT,
     };
     let designed_spectrum = TargetSpectrum::of(&designed);
-    let mut controller = Controller::new(&designed, &designed_spectrum, flow_settings)?;
-    if let Some(f) = &settings.safety {
-        controller = controller.with_safety(f.clone())?;
+    let flow = Controller::new(&designed, &designed_spectrum, flow_settings)
+        .and_then(|c| match &settings.safety {
+            Some(f) => c.with_safety(f.clone()),
+            None => Ok(c),
+        })
+        .and_then(|c| c.flow(&start));
+    match &flow {
+        Ok(_) => stages.push(StageStatus::ran("flow", None)),
+        Err(e) => stages.push(StageStatus::failed("flow", &e.to_string())),
     }
-    controller.check_start(&start)?;
-    let flow = controller.flow(&start)?;
     let direct = drive(
         &target.model,
         target.constraints.workspace.as_ref(),
@@ -424,24 +556,45 @@ pub fn run(
         &designed_spectrum.moments[..s],
         settings.safety.as_ref(),
         settings.horizon,
+        settings.integrator,
     );
-    let comparison = compare(target, &design, &flow.report, &direct.report, settings, s);
-    let report = PipelineReport {
-        target: target.display_name(),
-        seed: settings.seed,
-        start: start.rows(),
-        check,
-        design,
-        flow: flow.report.clone(),
-        direct: direct.report.clone(),
-        comparison,
-    };
-    Ok(PipelineRun {
-        report,
-        flow,
-        direct,
-        designed,
-    })
+    stages.push(StageStatus::ran("direct", None));
+    match &flow {
+        Ok(flow) => {
+            run.report.comparison = Some(compare(
+                target,
+                &design,
+                &flow.report,
+                &direct.report,
+                settings,
+                s,
+            ));
+            stages.push(StageStatus::ran("comparison", None));
+        }
+        Err(_) => stages.push(StageStatus::skipped(
+            "comparison",
+            "the flow stage failed, so there is nothing to compare design-then-go with",
+        )),
+    }
+    run.report.design = Some(design);
+    run.report.flow = flow.as_ref().ok().map(|f| f.report.clone());
+    run.report.direct = Some(direct.report.clone());
+    run.report.stages = stages;
+    run.flow = flow.ok();
+    run.direct = Some(direct);
+    run.designed = Some(designed);
+    Ok(run)
+}
+
+/// The failed conditions of a check, named with their details, for a sentence.
+fn failed_conditions(check: &CheckReport) -> String {
+    let failed: Vec<String> = check
+        .checks
+        .iter()
+        .filter(|c| !c.passed)
+        .map(|c| format!("{} fails: {}", c.name, c.detail))
+        .collect();
+    failed.join("; ")
 }
 
 fn worst(v: &[f64]) -> f64 {
@@ -457,7 +610,7 @@ fn compare(
     s: usize,
 ) -> Comparison {
     let requested_met = design.verdict == Verdict::Realizable
-        && design.max_eigenvalue_error <= SUCCESS_TOLERANCE
+        && design.max_error <= SUCCESS_TOLERANCE
         && design.violation <= crate::optimize::FEASIBILITY_TOLERANCE;
     let mut notes = Vec::new();
     if !requested_met {
@@ -465,7 +618,7 @@ fn compare(
             "the requested spectrum is not met exactly: the best designed formation misses it \
              by {:.3e} (constraint violation {:.1e}); both controllers target the designed \
              formation's spectrum instead",
-            design.max_eigenvalue_error, design.violation
+            design.max_error, design.violation
         ));
     }
     if s < target.n {
@@ -555,7 +708,8 @@ impl Comparison {
     ///
     /// ```no_run
     /// # let run: spectral_design::pipeline::PipelineRun = unimplemented!();
-    /// for (what, flow, direct) in run.report.comparison.rows() {
+    /// let comparison = run.report.comparison.as_ref().expect("both motions ran");
+    /// for (what, flow, direct) in comparison.rows() {
     ///     println!("{what:<32} {flow:>14} {direct:>14}");
     /// }
     /// ```
@@ -634,49 +788,55 @@ pub struct SweepRow {
 
 impl SweepRow {
     fn of(seed: u64, result: Result<PipelineRun, PipelineError>) -> SweepRow {
-        match result {
-            Ok(run) => {
-                let c = &run.report.comparison;
-                SweepRow {
-                    seed,
-                    error: None,
-                    flow_error: c.flow.max_eigenvalue_error,
-                    direct_error: c.direct.max_eigenvalue_error,
-                    flow_min_distance: c.flow.min_distance,
-                    direct_min_distance: c.direct.min_distance,
-                    flow_total_path: c.flow.total_path_length,
-                    direct_total_path: c.direct.total_path_length,
-                    flow_settling_time: c.flow.settling_time,
-                    direct_settling_time: c.direct.settling_time,
-                    flow_time_s: c.flow.compute_time_s,
-                    direct_time_s: c.direct.compute_time_s,
-                    flow_evaluations: c.flow.gradient_evaluations,
-                    design_evaluations: c.direct.gradient_evaluations,
-                    flow_converged: c.flow.converged,
-                    direct_converged: c.direct.converged,
-                    safety_stop: c.flow.safety_failure.is_some()
-                        || c.direct.safety_failure.is_some(),
-                }
-            }
-            Err(e) => SweepRow {
-                seed,
-                error: Some(e.to_string()),
-                flow_error: f64::NAN,
-                direct_error: f64::NAN,
-                flow_min_distance: f64::NAN,
-                direct_min_distance: f64::NAN,
-                flow_total_path: f64::NAN,
-                direct_total_path: f64::NAN,
-                flow_settling_time: f64::NAN,
-                direct_settling_time: f64::NAN,
-                flow_time_s: f64::NAN,
-                direct_time_s: f64::NAN,
-                flow_evaluations: 0,
-                design_evaluations: 0,
-                flow_converged: false,
-                direct_converged: false,
-                safety_stop: false,
-            },
+        let empty = |error: String| SweepRow {
+            seed,
+            error: Some(error),
+            flow_error: f64::NAN,
+            direct_error: f64::NAN,
+            flow_min_distance: f64::NAN,
+            direct_min_distance: f64::NAN,
+            flow_total_path: f64::NAN,
+            direct_total_path: f64::NAN,
+            flow_settling_time: f64::NAN,
+            direct_settling_time: f64::NAN,
+            flow_time_s: f64::NAN,
+            direct_time_s: f64::NAN,
+            flow_evaluations: 0,
+            design_evaluations: 0,
+            flow_converged: false,
+            direct_converged: false,
+            safety_stop: false,
+        };
+        let run = match result {
+            Ok(run) => run,
+            Err(e) => return empty(e.to_string()),
+        };
+        let Some(c) = &run.report.comparison else {
+            let why = run
+                .report
+                .first_incomplete()
+                .map(|s| format!("{}: {}", s.stage, s.reason.as_deref().unwrap_or("")))
+                .unwrap_or_default();
+            return empty(why);
+        };
+        SweepRow {
+            seed,
+            error: None,
+            flow_error: c.flow.max_eigenvalue_error,
+            direct_error: c.direct.max_eigenvalue_error,
+            flow_min_distance: c.flow.min_distance,
+            direct_min_distance: c.direct.min_distance,
+            flow_total_path: c.flow.total_path_length,
+            direct_total_path: c.direct.total_path_length,
+            flow_settling_time: c.flow.settling_time,
+            direct_settling_time: c.direct.settling_time,
+            flow_time_s: c.flow.compute_time_s,
+            direct_time_s: c.direct.compute_time_s,
+            flow_evaluations: c.flow.gradient_evaluations,
+            design_evaluations: c.direct.gradient_evaluations,
+            flow_converged: c.flow.converged,
+            direct_converged: c.direct.converged,
+            safety_stop: c.flow.safety_failure.is_some() || c.direct.safety_failure.is_some(),
         }
     }
 }

@@ -169,7 +169,7 @@ pub fn design_table(
         let _ = writeln!(s, "target eigenvalues:   {}", numbers(t, 6));
     }
     let _ = writeln!(s, "achieved eigenvalues: {}", numbers(&r.eigenvalues, 6));
-    let _ = writeln!(s, "max eigenvalue error: {:.3e}", r.max_eigenvalue_error);
+    let _ = writeln!(s, "{}: {:.3e}", r.error_measure.label(), r.max_error);
     let spacing = target.constraints.spacing;
     let _ = writeln!(
         s,
@@ -186,41 +186,81 @@ pub fn design_table(
         let _ = writeln!(s, "distinct solutions kept: {}", r.solutions.len());
     }
     let _ = writeln!(s, "compute: {:.3} s", r.time_s);
+    for why in &r.unrealizable_because {
+        let _ = writeln!(s, "unrealizable: {why}");
+    }
+    if !r.unrealizable_because.is_empty() {
+        let _ = writeln!(
+            s,
+            "note: no formation has the requested spectrum; the formation above is the \
+             nearest the search found"
+        );
+    }
     let _ = writeln!(s, "verdict: {}", r.verdict.name());
     s
 }
 
 /// The pipeline's report as text: one line per stage, then the comparison.
 pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
+    use spectral_design::pipeline::StageOutcome;
     let mut s = String::new();
-    let c = &r.comparison;
     let _ = writeln!(
         s,
         "target: {} (n = {}), seed {}",
         r.target, r.check.n, r.seed
     );
-    let _ = writeln!(s, "check:  {}", r.check.verdict.name());
-    let _ = writeln!(
-        s,
-        "design: error {:.3e}, violation {:.1e}, {} of {} starts succeeded, {:.3} s",
-        r.design.max_eigenvalue_error,
-        r.design.violation,
-        r.design.successes,
-        r.design.starts,
-        r.design.time_s
-    );
-    let _ = writeln!(
-        s,
-        "flow:   s = {} moments, {}; {}",
-        r.flow.moments_matched,
-        r.flow.motion.stop_reason,
-        r.flow.start.remedy.as_deref().unwrap_or("start inside F")
-    );
-    let _ = writeln!(
-        s,
-        "direct: total travel {:.4} after aligning ({} candidate isometries); {}",
-        r.direct.alignment.total_travel, r.direct.alignment.candidates, r.direct.motion.stop_reason
-    );
+    for stage in &r.stages {
+        let line = match (stage.stage.as_str(), stage.status) {
+            ("check", StageOutcome::Ran) => r.check.verdict.name().to_string(),
+            ("design", StageOutcome::Ran) => r
+                .design
+                .as_ref()
+                .map(|d| {
+                    format!(
+                        "{} {:.3e}, violation {:.1e}, {} of {} starts succeeded, {:.3} s",
+                        d.error_measure.label().trim_start_matches("max "),
+                        d.max_error,
+                        d.violation,
+                        d.successes,
+                        d.starts,
+                        d.time_s
+                    )
+                })
+                .unwrap_or_default(),
+            ("flow", StageOutcome::Ran) => r
+                .flow
+                .as_ref()
+                .map(|f| {
+                    format!(
+                        "s = {} moments, {}; {}",
+                        f.moments_matched,
+                        f.motion.stop_reason,
+                        f.start.remedy.as_deref().unwrap_or("start inside F")
+                    )
+                })
+                .unwrap_or_default(),
+            ("direct", StageOutcome::Ran) => r
+                .direct
+                .as_ref()
+                .map(|d| {
+                    format!(
+                        "total travel {:.4} after aligning ({} candidate isometries); {}",
+                        d.alignment.total_travel, d.alignment.candidates, d.motion.stop_reason
+                    )
+                })
+                .unwrap_or_default(),
+            ("comparison", StageOutcome::Ran) => continue,
+            (_, status) => format!(
+                "{}: {}",
+                status.name().to_uppercase(),
+                stage.reason.as_deref().unwrap_or("")
+            ),
+        };
+        let _ = writeln!(s, "{:<7} {line}", format!("{}:", stage.stage));
+    }
+    let Some(c) = &r.comparison else {
+        return s;
+    };
     match c.safety_radius {
         Some(radius) => {
             let _ = writeln!(s, "safety: filter on, radius {radius}");

@@ -23,6 +23,17 @@ use clarabel::solver::{
 use serde::Serialize;
 use thiserror::Error;
 
+use nalgebra::DMatrix;
+
+use crate::target::Workspace;
+
+/// How far (relative to the workspace's scale) the safety filter lets robots be outside
+/// the workspace it keeps them in: the tolerance to which designs meet their constraints
+/// ([`crate::optimize::FEASIBILITY_TOLERANCE`]), so that a goal the designer placed on a
+/// face can be reached. The filter's QP, solved to about `1e-10` and pulling robots back
+/// at the rate `γ`, keeps them well inside that.
+pub const WORKSPACE_TOLERANCE: f64 = crate::optimize::FEASIBILITY_TOLERANCE;
+
 /// Why the filter gave no velocity.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum SafetyError {
@@ -40,6 +51,16 @@ pub enum SafetyError {
         distance: f64,
         /// The safety radius.
         radius: f64,
+    },
+    /// A robot is outside the workspace the filter keeps the robots in.
+    #[error("robot {robot} is {distance:.4} outside the workspace (coordinate {coordinate})")]
+    OutsideWorkspace {
+        /// The robot (0-based).
+        robot: usize,
+        /// The coordinate that is out of bounds (0-based).
+        coordinate: usize,
+        /// How far outside the box it is.
+        distance: f64,
     },
     /// Clarabel did not solve the QP.
     #[error("the safety QP was not solved (Clarabel status {0})")]
@@ -67,6 +88,8 @@ pub struct SafetyFilter {
     pub max_speed: f64,
     /// Iteration limit of each QP (Clarabel's default, 200).
     pub max_iterations: u32,
+    /// The box the robots are kept in, if any (the target's workspace).
+    pub workspace: Option<Workspace>,
     #[serde(skip)]
     dim: usize,
 }
@@ -95,8 +118,35 @@ impl SafetyFilter {
             gain: DEFAULT_GAIN,
             max_speed: DEFAULT_MAX_SPEED,
             max_iterations: 200,
+            workspace: None,
             dim,
         })
+    }
+
+    /// Keep the robots in a box as well: each face `x_ik ≥ min_k` is the barrier
+    /// `h = x_ik − min_k` with the linear rate `ḣ ≥ −γh` (and likewise for `max_k`), so a
+    /// robot inside stays inside. The rate is linear, not cubic as for pairs, so that a
+    /// go-to-goal motion towards a goal on a face (`u = k(g − x)`, `k ≤ γ`) is never
+    /// slowed: designs often put robots exactly on the workspace's boundary.
+    ///
+    /// ```
+    /// use spectral_design::{safety::SafetyFilter, Workspace};
+    /// let w = Workspace::new(vec![0.0], vec![1.0]).unwrap();
+    /// let f = SafetyFilter::new(0.1, 1).unwrap().with_workspace(w).unwrap();
+    /// // A robot 0.001 from the lower face asked to leave at speed 1 is slowed to γh = 0.1.
+    /// let u = f.filter(&[0.001, 0.5], &[-1.0, 0.0]).unwrap();
+    /// assert!((u[0] + 0.1).abs() < 1e-6);
+    /// ```
+    pub fn with_workspace(mut self, workspace: Workspace) -> Result<SafetyFilter, SafetyError> {
+        if workspace.min.len() != self.dim {
+            return Err(SafetyError::Setting(format!(
+                "the workspace has {} coordinates, the filter is for dim = {}",
+                workspace.min.len(),
+                self.dim
+            )));
+        }
+        self.workspace = Some(workspace);
+        Ok(self)
     }
 
     /// The barrier gain `γ > 0`.
@@ -146,14 +196,24 @@ impl SafetyFilter {
         self.dim
     }
 
-    /// The closest pair of robots closer than the radius, if any.
+    /// The closest pair of robots closer than the radius, or else the robot furthest
+    /// outside the workspace, if any.
     pub fn violation(&self, x: &[f64]) -> Option<SafetyError> {
         let (distance, i, j) = min_euclidean_distance(x, self.dim);
-        (distance < self.radius).then_some(SafetyError::Unsafe {
-            i,
-            j,
+        if distance < self.radius {
+            return Some(SafetyError::Unsafe {
+                i,
+                j,
+                distance,
+                radius: self.radius,
+            });
+        }
+        let w = self.workspace.as_ref()?;
+        let (k, distance) = w.furthest_outside(x);
+        (distance > w.slack()).then(|| SafetyError::OutsideWorkspace {
+            robot: k / self.dim,
+            coordinate: k % self.dim,
             distance,
-            radius: self.radius,
         })
     }
 
@@ -171,6 +231,15 @@ impl SafetyFilter {
         x: &[f64],
         u_hat: &[f64],
     ) -> Result<(Vec<f64>, bool), SafetyError> {
+        let rows = self.rows(x, u_hat)?;
+        if rows.satisfied {
+            return Ok((u_hat.to_vec(), false));
+        }
+        Ok((self.solve(&rows, x.len(), u_hat)?, true))
+    }
+
+    /// The constraint rows at `x` that can bind, and whether `u_hat` satisfies them all.
+    fn rows(&self, x: &[f64], u_hat: &[f64]) -> Result<Rows, SafetyError> {
         let d = self.dim;
         let n = x.len() / d;
         let r2 = self.radius * self.radius;
@@ -179,7 +248,7 @@ impl SafetyFilter {
         // can bind only if γh³ < 4v‖x_ij‖ (Cauchy–Schwarz), so the others are dropped:
         // the filtered velocity is the same, and the QP stays small for spread formations.
         // The same pass finds the closest pair, for the safety check.
-        let mut pairs: Vec<(usize, usize, [f64; 3], f64)> = Vec::new();
+        let mut pairs: Vec<PairRow> = Vec::new();
         let mut closest = (f64::INFINITY, 0, 1);
         let mut satisfied = u_hat
             .chunks(d)
@@ -203,7 +272,13 @@ impl SafetyFilter {
                     .map(|k| -2.0 * xij[k] * (u_hat[i * d + k] - u_hat[j * d + k]))
                     .sum();
                 satisfied &= lhs <= bound;
-                pairs.push((i, j, xij, bound));
+                pairs.push(PairRow {
+                    i,
+                    j,
+                    xij,
+                    h,
+                    bound,
+                });
             }
         }
         if closest.0 < r2 {
@@ -214,51 +289,291 @@ impl SafetyFilter {
                 radius: self.radius,
             });
         }
-        if satisfied {
-            return Ok((u_hat.to_vec(), false));
+        // Box faces as rows `s·u_ik ≤ γ h` (s = −1 for the lower face, +1 for the upper):
+        // with |u_ik| ≤ v a face can bind only if γh < v. A robot slightly outside (h < 0,
+        // left there by the QP's own rounding) gets a row asking for the inward speed γ|h|,
+        // which brings it back; one too far out for the speed limit to do that is refused.
+        let mut faces: Vec<FaceRow> = Vec::new();
+        if let Some(w) = &self.workspace {
+            // The box is grown by the tolerance to which designs meet it, so that a goal
+            // the designer placed on a face, up to its rounding, can be reached.
+            let grown = WORKSPACE_TOLERANCE * (1.0 + w.scale());
+            let (lo, hi) = (
+                w.min.iter().map(|v| v - grown).collect::<Vec<f64>>(),
+                w.max.iter().map(|v| v + grown).collect::<Vec<f64>>(),
+            );
+            for i in 0..n {
+                let mut needed = 0.0;
+                for k in i * d..(i + 1) * d {
+                    let out = (lo[k % d] - x[k]).max(x[k] - hi[k % d]).max(0.0);
+                    needed += (self.gain * out).powi(2);
+                }
+                if needed.sqrt() >= v {
+                    let (k, distance) = w.furthest_outside(&x[i * d..(i + 1) * d]);
+                    return Err(SafetyError::OutsideWorkspace {
+                        robot: i,
+                        coordinate: k,
+                        distance,
+                    });
+                }
+            }
+            for (k, &xk) in x.iter().enumerate() {
+                for (sign, h) in [(-1.0, xk - lo[k % d]), (1.0, hi[k % d] - xk)] {
+                    let bound = self.gain * h;
+                    if bound < v {
+                        satisfied &= sign * u_hat[k] <= bound;
+                        faces.push(FaceRow { k, sign, bound });
+                    }
+                }
+            }
         }
-        let dim = n * d;
-        let (mut rows, mut cols, mut vals, mut b) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for (m, (i, j, xij, bound)) in pairs.iter().enumerate() {
-            for (k, c) in xij[..d].iter().enumerate() {
-                rows.push(m);
-                cols.push(i * d + k);
+        Ok(Rows {
+            pairs,
+            faces,
+            satisfied,
+        })
+    }
+
+    /// The QP over `rows`, for `nd` stacked velocity coordinates.
+    ///
+    /// The QP is solved for `u/σ` with `σ = ‖û‖_∞`: the interior-point method's tolerances
+    /// are absolute (about `1e-8`), and a robot asking for `10⁻⁵` would otherwise get a
+    /// velocity that is "optimal" to `1e-8` in a cost of size `10⁻¹⁰`, i.e. any velocity
+    /// near zero.
+    fn solve(&self, rows: &Rows, nd: usize, u_hat: &[f64]) -> Result<Vec<f64>, SafetyError> {
+        let d = self.dim;
+        let n = nd / d;
+        // The inward speeds that faces with a negative bound demand (a robot a little
+        // outside the box).
+        let push: f64 = rows
+            .faces
+            .iter()
+            .map(|f| f.bound.min(0.0).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let sigma = u_hat.iter().fold(push, |a, u| a.max(u.abs())).max(1e-300);
+        let v = self.max_speed / sigma;
+        // With w a feasible velocity (0 at a safe formation, the push back inside
+        // otherwise) the optimum is within ‖û − w‖ of û, so ‖u*‖ ≤ 2(‖û‖ + ‖w‖) and a row
+        // a·u ≤ b with b beyond ‖a‖ times that (or a speed limit beyond it) cannot bind.
+        // Dropping them keeps the scaled QP well conditioned when the robots barely move.
+        let reach = 2.0 * (u_hat.iter().map(|u| u * u).sum::<f64>().sqrt() + push);
+        let keep = |bound: f64, norm: f64| bound < norm * reach;
+        let (mut ri, mut ci, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut m = 0;
+        for p in &rows.pairs {
+            let norm =
+                2.0 * std::f64::consts::SQRT_2 * p.xij.iter().map(|c| c * c).sum::<f64>().sqrt();
+            if !keep(p.bound, norm) {
+                continue;
+            }
+            for (k, c) in p.xij[..d].iter().enumerate() {
+                ri.push(m);
+                ci.push(p.i * d + k);
                 vals.push(-2.0 * c);
-                rows.push(m);
-                cols.push(j * d + k);
+                ri.push(m);
+                ci.push(p.j * d + k);
                 vals.push(2.0 * c);
             }
-            b.push(*bound);
+            b.push(p.bound / sigma);
+            m += 1;
+        }
+        for f in &rows.faces {
+            if !keep(f.bound, 1.0) {
+                continue;
+            }
+            ri.push(m);
+            ci.push(f.k);
+            vals.push(f.sign);
+            b.push(f.bound / sigma);
+            m += 1;
         }
         // Speed limits as second-order cones: s = (v, u_i) = b − A u.
-        let mut m = pairs.len();
-        let mut cones: Vec<SupportedConeT<f64>> = vec![NonnegativeConeT(pairs.len())];
-        for i in 0..n {
-            b.push(v);
-            m += 1;
-            for k in 0..d {
-                rows.push(m);
-                cols.push(i * d + k);
-                vals.push(-1.0);
-                b.push(0.0);
-                m += 1;
-            }
-            cones.push(SecondOrderConeT(d + 1));
+        let mut cones: Vec<SupportedConeT<f64>> = Vec::new();
+        if m > 0 {
+            cones.push(NonnegativeConeT(m));
         }
-        let a = CscMatrix::new_from_triplets(m, dim, rows, cols, vals);
-        let p = CscMatrix::identity(dim);
-        let q: Vec<f64> = u_hat.iter().map(|u| -u).collect();
+        if self.max_speed < reach {
+            for i in 0..n {
+                b.push(v);
+                m += 1;
+                for k in 0..d {
+                    ri.push(m);
+                    ci.push(i * d + k);
+                    vals.push(-1.0);
+                    b.push(0.0);
+                    m += 1;
+                }
+                cones.push(SecondOrderConeT(d + 1));
+            }
+        }
+        let a = CscMatrix::new_from_triplets(m, nd, ri, ci, vals);
+        let p = CscMatrix::identity(nd);
+        let q: Vec<f64> = u_hat.iter().map(|u| -u / sigma).collect();
         let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings(self.max_iterations))
             .map_err(|e| SafetyError::Solver(format!("{e:?}")))?;
         solver.solve();
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {
-                Ok((solver.solution.x.clone(), true))
+                Ok(solver.solution.x.iter().map(|u| u * sigma).collect())
             }
             status => Err(SafetyError::Solver(format!("{status:?}"))),
         }
     }
+
+    /// The Jacobian `∂u/∂x` of the filtered velocity `u` at `x`, given the controller's
+    /// velocity `u_hat` there and its Jacobian `j_hat`, from the constraints active at `u`.
+    ///
+    /// On a fixed active set `A u = b` the QP's solution is `u = P û + Aᵀ(AAᵀ)⁻¹ b` with
+    /// `P = I − Aᵀ(AAᵀ)⁻¹A`, so `du = P dû + Aᵀ(AAᵀ)⁻¹(db − dA·u) − P dAᵀλ`, with `λ` the
+    /// multipliers. A saturated speed limit is linearised along the velocity's direction
+    /// and scales what is left by `v/‖û_i‖`. This is what an implicit integrator needs as
+    /// its Newton matrix: the controller's Jacobian alone would be stiff in the very
+    /// directions the filter holds still, and finite differences of the filter straddle its
+    /// kinks (a robot held `10⁻⁶` from a face). `None` when `x` is unsafe.
+    pub fn jacobian(&self, x: &[f64], u_hat: &[f64], j_hat: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+        let rows = self.rows(x, u_hat).ok()?;
+        if rows.satisfied {
+            return Some(j_hat.clone());
+        }
+        let u = self.solve(&rows, x.len(), u_hat).ok()?;
+        Some(self.active_set_jacobian(&rows, &u, u_hat, j_hat))
+    }
+
+    fn active_set_jacobian(
+        &self,
+        rows: &Rows,
+        u: &[f64],
+        u_hat: &[f64],
+        j_hat: &DMatrix<f64>,
+    ) -> DMatrix<f64> {
+        let d = self.dim;
+        let nd = u.len();
+        let n = nd / d;
+        let tight = |lhs: f64, bound: f64| lhs >= bound - 1e-6 * (1.0 + bound.abs());
+        let speed = |w: &[f64], i: usize| {
+            w[i * d..(i + 1) * d]
+                .iter()
+                .map(|c| c * c)
+                .sum::<f64>()
+                .sqrt()
+        };
+        // Active rows as (a, ∂b/∂x − ∂(a·u)/∂x) pairs, and the multiplier-weighted
+        // derivative of Aᵀλ, assembled below once λ is known.
+        let mut a_rows: Vec<Vec<f64>> = Vec::new();
+        let mut rhs_rows: Vec<Vec<f64>> = Vec::new();
+        let mut active_pairs: Vec<&PairRow> = Vec::new();
+        for p in &rows.pairs {
+            let (bi, bj) = (p.i * d, p.j * d);
+            let mut a = vec![0.0; nd];
+            let mut g = vec![0.0; nd];
+            let mut lhs = 0.0;
+            for k in 0..d {
+                a[bi + k] = -2.0 * p.xij[k];
+                a[bj + k] = 2.0 * p.xij[k];
+                lhs += a[bi + k] * u[bi + k] + a[bj + k] * u[bj + k];
+                // ∂b/∂x_i = 6γh² x_ij, ∂(a·u)/∂x_i = −2(u_i − u_j); the negatives for j.
+                let value = 6.0 * self.gain * p.h * p.h * p.xij[k] + 2.0 * (u[bi + k] - u[bj + k]);
+                g[bi + k] = value;
+                g[bj + k] = -value;
+            }
+            if tight(lhs, p.bound) {
+                a_rows.push(a);
+                rhs_rows.push(g);
+                active_pairs.push(p);
+            }
+        }
+        for f in &rows.faces {
+            if tight(f.sign * u[f.k], f.bound) {
+                let mut a = vec![0.0; nd];
+                a[f.k] = f.sign;
+                let mut g = vec![0.0; nd];
+                // b = γh with h = x_k − min (sign −1) or max − x_k (sign +1).
+                g[f.k] = -f.sign * self.gain;
+                a_rows.push(a);
+                rhs_rows.push(g);
+            }
+        }
+        let mut saturated = Vec::new();
+        for i in 0..n {
+            let s = speed(u, i);
+            if s >= self.max_speed * (1.0 - 1e-6) && s > 0.0 {
+                let mut a = vec![0.0; nd];
+                for k in 0..d {
+                    a[i * d + k] = u[i * d + k] / s;
+                }
+                a_rows.push(a);
+                rhs_rows.push(vec![0.0; nd]);
+                saturated.push(i);
+            }
+        }
+        let m = a_rows.len();
+        if m == 0 {
+            return j_hat.clone();
+        }
+        let a = DMatrix::from_fn(m, nd, |r, c| a_rows[r][c]);
+        let g = DMatrix::from_fn(m, nd, |r, c| rhs_rows[r][c]);
+        // (AAᵀ)⁻¹ by SVD: weakly active rows can make it nearly singular.
+        let aat = &a * a.transpose();
+        let Some(svd) = crate::spectrum::bounded_svd(aat) else {
+            return j_hat.clone();
+        };
+        let cutoff = 1e-12 * svd.singular_values.max().max(1e-300);
+        let Ok(pinv) = svd.pseudo_inverse(cutoff) else {
+            return j_hat.clone();
+        };
+        let at_pinv = a.transpose() * &pinv;
+        let projector = DMatrix::identity(nd, nd) - &at_pinv * &a;
+        // λ = (AAᵀ)⁻¹(Aû − b) = (AAᵀ)⁻¹ A (û − u): û − u = Aᵀλ on the active set.
+        let diff = nalgebra::DVector::from_iterator(nd, u_hat.iter().zip(u).map(|(p, q)| p - q));
+        let lambda = &pinv * (&a * diff);
+        // ∂(Aᵀλ)/∂x for the pair rows: block i holds −2λx_ij, block j +2λx_ij.
+        let mut dat = DMatrix::<f64>::zeros(nd, nd);
+        for (row, p) in active_pairs.iter().enumerate() {
+            let l = lambda[row];
+            for k in 0..d {
+                let (ik, jk) = (p.i * d + k, p.j * d + k);
+                dat[(ik, ik)] -= 2.0 * l;
+                dat[(ik, jk)] += 2.0 * l;
+                dat[(jk, ik)] += 2.0 * l;
+                dat[(jk, jk)] -= 2.0 * l;
+            }
+        }
+        let mut jac = &projector * j_hat + &at_pinv * g - &projector * dat;
+        // A saturated robot moves at v along û's direction: its tangential response to û
+        // is scaled by v/‖û_i‖.
+        for i in saturated {
+            let scale = (self.max_speed / speed(u_hat, i).max(1e-300)).min(1.0);
+            for k in 0..d {
+                jac.row_mut(i * d + k).scale_mut(scale);
+            }
+        }
+        jac
+    }
+}
+
+/// A pair row of the QP: robots `i < j`, `x_ij = x_i − x_j`, `h = ‖x_ij‖² − r²`, and its
+/// bound `γh³`.
+struct PairRow {
+    i: usize,
+    j: usize,
+    xij: [f64; 3],
+    h: f64,
+    bound: f64,
+}
+
+/// A face row `sign·u_k ≤ bound`.
+struct FaceRow {
+    k: usize,
+    sign: f64,
+    bound: f64,
+}
+
+/// The rows of one QP.
+struct Rows {
+    pairs: Vec<PairRow>,
+    faces: Vec<FaceRow>,
+    satisfied: bool,
 }
 
 fn settings(max_iterations: u32) -> DefaultSettings<f64> {

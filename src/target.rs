@@ -46,13 +46,45 @@ impl Workspace {
         Ok(Workspace { min, max })
     }
 
-    /// Whether a point lies in the closed box (with a relative slack of `1e-12` for
-    /// rounding in exported coordinates).
+    /// Whether a point lies in the closed box, up to [`Workspace::slack`].
     pub fn contains(&self, p: &[f64]) -> bool {
-        p.iter().enumerate().all(|(r, &v)| {
-            let slack = 1e-12 * (1.0 + self.min[r].abs().max(self.max[r].abs()));
-            v >= self.min[r] - slack && v <= self.max[r] + slack
-        })
+        self.furthest_outside(p).1 <= self.slack()
+    }
+
+    /// How far outside the box a point may be and still count as inside: a relative
+    /// `1e-12`, for rounding in exported coordinates and in integrated motions that end
+    /// on a face.
+    pub fn slack(&self) -> f64 {
+        1e-12 * (1.0 + self.scale())
+    }
+
+    /// The largest absolute coordinate of the box's corners: the scale of rounding in
+    /// coordinates inside it.
+    pub fn scale(&self) -> f64 {
+        self.min
+            .iter()
+            .chain(&self.max)
+            .fold(0.0f64, |a, v| a.max(v.abs()))
+    }
+
+    /// The coordinate of stacked positions `x` furthest outside the box: `(index into x,
+    /// distance outside)`, the distance 0 or negative when every robot is inside.
+    ///
+    /// ```
+    /// use spectral_design::Workspace;
+    /// let w = Workspace::new(vec![0.0, 0.0], vec![1.0, 1.0]).unwrap();
+    /// assert_eq!(w.furthest_outside(&[0.5, 0.5, 1.25, 0.5]), (2, 0.25));
+    /// ```
+    pub fn furthest_outside(&self, x: &[f64]) -> (usize, f64) {
+        let d = self.min.len();
+        let mut worst = (0, f64::NEG_INFINITY);
+        for (k, &v) in x.iter().enumerate() {
+            let out = (self.min[k % d] - v).max(v - self.max[k % d]);
+            if out > worst.1 {
+                worst = (k, out);
+            }
+        }
+        worst
     }
 
     /// Side lengths.
@@ -94,6 +126,181 @@ impl Constraints {
     }
 }
 
+/// Relative floor for comparisons of exactly given numbers: what floating point can
+/// resolve in an eigendecomposition of a small matrix, with room to spare.
+pub const NUMERICAL: f64 = 1e-9;
+
+/// Values written to more decimals than this are taken as given to full precision: their
+/// rounding (`10^-10` or less) is below the numerical floor [`NUMERICAL`] anyway.
+pub const EXACT_FROM_DECIMALS: u32 = 10;
+
+/// How precisely a target's numbers are known.
+///
+/// Read from the text as written (`0.500000` has six decimals, `0.5` one), or set by the
+/// target's `tolerance` field. The paper prints its spectra to two decimals, rounded or
+/// truncated, so a value written to `d` decimals is taken as known to `±10^-d`.
+///
+/// ```
+/// use spectral_design::Target;
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7,
+///     "moments": [0.000000, 0.500000, 0.000000, 0.100000]}"#).unwrap();
+/// assert_eq!((t.precision.decimals, t.precision.delta), (Some(6), 1e-6));
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
+///     "eigenvalues": [-0.5, 0.5], "tolerance": 0.02}"#).unwrap();
+/// assert_eq!((t.precision.decimals, t.precision.delta), (None, 0.02));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Precision {
+    /// Decimal places the values are written to, when inferred from the text and below
+    /// [`EXACT_FROM_DECIMALS`].
+    pub decimals: Option<u32>,
+    /// Uncertainty of each value: `10^-decimals`, the `tolerance` field, or 0 for values
+    /// given to full precision.
+    pub delta: f64,
+    /// Whether `delta` is the target's own `tolerance` field rather than inferred.
+    pub from_tolerance_field: bool,
+}
+
+impl Precision {
+    /// Values given to full precision.
+    pub const EXACT: Precision = Precision {
+        decimals: None,
+        delta: 0.0,
+        from_tolerance_field: false,
+    };
+
+    /// The precision of values written with these numbers of decimals: the largest one
+    /// decides, since a list printed to `d` places may end in zeros that were dropped.
+    ///
+    /// ```
+    /// use spectral_design::target::Precision;
+    /// assert_eq!(Precision::from_decimals(&[0, 2, 1]).delta, 0.01);
+    /// assert_eq!(Precision::from_decimals(&[16, 2]), Precision::EXACT);
+    /// ```
+    pub fn from_decimals(decimals: &[u32]) -> Precision {
+        let worst = decimals
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(EXACT_FROM_DECIMALS);
+        if worst >= EXACT_FROM_DECIMALS {
+            return Precision::EXACT;
+        }
+        Precision {
+            decimals: Some(worst),
+            delta: 10f64.powi(-(worst as i32)),
+            from_tolerance_field: false,
+        }
+    }
+
+    /// The precision a target's `tolerance` field states (`0` means full precision).
+    pub fn from_tolerance(tolerance: f64) -> Precision {
+        Precision {
+            decimals: None,
+            delta: tolerance,
+            from_tolerance_field: true,
+        }
+    }
+
+    /// A sentence for the report.
+    pub fn explanation(&self, what: &str) -> String {
+        match (self.decimals, self.from_tolerance_field) {
+            (_, true) if self.delta > 0.0 => format!(
+                "the target's `tolerance` field says the {what} are known to ±{:e}; every \
+                 condition allows that uncertainty, propagated to the moments",
+                self.delta
+            ),
+            (Some(d), false) => format!(
+                "the {what} are written to {d} decimal place(s), so each is taken as known to \
+                 ±{:e} (rounded or truncated, as the paper prints them; a `tolerance` field \
+                 overrides this); every condition allows that uncertainty, propagated to the \
+                 moments",
+                self.delta
+            ),
+            _ => format!(
+                "the {what} are given to full precision; conditions allow only a relative \
+                 numerical tolerance of {NUMERICAL:e}"
+            ),
+        }
+    }
+}
+
+/// A number as written in a target file: its value and its decimal places.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Written {
+    value: f64,
+    decimals: u32,
+}
+
+impl Written {
+    /// The decimal places of a JSON number as written: the digits after the point, less
+    /// the exponent (`1.5e-3` has four, `12` and `1e2` none).
+    fn decimals_of(text: &str) -> u32 {
+        let body = text.trim_start_matches(['-', '+']);
+        let (mantissa, exponent) = match body.find(['e', 'E']) {
+            Some(k) => (&body[..k], body[k + 1..].parse::<i64>().unwrap_or(0)),
+            None => (body, 0),
+        };
+        let fraction = mantissa.split_once('.').map_or(0, |(_, f)| f.len() as i64);
+        (fraction - exponent).clamp(0, 400) as u32
+    }
+}
+
+impl Serialize for Written {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_f64(self.value)
+    }
+}
+
+impl<'de> Deserialize<'de> for Written {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        // The raw text is the only place the decimals survive: a parsed 0.500000 is 0.5.
+        let raw = Box::<serde_json::value::RawValue>::deserialize(d)?;
+        let text = raw.get().trim();
+        if !text.starts_with(['-', '0', '1', '2', '3', '4', '5', '6', '7', '8', '9']) {
+            return Err(D::Error::custom(format!(
+                "invalid type: `{}`, expected a number",
+                shorten(text)
+            )));
+        }
+        let value: f64 = text
+            .parse()
+            .map_err(|_| D::Error::custom(format!("`{}` is not a number", shorten(text))))?;
+        if !value.is_finite() {
+            return Err(D::Error::custom(format!(
+                "number out of range: `{}`",
+                shorten(text)
+            )));
+        }
+        Ok(Written {
+            value,
+            decimals: Written::decimals_of(text),
+        })
+    }
+}
+
+/// At most 40 characters of a piece of JSON, for an error message.
+fn shorten(text: &str) -> String {
+    let one_line: String = text.split_whitespace().collect::<Vec<_>>().join(" ");
+    match one_line.char_indices().nth(40) {
+        Some((k, _)) => format!("{}…", &one_line[..k]),
+        None => one_line,
+    }
+}
+
+/// The number of moments the gradient flow matches unless told otherwise, for `flow`
+/// and the pipeline alike: the paper's relaxation of its Example 1. Measured with the BDF
+/// integrator (docs/controller.md): on the hexagon `s = 4` ends nearer the target
+/// spectrum than `s = 7` on every seed, and the full cost of the 10-robot example is too
+/// stiff for any error-controlled integrator.
+pub const DEFAULT_FLOW_MOMENTS: usize = 4;
+
+/// The most robots a target may have. A network of `n` robots is held as dense `n × n`
+/// matrices of doubles (`8n²` bytes each, 800 MB at this limit), and the gradient keeps
+/// about ten of them, which is what a machine of this project's kind (24 GB) can hold.
+pub const MAX_ROBOTS: usize = 10_000;
+
 /// What the target asks for.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Spec {
@@ -111,7 +318,7 @@ pub enum Spec {
 /// use spectral_design::Target;
 /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
 ///     "eigenvalues": [-0.5, 0.5]}"#).unwrap();
-/// assert_eq!((t.n, t.moments_to_match), (2, 2));
+/// assert_eq!((t.n, t.moments_available(), t.flow_moments()), (2, 2, 2));
 /// let err = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2"}"#).unwrap_err();
 /// assert!(err.to_string().contains("exactly one of"));
 /// ```
@@ -125,10 +332,15 @@ pub struct Target {
     pub n: usize,
     /// What is to be matched.
     pub spec: Spec,
-    /// How many moments the moment-based costs match (`s`, 1..=n).
-    pub moments_to_match: usize,
+    /// How many moments the moment-based costs match (`s`, 1..=n), when the file says.
+    /// Without it the designer matches every moment available and the flow
+    /// [`DEFAULT_FLOW_MOMENTS`] of them ([`Target::flow_moments`]).
+    pub moments_to_match: Option<usize>,
     /// Spacing and workspace.
     pub constraints: Constraints,
+    /// How precisely the given eigenvalues or moments are known ([`Precision::EXACT`] for
+    /// a formation).
+    pub precision: Precision,
 }
 
 /// The file as written, before validation.
@@ -145,15 +357,21 @@ struct TargetFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     formation: Option<Vec<Vec<f64>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    eigenvalues: Option<Vec<f64>>,
+    eigenvalues: Option<Vec<Written>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    moments: Option<Vec<f64>>,
+    moments: Option<Vec<Written>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    tolerance: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     moments_to_match: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     spacing: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     workspace: Option<Workspace>,
+}
+
+fn invalid(why: impl Into<String>) -> TargetProblem {
+    TargetProblem::Invalid(why.into())
 }
 
 /// Read a JSON file into a string, with the errors a user can act on.
@@ -189,7 +407,6 @@ impl Target {
     }
 
     fn validate(file: TargetFile) -> Result<Target, TargetProblem> {
-        let invalid = |s: String| TargetProblem::Invalid(s);
         let model = NetworkModel::new(file.dim, file.c, file.metric)?;
         let given = [
             file.formation.is_some(),
@@ -198,10 +415,74 @@ impl Target {
         ];
         if given.iter().filter(|g| **g).count() != 1 {
             return Err(invalid(
-                "give exactly one of `formation`, `eigenvalues` or `moments`".into(),
+                "give exactly one of `formation`, `eigenvalues` or `moments`",
             ));
         }
-        let (spec, n) = if let Some(rows) = file.formation {
+        let (spec, n, decimals) = Self::spec_of(&file)?;
+        if let Some(given_n) = file.n
+            && given_n != n
+        {
+            return Err(invalid(format!(
+                "`n` = {given_n} disagrees with the {n} robots the data describes"
+            )));
+        }
+        let available = match &spec {
+            Spec::Moments(m) => m.len(),
+            _ => n,
+        };
+        if let Some(s) = file.moments_to_match
+            && !(1..=available).contains(&s)
+        {
+            return Err(invalid(format!(
+                "`moments_to_match` = {s} is outside 1..={available}"
+            )));
+        }
+        let precision = match (file.tolerance, &spec) {
+            (Some(_), Spec::Formation(_)) => {
+                return Err(invalid(
+                    "`tolerance` applies to `eigenvalues` or `moments`; a formation is exact",
+                ));
+            }
+            (Some(t), _) if !(t.is_finite() && t >= 0.0) => {
+                return Err(invalid(format!(
+                    "`tolerance` must be a finite number ≥ 0, got {t}"
+                )));
+            }
+            (Some(t), _) => Precision::from_tolerance(t),
+            (None, Spec::Formation(_)) => Precision::EXACT,
+            (None, _) => Precision::from_decimals(&decimals),
+        };
+        Ok(Target {
+            name: file.name.clone(),
+            model,
+            n,
+            spec,
+            moments_to_match: file.moments_to_match,
+            constraints: Self::constraints_of(&file)?,
+            precision,
+        })
+    }
+
+    /// What the file asks for, the number of robots it describes, and the decimals each
+    /// given eigenvalue or moment is written to.
+    fn spec_of(file: &TargetFile) -> Result<(Spec, usize, Vec<u32>), TargetProblem> {
+        let too_many = |n: usize| {
+            invalid(format!(
+                "n = {n} robots is more than this tool holds: the n × n matrices would take \
+                 {:.1} GB each; at most {MAX_ROBOTS} robots are supported",
+                8.0 * (n as f64).powi(2) / 1e9
+            ))
+        };
+        let split = |w: &[Written]| -> (Vec<f64>, Vec<u32>) {
+            (
+                w.iter().map(|v| v.value).collect(),
+                w.iter().map(|v| v.decimals).collect(),
+            )
+        };
+        let (spec, n, decimals) = if let Some(rows) = &file.formation {
+            if rows.len() > MAX_ROBOTS {
+                return Err(too_many(rows.len()));
+            }
             if let Some(i) = rows.iter().position(|r| r.len() != file.dim) {
                 return Err(ModelError::RaggedRow {
                     robot: i,
@@ -210,65 +491,61 @@ impl Target {
                 }
                 .into());
             }
-            let f = Formation::from_rows(&rows)?;
+            let f = Formation::from_rows(rows)?;
             if let Some((i, j)) = f.coincident_pair() {
                 return Err(invalid(format!(
                     "robots {i} and {j} are at the same position"
                 )));
             }
             let n = f.n();
-            (Spec::Formation(f), n)
-        } else if let Some(mut l) = file.eigenvalues {
-            if l.len() < 2 {
+            (Spec::Formation(f), n, Vec::new())
+        } else if let Some(written) = &file.eigenvalues {
+            if written.len() < 2 {
                 return Err(invalid(format!(
                     "`eigenvalues` needs at least 2 values (n ≥ 2), got {}",
-                    l.len()
+                    written.len()
                 )));
             }
+            if written.len() > MAX_ROBOTS {
+                return Err(too_many(written.len()));
+            }
+            let (mut l, decimals) = split(written);
             l.sort_by(f64::total_cmp);
             let n = l.len();
-            (Spec::Eigenvalues(l), n)
+            (Spec::Eigenvalues(l), n, decimals)
         } else {
-            let m = file.moments.unwrap_or_default();
+            let written = file.moments.as_deref().unwrap_or_default();
             let n = file
                 .n
-                .ok_or_else(|| invalid("a `moments` target needs `n`".into()))?;
-            if m.is_empty() {
-                return Err(invalid("`moments` is empty".into()));
+                .ok_or_else(|| invalid("a `moments` target needs `n`"))?;
+            if n > MAX_ROBOTS {
+                return Err(too_many(n));
             }
-            if m.len() > n {
+            if written.is_empty() {
+                return Err(invalid("`moments` is empty"));
+            }
+            if written.len() > n {
                 return Err(invalid(format!(
                     "{} moments given but n = {n}: at most n moments determine the spectrum",
-                    m.len()
+                    written.len()
                 )));
             }
-            (Spec::Moments(m), n)
+            let (m, decimals) = split(written);
+            (Spec::Moments(m), n, decimals)
         };
-        if let Some(given_n) = file.n
-            && given_n != n
-        {
-            return Err(invalid(format!(
-                "`n` = {given_n} disagrees with the {n} robots the data describes"
-            )));
-        }
         if n < 2 {
             return Err(ModelError::TooFewRobots(n).into());
         }
-        let available = match &spec {
-            Spec::Moments(m) => m.len(),
-            _ => n,
-        };
-        let s = file.moments_to_match.unwrap_or(available);
-        if s < 1 || s > available {
-            return Err(invalid(format!(
-                "`moments_to_match` = {s} is outside 1..={available}"
-            )));
-        }
+        Ok((spec, n, decimals))
+    }
+
+    /// The spacing and workspace of the file.
+    fn constraints_of(file: &TargetFile) -> Result<Constraints, TargetProblem> {
         let spacing = file.spacing.unwrap_or(0.0);
         if spacing < 0.0 {
             return Err(invalid(format!("`spacing` must be ≥ 0, got {spacing}")));
         }
-        let workspace = match file.workspace {
+        let workspace = match &file.workspace {
             None => None,
             Some(w) => {
                 if w.min.len() != file.dim || w.max.len() != file.dim {
@@ -279,17 +556,26 @@ impl Target {
                         file.dim
                     )));
                 }
-                Some(Workspace::new(w.min, w.max).map_err(invalid)?)
+                Some(Workspace::new(w.min.clone(), w.max.clone()).map_err(invalid)?)
             }
         };
-        Ok(Target {
-            name: file.name,
-            model,
-            n,
-            spec,
-            moments_to_match: s,
-            constraints: Constraints { spacing, workspace },
-        })
+        Ok(Constraints { spacing, workspace })
+    }
+
+    /// How many moments the target determines: `n`, or the `s` moments a truncated
+    /// target gives.
+    pub fn moments_available(&self) -> usize {
+        match &self.spec {
+            Spec::Moments(m) => m.len(),
+            _ => self.n,
+        }
+    }
+
+    /// How many moments the gradient flow matches by default: the target's
+    /// `moments_to_match`, else `min(`[`DEFAULT_FLOW_MOMENTS`]`, available)`.
+    pub fn flow_moments(&self) -> usize {
+        self.moments_to_match
+            .unwrap_or(DEFAULT_FLOW_MOMENTS.min(self.moments_available()))
     }
 
     /// The target's display name: its `name`, or a description of what it holds.
@@ -316,7 +602,8 @@ impl Target {
             formation: Some(formation.rows()),
             eigenvalues: None,
             moments: None,
-            moments_to_match: Some(self.moments_to_match),
+            moments_to_match: self.moments_to_match,
+            tolerance: None,
             spacing: (self.constraints.spacing > 0.0).then_some(self.constraints.spacing),
             workspace: self.constraints.workspace.clone(),
         };

@@ -145,6 +145,7 @@ fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
         &spectrum.moments[..4],
         None,
         100.0,
+        spectral_design::motion::Integrator::Bdf,
     );
     for g in &run.report.alignment.goals {
         assert!(w.contains(g), "goal {g:?} outside the workspace");

@@ -139,12 +139,18 @@ fn a_start_outside_the_barrier_set_is_contracted_into_it() {
             .unwrap()
             .contains("contract")
     );
-    // After the contraction phase (t ≤ 1) the flow never leaves F.
+    // After the contraction phase the flow never leaves F, and the contraction itself
+    // ends inside it.
+    let t0 = flow.report.start.flow_started_at;
+    assert!(t0 > 0.0 && flow.report.start.barrier_active);
+    let mut checked = 0;
     for (time, x) in flow.times.iter().zip(&flow.states) {
-        if *time >= 1.0 {
+        if *time >= t0 {
             assert!(c.in_feasible_set(x), "left F at t = {time}");
+            checked += 1;
         }
     }
+    assert!(checked > 100, "{checked} samples checked");
 }
 
 #[test]

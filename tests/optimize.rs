@@ -55,7 +55,7 @@ fn random_realizable_targets_are_solved_by_16_starts() {
     let mut failures = Vec::new();
     for t in random_targets() {
         let r = design(&t, 16, 1);
-        let solved = r.max_eigenvalue_error <= 1e-8 && r.violation <= 1e-9;
+        let solved = r.max_error <= 1e-8 && r.violation <= 1e-9;
         // The verdict follows the certificate exactly.
         assert_eq!(
             r.verdict == Verdict::Realizable,
@@ -71,7 +71,7 @@ fn random_realizable_targets_are_solved_by_16_starts() {
                     t.display_name(),
                     t.n,
                     t.model.dim,
-                    r.max_eigenvalue_error
+                    r.max_error
                 ),
             ));
         }
@@ -87,7 +87,7 @@ fn random_realizable_targets_are_solved_by_16_starts() {
 fn the_hexagon_spectrum_is_recovered() {
     let t = Target::load(target("hex.json").as_ref()).unwrap();
     let r = design(&t, 16, 7);
-    assert!(r.max_eigenvalue_error <= 1e-8, "{}", r.max_eigenvalue_error);
+    assert!(r.max_error <= 1e-8, "{}", r.max_error);
     assert!(r.successes >= 1);
     let want = TargetSpectrum::of(&t).eigenvalues.unwrap();
     for (a, b) in r.eigenvalues.iter().zip(&want) {
@@ -161,7 +161,8 @@ fn exported_formations_meet_spacing_and_workspace() {
             "verdict",
             "formation",
             "eigenvalues",
-            "max_eigenvalue_error",
+            "max_error",
+            "error_measure",
             "min_distance",
             "starts",
             "successes",
@@ -258,10 +259,27 @@ fn optimize_bad_input_exits_2() {
             "spacing": 1.0, "workspace": {"min": [0, 0], "max": [1, 1]}}"#,
     )
     .unwrap();
-    assert_bad_input(
-        &run(&["optimize", &crowded.to_string_lossy()]),
-        "crowded.json",
-        "infeasible constraints",
+    // Robots that cannot all fit: a target that cannot be met, reported with exit 0.
+    let out = run(&["optimize", &crowded.to_string_lossy(), "--json"]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    assert_eq!(v["verdict"], "unrealizable");
+    assert!(
+        v["unrealizable_because"]
+            .to_string()
+            .contains("infeasible constraints")
+    );
+    let out = run(&["optimize", &crowded.to_string_lossy()]);
+    assert_eq!(out.status.code(), Some(0));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("verdict: unrealizable") && text.contains("nothing to search"),
+        "{text}"
     );
     let hex = target("hex.json");
     assert_bad_input(

@@ -44,13 +44,22 @@ fn bare_command_on(file: &std::path::Path) {
         );
         let v = json(&out);
         for key in ["check", "design", "flow", "direct", "comparison"] {
-            assert!(v.get(key).is_some(), "{name}: no `{key}` in the JSON");
+            assert!(
+                v.get(key).is_some_and(|s| !s.is_null()),
+                "{name}: no `{key}` in the JSON"
+            );
         }
+        let stages = v["stages"].as_array().unwrap();
+        assert_eq!(stages.len(), 5, "{name}");
+        assert!(
+            stages.iter().all(|s| s["status"] == "ran"),
+            "{name}: {stages:?}"
+        );
         // The stages keep the shapes of their subcommands' JSON.
         for key in ["verdict", "checks", "moments"] {
             assert!(v["check"].get(key).is_some(), "{name}: check.{key}");
         }
-        for key in ["formation", "eigenvalues", "max_eigenvalue_error", "runs"] {
+        for key in ["formation", "eigenvalues", "max_error", "runs"] {
             assert!(v["design"].get(key).is_some(), "{name}: design.{key}");
         }
         for key in [
@@ -242,8 +251,9 @@ fn sweep_rows_match_the_bare_command_and_summarise() {
 
 #[test]
 fn an_infeasible_design_is_reported_not_a_panic() {
-    // Ten robots 0.5 apart do not fit in the unit square; the designer's best effort
-    // violates the constraints and design-then-go must still run.
+    // Ten robots 0.5 apart do not fit in the unit square, though no condition of the check
+    // proves it; the designer's best effort violates the constraints and design-then-go
+    // must still run.
     let dir = tempfile::tempdir().unwrap();
     let t = dir.path().join("pack10.json");
     std::fs::write(
@@ -266,6 +276,7 @@ fn an_infeasible_design_is_reported_not_a_panic() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v = json(&out);
+    assert_eq!(v["check"]["verdict"], "unknown");
     assert_eq!(v["comparison"]["requested_met"], false);
     assert_eq!(v["direct"]["alignment"]["fits_workspace"], false);
     assert!(
@@ -276,15 +287,87 @@ fn an_infeasible_design_is_reported_not_a_panic() {
 }
 
 #[test]
+fn an_unrealizable_target_stops_after_the_check_and_says_why() {
+    // Twenty robots 0.5 apart cannot fit in the unit square, and the check proves it:
+    // the pipeline reports every stage, stops after the check, exits 0 and says why.
+    let dir = tempfile::tempdir().unwrap();
+    let t = dir.path().join("pack20.json");
+    std::fs::write(
+        &t,
+        r#"{"dim": 2, "c": 1, "metric": "l2", "moments": [0, 1.5, 1.0], "n": 20,
+            "spacing": 0.5, "workspace": {"min": [0, 0], "max": [1, 1]}}"#,
+    )
+    .unwrap();
+    let t = t.to_str().unwrap();
+    let out = run(&[t, "--no-safety", "--horizon", "20", "--json"]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    assert_eq!(v["check"]["verdict"], "unrealizable");
+    for key in ["design", "flow", "direct", "comparison"] {
+        assert!(v[key].is_null(), "{key} should not have run: {}", v[key]);
+    }
+    let stages = v["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), 5);
+    assert_eq!(stages[0]["status"], "ran");
+    for s in &stages[1..] {
+        assert_eq!(s["status"], "skipped");
+        let why = s["reason"].as_str().unwrap();
+        assert!(
+            why.contains("unrealizable") && why.contains("spacing fits in workspace"),
+            "{why}"
+        );
+    }
+    // The table says the same, and the report files are still written.
+    let dir_out = dir.path().join("out");
+    let out = run(&[t, "--no-safety", "--out", dir_out.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(0));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("check:  unrealizable"), "{text}");
+    assert!(text.contains("design: SKIPPED: the check proves"), "{text}");
+    assert!(dir_out.join("report.json").is_file() && dir_out.join("comparison.md").is_file());
+}
+
+#[test]
+fn the_hexagon_with_an_impossible_spacing_stops_after_the_check() {
+    // Issue 9: the hexagon's eigenvalues with spacing 1.5 are unrealizable; the bare
+    // command used to run the flow anyway and die with a non-finite error, exit 1.
+    let dir = tempfile::tempdir().unwrap();
+    let t = dir.path().join("hex-spaced.json");
+    std::fs::write(
+        &t,
+        r#"{"dim": 2, "c": 1, "metric": "l2", "spacing": 1.5, "eigenvalues":
+            [-0.5172524, -0.4771212, -0.4094749, -0.4094749, 0.0556347, 0.0556347, 1.7020238]}"#,
+    )
+    .unwrap();
+    let out = run(&[t.to_str().unwrap(), "--json"]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    assert_eq!(v["check"]["verdict"], "unrealizable");
+    assert!(v["flow"].is_null() && v["direct"].is_null());
+}
+
+#[test]
 fn pipeline_library_reports_the_flow_moments_and_designed_target() {
     let t = Target::load(target("hex-moments4.json").as_ref()).unwrap();
     let settings = PipelineSettings::for_target(&t).with_horizon(50.0).unwrap();
     let run = pipeline::run(&t, None, &settings).unwrap();
-    assert_eq!(run.report.flow.moments_matched, 4);
-    assert_eq!(run.report.comparison.flow_moments, 4);
-    assert!(run.report.comparison.safety_radius.is_none());
-    assert_eq!(run.flow.states.len(), run.flow.times.len());
-    assert_eq!(run.direct.states.len(), run.direct.times.len());
+    assert_eq!(run.report.flow.as_ref().unwrap().moments_matched, 4);
+    let c = run.report.comparison.as_ref().unwrap();
+    assert_eq!(c.flow_moments, 4);
+    assert!(c.safety_radius.is_none());
+    let (flow, direct) = (run.flow.unwrap(), run.direct.unwrap());
+    assert_eq!(flow.states.len(), flow.times.len());
+    assert_eq!(direct.states.len(), direct.times.len());
 }
 
 #[test]

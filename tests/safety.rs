@@ -15,8 +15,10 @@ fn min_along(states: &[Vec<f64>], d: usize) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// Runs the pipeline for `seeds` with the filter on and checks every recorded state of
-/// both motions. Returns the number of QPs solved, to show the filter acted.
+/// Runs the pipeline for `seeds` with the filter on and checks both motions: every stage
+/// ran, no QP failed, and no pair came closer than the radius anywhere along either path
+/// (the reports measure every straight segment between accepted steps, so they are at
+/// most the sampled minimum). Returns the number of QPs solved, to show the filter acted.
 fn check_seeds(file: &str, radius: Option<f64>, seeds: std::ops::RangeInclusive<u64>) -> u64 {
     let t = Target::load(target(file).as_ref()).unwrap();
     let mut settings = PipelineSettings::for_target(&t);
@@ -36,23 +38,25 @@ fn check_seeds(file: &str, radius: Option<f64>, seeds: std::ops::RangeInclusive<
                     for &seed in chunk {
                         let run =
                             pipeline::run(t, None, &settings.clone().with_seed(seed)).unwrap();
+                        let stages = &run.report.stages;
+                        assert!(
+                            run.report.first_incomplete().is_none(),
+                            "{file} seed {seed}: {stages:?}"
+                        );
+                        let (flow, direct) = (run.flow.unwrap(), run.direct.unwrap());
                         for (name, states, report) in [
-                            (
-                                "flow",
-                                &run.flow.states,
-                                run.report.flow.motion.safety.as_ref(),
-                            ),
+                            ("flow", &flow.states, flow.report.motion.safety.as_ref()),
                             (
                                 "direct",
-                                &run.direct.states,
-                                run.report.direct.motion.safety.as_ref(),
+                                &direct.states,
+                                direct.report.motion.safety.as_ref(),
                             ),
                         ] {
-                            let gap = min_along(states, d);
-                            assert!(gap >= r, "{file} seed {seed} {name}: {gap} < {r}");
                             let report = report.expect("the filter reports");
                             assert!(report.failure.is_none(), "{:?}", report.failure);
-                            assert!((report.min_euclidean_distance - gap).abs() < 1e-12);
+                            let along = report.min_euclidean_distance;
+                            assert!(along >= r, "{file} seed {seed} {name}: {along} < {r}");
+                            assert!(along <= min_along(states, d) + 1e-12);
                             solves += report.qp_solves;
                         }
                     }
@@ -80,6 +84,26 @@ fn spaced_targets_keep_the_default_radius() {
     check_seeds("line5-l1.json", None, 1..=4);
 }
 
+/// Issue 9: with the filter on, runs died with "non-finite values at t = 2000" (28 of
+/// 200 grid9 seeds, seed 6 among them; the hexagon at radius 0.9). The cause: a start the
+/// contraction could not bring into F ran without the barrier, and its final cost was then
+/// evaluated with the barrier. Now the contraction runs through the filter, and the final
+/// cost is the one descended.
+#[test]
+fn stress_no_run_fails_with_the_filter_on() {
+    check_seeds("grid9-spaced.json", None, 1..=40);
+    check_seeds("hex.json", Some(0.9), 1..=24);
+}
+
+/// The 1000-seed version of the stress test, for stress runs
+/// (`cargo test --release --test safety -- --ignored`); its result is in docs/safety.md.
+#[test]
+#[ignore]
+fn stress_1000_seeds() {
+    check_seeds("grid9-spaced.json", None, 1..=1000);
+    check_seeds("hex.json", Some(0.9), 1..=1000);
+}
+
 #[test]
 fn without_the_filter_the_same_runs_come_closer() {
     // The control for the test above: unfiltered, some hexagon run comes closer than 0.3.
@@ -88,7 +112,14 @@ fn without_the_filter_the_same_runs_come_closer() {
     let closest = (1..=4)
         .map(|seed| {
             let run = pipeline::run(&t, None, &settings.clone().with_seed(seed)).unwrap();
-            min_along(&run.flow.states, 2).min(min_along(&run.direct.states, 2))
+            let r = &run.report;
+            r.flow
+                .as_ref()
+                .unwrap()
+                .motion
+                .path
+                .min_distance
+                .min(r.direct.as_ref().unwrap().motion.path.min_distance)
         })
         .fold(f64::INFINITY, f64::min);
     assert!(closest < 0.3, "{closest}");
@@ -164,11 +195,13 @@ fn a_failed_qp_stops_the_robots_and_says_so() {
         .unwrap();
     let run = pipeline::run(&t, None, &settings).unwrap();
     let mut stopped = 0;
+    let (flow, direct) = (run.flow.as_ref().unwrap(), run.direct.as_ref().unwrap());
     for (states, motion) in [
-        (&run.flow.states, &run.report.flow.motion),
-        (&run.direct.states, &run.report.direct.motion),
+        (&flow.states, &flow.report.motion),
+        (&direct.states, &direct.report.motion),
     ] {
         assert!(min_along(states, 2) >= 0.3);
+        assert!(motion.safety.as_ref().unwrap().min_euclidean_distance >= 0.3);
         if let Some(failure) = &motion.safety.as_ref().unwrap().failure {
             stopped += 1;
             assert!(failure.contains("not solved"), "{failure}");
@@ -187,7 +220,7 @@ fn a_failed_qp_stops_the_robots_and_says_so() {
         }
     }
     assert!(stopped > 0, "no QP failed: the test would prove nothing");
-    let c = &run.report.comparison;
+    let c = run.report.comparison.as_ref().unwrap();
     assert!(c.flow.safety_failure.is_some() || c.direct.safety_failure.is_some());
     let text = c
         .rows()
