@@ -338,6 +338,8 @@ pub struct Flow {
 struct GradientField<'a> {
     controller: &'a Controller,
     cost: &'a dyn SpectralCost,
+    /// Whether `cost` carries the barrier, so that the flow must stay in `F`.
+    barred: bool,
     /// The last point evaluated, its cost and gradient norm: the step loop evaluates each
     /// accepted point last, so `done` finds them here.
     last: RefCell<(Vec<f64>, f64, f64)>,
@@ -398,6 +400,10 @@ impl VelocityField for GradientField<'_> {
                 Ending::Deadlock,
             )
         })
+    }
+
+    fn contains(&self, x: &[f64]) -> bool {
+        !self.barred || self.controller.in_feasible_set(x)
     }
 }
 
@@ -582,7 +588,8 @@ impl Controller {
         let t0 = start_report.flow_started_at;
         // A start that no contraction brings into F runs without the barrier, which would
         // be infinite along its whole path.
-        let cost: &dyn SpectralCost = if start_report.barrier_active || self.barrier.is_none() {
+        let barred = start_report.barrier_active && self.barrier.is_some();
+        let cost: &dyn SpectralCost = if barred || self.barrier.is_none() {
             self.cost.as_ref()
         } else {
             self.unbarred.as_ref()
@@ -590,6 +597,7 @@ impl Controller {
         let field = GradientField {
             controller: self,
             cost,
+            barred,
             last: RefCell::new((Vec::new(), f64::INFINITY, f64::INFINITY)),
         };
         let settings = &self.settings;

@@ -237,6 +237,21 @@ pub fn eigenvalue_uncertainty(eigenvalues: &[f64], tolerance: &[f64]) -> Vec<f64
         .collect()
 }
 
+/// A number for a condition's detail: fixed-point at the asked precision while that is
+/// readable, scientific beyond `10⁷` (a target may hold any finite number).
+struct Num(f64);
+
+impl std::fmt::Display for Num {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = f.precision().unwrap_or(6);
+        if self.0.is_finite() && self.0.abs() >= 1e7 {
+            write!(f, "{:.*e}", p, self.0)
+        } else {
+            write!(f, "{:.*}", p, self.0)
+        }
+    }
+}
+
 /// The outcome of the realizability check.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -446,14 +461,14 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
         let (at, margin, slack) = closest_to_failing(&candidates);
         let raw = nearest_without_tolerance(&candidates);
         let which = if at == raw {
-            format!("largest {:.6}", l[at].abs())
+            format!("largest {:.6}", Num(l[at].abs()))
         } else {
             format!(
                 "|λ_{}| = {:.6} once uncertainties count; the largest, |λ_{}| = {:.6}, is uncertain by ±{:.1e}",
                 at + 1,
-                l[at].abs(),
+                Num(l[at].abs()),
                 raw + 1,
-                l[raw].abs(),
+                Num(l[raw].abs()),
                 tolerance[raw]
             )
         };
@@ -462,7 +477,8 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
             margin,
             slack,
             format!(
-                "λ_max = {lmax:.6} must be simple and exceed every other |λ_i| ({which}), since A² > 0"
+                "λ_max = {:.6} must be simple and exceed every other |λ_i| ({which}), since A² > 0",
+                Num(lmax)
             ),
         ));
     }
@@ -471,13 +487,13 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
         .collect();
     let (at, margin, slack) = closest_to_failing(&candidates);
     let which = if at == 0 {
-        format!("λ_min = {:.6} > −1", l[0])
+        format!("λ_min = {:.6} > −1", Num(l[0]))
     } else {
         format!(
             "λ_{} = {:.6} > −1 once uncertainties count; λ_min = {:.6} is uncertain by ±{:.1e}",
             at + 1,
-            l[at],
-            l[0],
+            Num(l[at]),
+            Num(l[0]),
             tolerance[0]
         )
     };
@@ -491,7 +507,11 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
         "entries below 1: λ_max",
         (n - 1) as f64 - lmax - num,
         tolerance[n - 1],
-        format!("0 < a_ij < 1 gives λ_max = {lmax:.6} < n − 1 = {}", n - 1),
+        format!(
+            "0 < a_ij < 1 gives λ_max = {:.6} < n − 1 = {}",
+            Num(lmax),
+            n - 1
+        ),
     ));
 }
 
@@ -539,7 +559,7 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
             tol[1],
             format!(
                 "m_2 = (2/n)Σ_{{i<j}} a_ij² = {:.6} < n − 1 = {}",
-                m[1],
+                Num(m[1]),
                 n - 1
             ),
         ));
@@ -561,12 +581,12 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
         let detail = if n == 2 {
             format!(
                 "n = 2: even moments > 0, odd moments = 0 (tightest m_{k} = {:.6})",
-                m[k - 1]
+                Num(m[k - 1])
             )
         } else {
             format!(
                 "A has positive entries, so every m_k > 0 for k ≥ 2 (smallest m_{k} = {:.6})",
-                m[k - 1]
+                Num(m[k - 1])
             )
         };
         checks.push(Condition::new(
@@ -654,7 +674,7 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
             let t = lmax_tolerance + NUMERICAL * (1.0 + b);
             worst = (
                 margin,
-                format!("λ_max = {lmax:.6} vs (n−1)·{q:.4} = {b:.6}"),
+                format!("λ_max = {:.6} vs (n−1)·{q:.4} = {b:.6}", Num(lmax)),
                 t,
             );
         }
@@ -666,7 +686,7 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
             if (margin + t) / (1.0 + b) < (worst.0 + worst.2) / (1.0 + worst.0.abs()) {
                 worst = (
                     margin,
-                    format!("m_{k} = {:.6} vs bound {b:.6}", m[k - 1]),
+                    format!("m_{k} = {:.6} vs bound {:.6}", Num(m[k - 1]), Num(b)),
                     t,
                 );
             }

@@ -312,6 +312,7 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     if let Some(s) = args.moments {
         settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
     }
+    let settings_horizon = settings.horizon();
     let controller = Controller::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
     let start = match &args.from {
         Some(p) => {
@@ -322,7 +323,11 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         None => random_start(target.n, target.model.dim, args.seed),
     };
     prepare_output(args.out.as_deref())?;
-    let flow = controller.flow(&start).map_err(|e| bad(path, e))?;
+    let bar = FlowProgress::new(settings_horizon, out.json);
+    let flow = controller
+        .flow_with_progress(&start, &|t| bar.at(t))
+        .map_err(|e| bad(path, e))?;
+    bar.finish();
     if let Some(dir) = &args.out {
         write_output(dir, &export::flow_files(&target, &flow, ""))?;
     }
@@ -446,7 +451,10 @@ fn run_pipeline(
         None => None,
     };
     prepare_output(run.out.as_deref())?;
-    let result = pipeline::run(&target, start.as_ref(), &settings).map_err(|e| {
+    let bar = FlowProgress::new(settings.horizon(), out.json);
+    let result = pipeline::run_with_progress(&target, start.as_ref(), &settings, &|t| bar.at(t));
+    bar.finish();
+    let result = result.map_err(|e| {
         // A start the controller refuses is the start file's fault.
         let file = match (&e, &run.from) {
             (PipelineError::Flow(FlowError::StartShape { .. }), Some(p))
@@ -476,6 +484,62 @@ fn run_pipeline(
         ));
     }
     Ok(())
+}
+
+/// A progress bar for a flow on stderr: simulated time against the horizon. It appears
+/// only once the flow has run for a second, and never under `--json` or when stderr is
+/// not a terminal, so quick runs and pipes stay clean.
+struct FlowProgress {
+    bar: indicatif::ProgressBar,
+    horizon: f64,
+    clock: std::time::Instant,
+    allowed: bool,
+    shown: std::cell::Cell<bool>,
+}
+
+impl FlowProgress {
+    fn new(horizon: f64, json: bool) -> FlowProgress {
+        use std::io::IsTerminal;
+        let bar = indicatif::ProgressBar::with_draw_target(
+            Some(1000),
+            indicatif::ProgressDrawTarget::hidden(),
+        )
+        .with_style(
+            indicatif::ProgressStyle::with_template(
+                "flow {bar:40} t = {msg} of {prefix}, {elapsed} elapsed",
+            )
+            .expect("a valid template"),
+        )
+        .with_prefix(format!("{horizon}"));
+        FlowProgress {
+            bar,
+            horizon,
+            clock: std::time::Instant::now(),
+            allowed: !json && std::io::stderr().is_terminal(),
+            shown: std::cell::Cell::new(false),
+        }
+    }
+
+    /// The flow reached controller time `t` (the start of the flow may be after 0).
+    fn at(&self, t: f64) {
+        if !self.allowed {
+            return;
+        }
+        if !self.shown.get() && self.clock.elapsed().as_secs_f64() > 1.0 {
+            self.bar
+                .set_draw_target(indicatif::ProgressDrawTarget::stderr());
+            self.shown.set(true);
+        }
+        if self.shown.get() {
+            self.bar
+                .set_position((1000.0 * (t / self.horizon).clamp(0.0, 1.0)) as u64);
+            self.bar.set_message(format!("{t:.3}"));
+        }
+    }
+
+    fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
 }
 
 /// `A..B` (both ends included) or a single seed.
@@ -566,7 +630,10 @@ fn run_sweep(
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => return usage_error(e),
+    };
     let result = match (&cli.command, &cli.target) {
         (Some(Command::Check { target }), _) => run_check(target, cli.output),
         (Some(Command::Flow { target, args }), _) => run_flow(target, args, cli.output),
@@ -603,6 +670,35 @@ fn main() -> ExitCode {
             }
         }
     }
+}
+
+/// Help and version go to stdout with exit 0; a command line clap cannot parse is bad
+/// input: one line on stderr, exit 2.
+fn usage_error(e: clap::Error) -> ExitCode {
+    use clap::error::ErrorKind;
+    if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) {
+        let _ = e.print();
+        return ExitCode::SUCCESS;
+    }
+    if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+        let _ = e.print();
+        return ExitCode::from(2);
+    }
+    // clap's first paragraph, on one line: what is wrong, with the argument it names.
+    let text = e.render().to_string();
+    let first: Vec<&str> = text
+        .lines()
+        .take_while(|l| !l.trim().is_empty())
+        .map(str::trim)
+        .collect();
+    let first = first.join(" ");
+    let first = if first.starts_with("error:") {
+        first
+    } else {
+        format!("error: invalid command line: {first}")
+    };
+    eprintln!("{first} (see spectral-design --help)");
+    ExitCode::from(2)
 }
 
 /// The error and its causes on one line.

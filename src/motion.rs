@@ -85,6 +85,13 @@ pub trait VelocityField {
     /// motion, with its reason and how it ended.
     fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, Ending)>;
 
+    /// Whether `x` lies in the controller's domain, for the samples the motion records
+    /// inside a step (the end of each step is checked through [`Self::velocity`]): a
+    /// cheaper test than a velocity where the controller has one. Everywhere by default.
+    fn contains(&self, _x: &[f64]) -> bool {
+        true
+    }
+
     /// A region the motion ends on entering, located on the dense output between two
     /// accepted steps to a relative `1e-6` of the step (used to stop a contraction exactly
     /// where it enters the barrier's set). `false` everywhere by default.
@@ -506,8 +513,10 @@ struct ClosedLoop<'a> {
     jacobians: Cell<u64>,
     qp_solves: Cell<u64>,
     passed: Cell<u64>,
-    /// The first safety-QP failure: its message.
+    /// The first safety-QP failure at a state the robots reached: its message.
     failure: RefCell<Option<String>>,
+    /// The last safety-QP failure at a trial point of a step.
+    trial_failure: RefCell<Option<String>>,
     /// The Jacobian at the last point asked for, reused for every column diffsol requests
     /// there.
     jacobian: RefCell<(Vec<f64>, DMatrix<f64>)>,
@@ -517,9 +526,11 @@ struct ClosedLoop<'a> {
 
 impl ClosedLoop<'_> {
     /// The applied velocity at `x`, or `None` where no step may end: outside the
-    /// controller's domain, closer than the safety radius or outside the filter's
-    /// workspace. A failed safety QP stops the robots (zero velocity is always safe) and
-    /// is recorded.
+    /// controller's domain, closer than the safety radius, outside the filter's
+    /// workspace, or where the safety QP could not be solved. At a trial point of a step
+    /// that only makes the step shorter (the QP is always feasible at a safe formation,
+    /// but a trial point need not be one); [`Self::applied_at_state`] is for the states
+    /// the robots actually reach.
     fn applied(&self, x: &[f64]) -> Option<Vec<f64>> {
         self.evaluations.set(self.evaluations.get() + 1);
         if x.iter().any(|v| !v.is_finite()) {
@@ -547,10 +558,24 @@ impl ClosedLoop<'_> {
             }
             Err(SafetyError::Unsafe { .. } | SafetyError::OutsideWorkspace { .. }) => None,
             Err(e) => {
-                self.failure.borrow_mut().get_or_insert(e.to_string());
-                Some(vec![0.0; x.len()])
+                *self.trial_failure.borrow_mut() = Some(e.to_string());
+                None
             }
         }
+    }
+
+    /// The applied velocity at an accepted state. A safety QP that fails there stops the
+    /// robots (zero velocity is always safe), and the failure is recorded.
+    fn applied_at_state(&self, x: &[f64]) -> Option<Vec<f64>> {
+        self.trial_failure.borrow_mut().take();
+        let u = self.applied(x);
+        if u.is_none()
+            && let Some(e) = self.trial_failure.borrow_mut().take()
+        {
+            self.failure.borrow_mut().get_or_insert(e);
+            return Some(vec![0.0; x.len()]);
+        }
+        u
     }
 
     /// The Jacobian of the controller's velocity at `x` (the filter's projection left
@@ -663,6 +688,7 @@ pub fn integrate(
         qp_solves: Cell::new(0),
         passed: Cell::new(0),
         failure: RefCell::new(None),
+        trial_failure: RefCell::new(None),
         jacobian: RefCell::new((Vec::new(), DMatrix::zeros(0, 0))),
         refused: Cell::new(f64::NAN),
     };
@@ -842,6 +868,12 @@ impl<'a, 'b> Run<'a, 'b> {
         if path.iter().flatten().any(|v| !v.is_finite()) {
             return Some("non-finite");
         }
+        if path[..path.len() - 1]
+            .iter()
+            .any(|x| !self.loop_.field.contains(x))
+        {
+            return Some("outside the domain");
+        }
         if let Some(f) = self.loop_.safety {
             let mut from = &self.x;
             for to in path {
@@ -896,7 +928,7 @@ impl<'a, 'b> Run<'a, 'b> {
             return false;
         }
         // The first accepted point's velocity: the start must be a valid point.
-        if self.loop_.applied(&self.x).is_none() {
+        if self.loop_.applied_at_state(&self.x).is_none() {
             self.fail(
                 Ending::Blocked,
                 format!(
@@ -917,17 +949,17 @@ impl<'a, 'b> Run<'a, 'b> {
                 self.fail(Ending::StepLimit, why);
                 break;
             }
-            let saved = solver.state_clone();
-            let result = solver.step();
-            if self.loop_.failure.borrow().is_some() {
-                let e = self.loop_.failure.borrow().clone().unwrap_or_default();
+            if let Some(e) = self.loop_.failure.borrow().clone() {
                 let why = format!(
-                    "the safety filter failed after t = {:.6}: {e}; the robots stopped",
+                    "the safety filter failed at t = {:.6}: {e}; the robots stopped",
                     self.t
                 );
                 self.fail(Ending::SafetyStop, why);
                 break;
             }
+            let saved = solver.state_clone();
+            self.loop_.trial_failure.borrow_mut().take();
+            let result = solver.step();
             let reason = match result {
                 Ok(reason) => reason,
                 Err(e) => {
@@ -954,7 +986,7 @@ impl<'a, 'b> Run<'a, 'b> {
             let mut path: Vec<Vec<f64>> = inside.iter().map(|(_, x)| x.clone()).collect();
             path.push(x_new.clone());
             let applied = match self.refuse(&path) {
-                None => self.loop_.applied(&x_new),
+                None => self.loop_.applied_at_state(&x_new),
                 Some(_) => None,
             };
             let Some(applied) = applied.filter(|_| t_new > self.t) else {
@@ -963,6 +995,16 @@ impl<'a, 'b> Run<'a, 'b> {
                 retries += 1;
                 self.rejected += 1;
                 if retries > MAX_RETRIES {
+                    if let Some(e) = self.loop_.trial_failure.borrow().clone() {
+                        let why = format!(
+                            "the safety filter could not be solved near t = {:.6}: {e}; the \
+                             robots stopped",
+                            self.t
+                        );
+                        self.loop_.failure.borrow_mut().get_or_insert(e);
+                        self.fail(Ending::SafetyStop, why);
+                        break;
+                    }
                     let why = if t_new <= self.t {
                         format!(
                             "the steps fell below the resolution of the time axis at t = {:.6}",

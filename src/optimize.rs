@@ -211,6 +211,7 @@ pub struct FormationProblem<'a> {
     multipliers: Vec<f64>,
     mu: f64,
     evaluations: &'a Cell<u64>,
+    calls: Cell<u64>,
     budget: u64,
     best: &'a RefCell<(f64, Vec<f64>)>,
     cache: RefCell<Option<Evaluated>>,
@@ -223,15 +224,18 @@ impl FormationProblem<'_> {
     /// Value and gradient at `x`, computed once per point: argmin asks for the cost and
     /// the gradient separately, and both need the same eigendecomposition.
     fn value_and_gradient(&self, x: &[f64]) -> Result<(f64, Vec<f64>), argmin::core::Error> {
+        // argmin runs its line search without an iteration limit; near machine precision
+        // a More–Thuente search can cycle, so each L-BFGS run has an evaluation budget.
+        // Calls answered from the cache count too: a search that cycles on one point (as
+        // it does on an infinite cost) would otherwise never use the budget up.
+        self.calls.set(self.calls.get() + 1);
+        if self.evaluations.get() >= self.budget || self.calls.get() >= 4 * self.budget {
+            return Err(argmin::core::Error::msg("evaluation budget exhausted"));
+        }
         if let Some((cx, v, g)) = self.cache.borrow().as_ref()
             && cx.as_slice() == x
         {
             return Ok((*v, g.clone()));
-        }
-        // argmin runs its line search without an iteration limit; near machine precision
-        // a More–Thuente search can cycle, so each L-BFGS run has an evaluation budget.
-        if self.evaluations.get() >= self.budget {
-            return Err(argmin::core::Error::msg("evaluation budget exhausted"));
         }
         self.evaluations.set(self.evaluations.get() + 1);
         let e = evaluate(&self.model, x, self.cost);
@@ -247,6 +251,11 @@ impl FormationProblem<'_> {
                     }
                 }
             });
+        }
+        if !value.is_finite() || grad.iter().any(|g| !g.is_finite()) {
+            // A target beyond floating point (an eigenvalue of 1e308, say) has no
+            // meaningful descent direction: the run ends at its best point so far.
+            return Err(argmin::core::Error::msg("the cost is not finite"));
         }
         *self.cache.borrow_mut() = Some((x.to_vec(), value, grad.clone()));
         let mut best = self.best.borrow_mut();
@@ -540,6 +549,7 @@ impl<'a> Designer<'a> {
             multipliers: multipliers.to_vec(),
             mu,
             evaluations: &evaluations,
+            calls: Cell::new(0),
             budget: 4 * self.settings.max_iters,
             best: &best_seen,
             cache: RefCell::new(None),

@@ -161,6 +161,11 @@ impl PipelineSettings {
     pub fn seed(&self) -> u64 {
         self.seed
     }
+
+    /// The horizon of both motions.
+    pub fn horizon(&self) -> f64 {
+        self.horizon
+    }
 }
 
 /// One motion summarised for the comparison.
@@ -196,6 +201,8 @@ pub struct MethodSummary {
     pub gradient_evaluations: u64,
     /// A safety-filter failure that stopped the robots, if any.
     pub safety_failure: Option<String>,
+    /// The farthest any robot was outside the workspace along the path (0 without one).
+    pub max_workspace_violation: f64,
 }
 
 impl MethodSummary {
@@ -215,6 +222,7 @@ impl MethodSummary {
             compute_time_s,
             gradient_evaluations: evaluations,
             safety_failure: m.safety.as_ref().and_then(|r| r.failure.clone()),
+            max_workspace_violation: m.path.max_workspace_violation,
         }
     }
 }
@@ -230,6 +238,9 @@ pub struct Comparison {
     pub flow_moments: usize,
     /// The safety radius, when the filter was on.
     pub safety_radius: Option<f64>,
+    /// Whether the target has a workspace (the comparison then reports how far the
+    /// robots strayed outside it).
+    pub has_workspace: bool,
     /// The gradient flow.
     pub flow: MethodSummary,
     /// Design, then drive straight to the formation.
@@ -448,6 +459,17 @@ pub fn run(
     start: Option<&Formation>,
     settings: &PipelineSettings,
 ) -> Result<PipelineRun, PipelineError> {
+    run_with_progress(target, start, settings, &|_| {})
+}
+
+/// [`run`], calling `progress` with the flow's controller time after every accepted step
+/// (for a progress bar).
+pub fn run_with_progress(
+    target: &Target,
+    start: Option<&Formation>,
+    settings: &PipelineSettings,
+    progress: &dyn Fn(f64),
+) -> Result<PipelineRun, PipelineError> {
     let spectrum = TargetSpectrum::of(target);
     let s = settings.moments.unwrap_or(target.flow_moments());
     if s > target.n {
@@ -543,7 +565,7 @@ pub fn run(
             Some(f) => c.with_safety(f.clone()),
             None => Ok(c),
         })
-        .and_then(|c| c.flow(&start));
+        .and_then(|c| c.flow_with_progress(&start, progress));
     match &flow {
         Ok(_) => stages.push(StageStatus::ran("flow", None)),
         Err(e) => stages.push(StageStatus::failed("flow", &e.to_string())),
@@ -649,6 +671,36 @@ fn compare(
             }
         ));
     }
+    if let Some(w) = &target.constraints.workspace {
+        let tolerance = crate::safety::WORKSPACE_TOLERANCE * (1.0 + w.scale());
+        for (name, m) in [("flow", &flow.motion), ("design-then-go", &direct.motion)] {
+            let out = m.path.max_workspace_violation;
+            if out > tolerance {
+                notes.push(format!(
+                    "the {name} takes robots outside the workspace, by up to {out:.3e} ({} at \
+                     the end){}",
+                    format_quantity(m.path.final_workspace_violation),
+                    if settings.safety.is_some() {
+                        ""
+                    } else {
+                        "; the safety filter (--safety-radius R) keeps them inside"
+                    }
+                ));
+            }
+        }
+    }
+    if spacing > 0.0 && direct.motion.path.min_distance < spacing - 1e-9 {
+        notes.push(format!(
+            "design-then-go's straight paths bring two robots {:.4} apart, closer than the \
+             spacing {spacing}{}",
+            direct.motion.path.min_distance,
+            if settings.safety.is_some() {
+                ""
+            } else {
+                "; the safety filter was off"
+            }
+        ));
+    }
     if let Some(f) = &settings.safety {
         let designed_gap =
             crate::safety::min_euclidean_distance(&design.formation.concat(), target.model.dim).0;
@@ -681,6 +733,7 @@ fn compare(
         requested_met,
         flow_moments: s,
         safety_radius: settings.safety.as_ref().map(|f| f.radius),
+        has_workspace: target.constraints.workspace.is_some(),
         flow: flow_summary,
         direct: direct_summary,
         notes,
@@ -717,7 +770,7 @@ impl Comparison {
         let (f, d) = (&self.flow, &self.direct);
         let both =
             |what: &str, g: &dyn Fn(&MethodSummary) -> String| (what.to_string(), g(f), g(d));
-        vec![
+        let mut rows = vec![
             both("max eigenvalue error", &|m| {
                 format_quantity(m.max_eigenvalue_error)
             }),
@@ -732,6 +785,13 @@ impl Comparison {
                 format_quantity(m.total_path_length)
             }),
             both("max path length", &|m| format_quantity(m.max_path_length)),
+        ];
+        if self.has_workspace {
+            rows.push(both("max distance outside workspace", &|m| {
+                format_quantity(m.max_workspace_violation)
+            }));
+        }
+        rows.extend([
             both("time to converge (controller)", &|m| {
                 format_quantity(m.settling_time)
             }),
@@ -743,7 +803,8 @@ impl Comparison {
             both("gradient evaluations", &|m| {
                 m.gradient_evaluations.to_string()
             }),
-        ]
+        ]);
+        rows
     }
 }
 

@@ -138,10 +138,39 @@ pub fn flow_table(
             "not converged"
         }
     );
+    if target.constraints.workspace.is_some() {
+        let (most, last) = (
+            r.motion.path.max_workspace_violation,
+            r.motion.path.final_workspace_violation,
+        );
+        if most > 1e-9 {
+            let _ = writeln!(
+                s,
+                "WORKSPACE LEFT: robots went up to {most:.4} outside the workspace ({last:.4} at \
+                 the end); the pipeline's safety filter keeps them inside"
+            );
+        } else {
+            let _ = writeln!(s, "workspace: every robot stayed inside along the whole path");
+        }
+    }
+    let method = match r.motion.switched_to_explicit_at {
+        Some(t) => format!(
+            "{}: BDF, then Dopri5 from t = {t:.4} (BDF stalled where the velocity field is not \
+             smooth)",
+            r.motion.integrator.name()
+        ),
+        None => r.motion.integrator.name().to_string(),
+    };
     let _ = writeln!(
         s,
-        "compute: {:.3} s, {} steps, {} right-hand-side evaluations",
-        r.time_s, r.motion.steps, r.motion.rhs_evaluations
+        "compute: {:.3} s with {method}, {} steps ({} rejected), {} right-hand-side evaluations \
+         ({} Jacobians); {} trajectory samples",
+        r.time_s,
+        r.motion.steps,
+        r.motion.rejected_steps,
+        r.motion.rhs_evaluations,
+        r.motion.jacobians,
+        r.motion.samples
     );
     s
 }
@@ -209,6 +238,7 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
         "target: {} (n = {}), seed {}",
         r.target, r.check.n, r.seed
     );
+    let mut previous_reason: Option<&str> = None;
     for stage in &r.stages {
         let line = match (stage.stage.as_str(), stage.status) {
             ("check", StageOutcome::Ran) => r.check.verdict.name().to_string(),
@@ -250,11 +280,17 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
                 })
                 .unwrap_or_default(),
             ("comparison", StageOutcome::Ran) => continue,
-            (_, status) => format!(
-                "{}: {}",
-                status.name().to_uppercase(),
-                stage.reason.as_deref().unwrap_or("")
-            ),
+            (_, status) => {
+                // A reason shared with the stage before is said once.
+                let reason = stage.reason.as_deref().unwrap_or("");
+                let repeated = previous_reason == Some(reason);
+                previous_reason = Some(reason);
+                if repeated {
+                    format!("{} (as above)", status.name().to_uppercase())
+                } else {
+                    format!("{}: {reason}", status.name().to_uppercase())
+                }
+            }
         };
         let _ = writeln!(s, "{:<7} {line}", format!("{}:", stage.stage));
     }

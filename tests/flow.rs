@@ -5,6 +5,7 @@ mod common;
 
 use common::*;
 use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
+use spectral_design::motion::Integrator;
 use spectral_design::design::TargetSpectrum;
 use spectral_design::{Formation, Target};
 
@@ -109,6 +110,122 @@ fn cost_never_increases_along_the_flow() {
             );
         }
         assert!(values.last().unwrap() < &values[0]);
+    }
+}
+
+#[test]
+fn bdf_and_dopri5_reach_the_same_hexagon_state() {
+    // The stiff integrator must not change where the paper's flow goes: on the hexagon
+    // both methods end at the same spectrum (the eigenvalue error within 1e-3, the
+    // formation within 1e-2), and BDF needs far fewer evaluations.
+    let (t, ts) = hex();
+    for (s, seed) in [(4, 1), (4, 2), (7, 3)] {
+        let run = |integrator| {
+            let settings = FlowSettings::default()
+                .with_moments(s)
+                .unwrap()
+                .with_integrator(integrator);
+            Controller::new(&t, &ts, settings)
+                .unwrap()
+                .flow(&random_start(7, 2, seed))
+                .unwrap()
+                .report
+        };
+        let (bdf, explicit) = (run(Integrator::Bdf), run(Integrator::Dopri5));
+        let (a, b) = (
+            bdf.motion.outcome.max_eigenvalue_error.unwrap(),
+            explicit.motion.outcome.max_eigenvalue_error.unwrap(),
+        );
+        assert!((a - b).abs() < 1e-3, "s = {s}, seed {seed}: {a} vs {b}");
+        let apart = bdf
+            .final_formation
+            .concat()
+            .iter()
+            .zip(explicit.final_formation.concat())
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f64::max);
+        assert!(apart < 1e-2, "s = {s}, seed {seed}: formations {apart} apart");
+        assert!(
+            bdf.motion.rhs_evaluations * 10 < explicit.motion.rhs_evaluations,
+            "s = {s}: {} vs {}",
+            bdf.motion.rhs_evaluations,
+            explicit.motion.rhs_evaluations
+        );
+    }
+}
+
+#[test]
+fn the_trajectory_is_bounded_by_the_sample_count() {
+    let (t, ts) = hex();
+    for samples in [1, 10, 500] {
+        let settings = FlowSettings::default()
+            .with_moments(7)
+            .unwrap()
+            .with_horizon(300.0)
+            .unwrap()
+            .with_samples(samples)
+            .unwrap()
+            .with_integrator(Integrator::Dopri5);
+        let flow = Controller::new(&t, &ts, settings)
+            .unwrap()
+            .flow(&random_start(7, 2, 1))
+            .unwrap();
+        // Dopri5 takes hundreds of thousands of steps here; the trajectory keeps the
+        // start, at most `samples` samples, and the end.
+        assert!(flow.report.motion.steps > 10_000);
+        assert!(flow.times.len() <= samples + 2, "{} > {samples} + 2", flow.times.len());
+        assert_eq!(flow.times.len(), flow.states.len());
+        assert_eq!(flow.report.motion.samples, flow.times.len());
+        assert!(flow.times.windows(2).all(|w| w[0] < w[1]));
+    }
+}
+
+#[test]
+fn a_flow_that_hits_a_limit_says_so_in_plain_words() {
+    let (t, ts) = hex();
+    let settings = FlowSettings::default().with_max_steps(20).unwrap();
+    let flow = Controller::new(&t, &ts, settings)
+        .unwrap()
+        .flow(&random_start(7, 2, 1))
+        .unwrap();
+    let m = &flow.report.motion;
+    assert_eq!(m.ended_by, spectral_design::motion::Ending::StepLimit);
+    assert!(
+        m.stop_reason.starts_with("the step limit (20 steps) was reached at t = "),
+        "{}",
+        m.stop_reason
+    );
+    assert!(!m.stop_reason.contains("Need more"), "raw solver text: {}", m.stop_reason);
+    assert!(m.t_final < 2000.0);
+    // The table says it too.
+    let out = run(&["flow", &target("rgg10.json"), "--moments", "10", "--horizon", "1"]);
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("stopped at t = "), "{text}");
+    assert!(!text.contains("Error") && !text.contains("OdeSolverError"), "{text}");
+}
+
+#[test]
+fn accepted_states_stay_in_the_barriers_set() {
+    // Every recorded state of the barrier flow lies in F, for both metrics, several
+    // seeds and both integrators (the implicit one's Newton iterates do step outside F,
+    // where the velocity is NaN: those steps are retried shorter, never accepted).
+    let (t, ts) = hex();
+    for integrator in [Integrator::Bdf, Integrator::Dopri5] {
+        for seed in 1..=3 {
+            let settings = FlowSettings::default()
+                .with_moments(7)
+                .unwrap()
+                .with_horizon(100.0)
+                .unwrap()
+                .with_integrator(integrator);
+            let c = Controller::new(&t, &ts, settings).unwrap();
+            let flow = c.flow(&random_start(7, 2, seed)).unwrap();
+            assert!(flow.report.start.barrier_active);
+            for (time, x) in flow.times.iter().zip(&flow.states) {
+                assert!(c.in_feasible_set(x), "{integrator:?} seed {seed}: left F at {time}");
+            }
+        }
     }
 }
 

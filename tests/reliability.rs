@@ -1,0 +1,197 @@
+//! Issue 9's regressions, one test each: numbers read as written, verdicts instead of
+//! errors for targets that cannot be met, honest labels, collisions measured on the whole
+//! path, the workspace kept or reported, and the limit on the number of robots.
+
+mod common;
+
+use common::*;
+use spectral_design::design::{Verdict, check};
+use spectral_design::motion::{Ending, Integration, Velocity, VelocityField, integrate};
+use spectral_design::{Metric, NetworkModel, Target};
+
+fn write(dir: &tempfile::TempDir, name: &str, text: &str) -> String {
+    let p = dir.path().join(name);
+    std::fs::write(&p, text).unwrap();
+    p.to_string_lossy().into_owned()
+}
+
+#[test]
+fn decimals_are_read_from_the_text_as_written() {
+    // 0.500000 parses to 0.5, which prints as "0.5": the precision must come from the
+    // text. Written to six decimals these moments are known to ±1e-6, and their Hankel
+    // matrix [[1, 0, 0.5], [0, 0.5, 0], [0.5, 0, 0.1]] has a negative eigenvalue.
+    let t = Target::from_json(
+        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7,
+            "moments": [0.000000, 0.500000, 0.000000, 0.100000]}"#,
+    )
+    .unwrap();
+    assert_eq!(t.precision.decimals, Some(6));
+    let r = check(&t);
+    assert_eq!(r.verdict, Verdict::Unrealizable, "{:#?}", r.checks);
+    assert!(
+        r.checks
+            .iter()
+            .any(|c| c.name == "Hankel moment matrix PSD" && !c.passed)
+    );
+    // The same numbers written to one decimal are known only to ±0.1, which covers a PSD
+    // Hankel matrix: the check cannot decide.
+    let loose = Target::from_json(
+        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 7, "moments": [0, 0.5, 0, 0.1]}"#,
+    )
+    .unwrap();
+    assert_eq!(loose.precision.decimals, Some(1));
+    assert_eq!(check(&loose).verdict, Verdict::Unknown);
+}
+
+#[test]
+fn exponents_and_integers_count_their_decimals() {
+    let cases = [
+        (r#"[-1, 1]"#, Some(0)),
+        (r#"[-0.25, 0.25]"#, Some(2)),
+        (r#"[-2.5e-1, 2.5e-1]"#, Some(2)),
+        (r#"[-25E-2, 0.25]"#, Some(2)),
+        (r#"[-0.5557399277918137, 0.5557399277918137]"#, None),
+    ];
+    for (values, decimals) in cases {
+        let t = Target::from_json(&format!(
+            r#"{{"dim": 1, "c": 1, "metric": "l2", "eigenvalues": {values}}}"#
+        ))
+        .unwrap();
+        assert_eq!(t.precision.decimals, decimals, "{values}");
+    }
+}
+
+#[test]
+fn a_tolerance_field_overrides_the_inference() {
+    let base = r#""dim": 2, "c": 1, "metric": "l2", "n": 7, "moments": [0, 0.5, 0, 0.1]"#;
+    let exact = Target::from_json(&format!("{{{base}, \"tolerance\": 0}}")).unwrap();
+    assert_eq!(exact.precision.delta, 0.0);
+    assert_eq!(check(&exact).verdict, Verdict::Unrealizable);
+    let loose = Target::from_json(&format!("{{{base}, \"tolerance\": 0.2}}")).unwrap();
+    assert_eq!(loose.precision.delta, 0.2);
+    assert!(check(&loose).precision.contains("tolerance"));
+    // Bad tolerances are bad input, with the file named.
+    let dir = tempfile::tempdir().unwrap();
+    for (text, needle) in [
+        (format!("{{{base}, \"tolerance\": -1}}"), "`tolerance` must be"),
+        (format!("{{{base}, \"tolerance\": \"x\"}}"), "invalid type"),
+        (
+            r#"{"dim": 1, "c": 1, "metric": "l2", "formation": [[0], [1]], "tolerance": 0.1}"#
+                .to_string(),
+            "a formation is exact",
+        ),
+    ] {
+        let f = write(&dir, "tol.json", &text);
+        assert_bad_input(&run(&["check", &f]), "tol.json", needle);
+    }
+}
+
+#[test]
+fn optimize_gives_a_verdict_for_moments_with_no_real_spectrum() {
+    // m_2 < 0 for a real spectrum is impossible: the characteristic polynomial has
+    // complex roots. The command ran, so it exits 0 and says unrealizable, with why.
+    let dir = tempfile::tempdir().unwrap();
+    let f = write(
+        &dir,
+        "complex.json",
+        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 3, "moments": [0, -0.5, 0.1]}"#,
+    );
+    let out = run(&["optimize", &f, "--json", "--starts", "2"]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    assert_eq!(v["verdict"], "unrealizable");
+    let why = v["unrealizable_because"].to_string();
+    assert!(why.contains("real spectrum"), "{why}");
+    let text = run(&["optimize", &f, "--starts", "2"]);
+    assert_eq!(text.status.code(), Some(0));
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("verdict: unrealizable"), "{text}");
+    assert!(text.contains("unrealizable: real spectrum"), "{text}");
+}
+
+#[test]
+fn a_moments_target_reports_a_moment_error() {
+    let out = run(&["optimize", &target("hex-moments4.json"), "--starts", "2"]);
+    assert_eq!(out.status.code(), Some(0));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("max moment error:"), "{text}");
+    assert!(!text.contains("max eigenvalue error"), "{text}");
+    let v = json(&run(&[
+        "optimize",
+        &target("hex-moments4.json"),
+        "--starts",
+        "2",
+        "--json",
+    ]));
+    assert_eq!(v["error_measure"], "moments");
+    let v = json(&run(&["optimize", &target("hex.json"), "--starts", "2", "--json"]));
+    assert_eq!(v["error_measure"], "eigenvalues");
+}
+
+/// Two robots on a line swapping places: they pass through each other half-way.
+struct Swap;
+
+impl VelocityField for Swap {
+    fn velocity(&self, x: &[f64]) -> Velocity {
+        Velocity::Move(vec![1.0 - x[0], -x[1]])
+    }
+    fn done(&self, _: &[f64], _: &[f64]) -> Option<(String, Ending)> {
+        None
+    }
+}
+
+#[test]
+fn collisions_between_recorded_states_are_measured() {
+    // With one sample, the recorded trajectory holds no state near the crossing: only the
+    // closed-form closest approach on each step's segment finds it.
+    let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+    let mut settings = Integration::new(20.0, 1e-6, 1e-9);
+    settings.samples = 1;
+    let m = integrate(&Swap, None, &model, None, 0.0, &[0.0, 1.0], settings, &|_| {});
+    let recorded = m
+        .states
+        .iter()
+        .map(|x| (x[0] - x[1]).abs())
+        .fold(f64::INFINITY, f64::min);
+    assert!(recorded > 0.1, "{recorded}: the test needs coarse samples");
+    assert!(m.path().min_distance < 1e-6, "{}", m.path().min_distance);
+}
+
+#[test]
+fn the_flow_reports_leaving_the_workspace_and_the_filter_keeps_robots_in() {
+    // `flow` has no safety filter: line5-l1's flow leaves [0, 3.5], and says so.
+    let v = json(&run(&["flow", &target("line5-l1.json"), "--json"]));
+    let out = v["max_workspace_violation"].as_f64().unwrap();
+    assert!(out > 1e-3, "{out}");
+    let text = run(&["flow", &target("line5-l1.json")]);
+    assert!(String::from_utf8_lossy(&text.stdout).contains("WORKSPACE LEFT"));
+    // The pipeline's filter (on for a target with a spacing) carries the box: both
+    // motions stay inside on every seed.
+    for seed in ["1", "2", "3"] {
+        let v = json(&run(&[&target("line5-l1.json"), "--seed", seed, "--json"]));
+        for motion in ["flow", "direct"] {
+            let out = v[motion]["max_workspace_violation"].as_f64().unwrap();
+            assert!(out <= 1e-8, "seed {seed} {motion}: {out}");
+        }
+        assert!(v["comparison"]["has_workspace"].as_bool().unwrap());
+    }
+}
+
+#[test]
+fn too_many_robots_are_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = write(
+        &dir,
+        "huge.json",
+        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 1000000, "moments": [0, 1]}"#,
+    );
+    for args in [vec!["check", &f], vec![&f], vec!["optimize", &f]] {
+        let out = run(&args);
+        assert_bad_input(&out, "huge.json", "at most 10000 robots");
+    }
+}
