@@ -405,6 +405,18 @@ impl VelocityField for GradientField<'_> {
     fn contains(&self, x: &[f64]) -> bool {
         !self.barred || self.controller.in_feasible_set(x)
     }
+
+    /// `∂u/∂x = −∇²(f_s + b_s)`, in closed form for the moment costs
+    /// ([`crate::costs::hessian`]); the eigenvalue cost falls back to finite differences.
+    fn jacobian(&self, x: &[f64], out: &mut DMatrix<f64>) -> bool {
+        match crate::costs::hessian(&self.controller.model, x, self.cost) {
+            Some(h) => {
+                *out = -h;
+                true
+            }
+            None => false,
+        }
+    }
 }
 
 /// The contraction that brings a start into the barrier's set: every robot heads for the

@@ -48,6 +48,14 @@ pub trait SpectralCost: Send + Sync {
         let _ = (moments, derivative);
         unreachable!("value_and_moment_derivative called on a cost without a moment form")
     }
+
+    /// The diagonal of `∂²F/∂m_k²` at the unscaled moments `m_1..m_s` into `second`, when
+    /// the cost is a sum of terms in one moment each (the paper's costs are); `false`
+    /// (the default) when it is not, and [`hessian`] is then unavailable for it.
+    fn moment_second_derivative(&self, moments: &[f64], second: &mut [f64]) -> bool {
+        let _ = (moments, second);
+        false
+    }
 }
 
 /// The moments `m_1..m_s` of a spectrum scaled by `1/σ`: `m̃_k = m_k / σ^k`, computed
@@ -233,6 +241,15 @@ impl SpectralCost for MomentCost {
         }
         f
     }
+
+    fn moment_second_derivative(&self, _moments: &[f64], second: &mut [f64]) -> bool {
+        let mut scale = 1.0;
+        for (k, w) in self.weights.iter().enumerate() {
+            scale /= self.sigma;
+            second[k] = 2.0 * w * scale * scale;
+        }
+        true
+    }
 }
 
 /// The paper's barrier `b_s = Σ_{k=2..s} (ε_k/4k)(m̃_k − m̃*_k)^{−2}` (its eq. (7)), which
@@ -336,6 +353,24 @@ impl SpectralCost for Barrier {
         }
         b
     }
+
+    fn moment_second_derivative(&self, moments: &[f64], second: &mut [f64]) -> bool {
+        let mut scale = 1.0;
+        for (k, target) in self.target.iter().enumerate() {
+            scale /= self.sigma;
+            second[k] = 0.0;
+            if k == 0 {
+                continue;
+            }
+            let e = (moments[k] - target) * scale;
+            if e <= 0.0 {
+                return false;
+            }
+            let w = self.epsilon / (4.0 * (k + 1) as f64);
+            second[k] = 6.0 * w / (e * e * e * e) * scale * scale;
+        }
+        true
+    }
 }
 
 /// Eigenvalue matching, `½ Σ_i (λ_i − λ*_i)²` over sorted eigenvalues: every eigenvalue
@@ -424,6 +459,21 @@ impl SpectralCost for Sum {
         }
         total
     }
+
+    fn moment_second_derivative(&self, moments: &[f64], second: &mut [f64]) -> bool {
+        second.iter_mut().for_each(|d| *d = 0.0);
+        for p in &self.parts {
+            let Some(s) = p.moment_order() else {
+                return false;
+            };
+            let mut part = vec![0.0; s];
+            if !p.moment_second_derivative(&moments[..s], &mut part) {
+                return false;
+            }
+            second.iter_mut().zip(&part).for_each(|(d, q)| *d += q);
+        }
+        true
+    }
 }
 
 /// A cost evaluated at a formation.
@@ -469,6 +519,183 @@ pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Eva
         value,
         gradient: model.pull_back(x, &a, &g),
     }
+}
+
+/// The Hessian `∇²_x F` of a moment cost at stacked positions `x`, in closed form, or
+/// `None` when the cost has no moment form with a known second derivative (the
+/// eigenvalue cost), its order exceeds [`POWERS_UP_TO`], or `x` is outside its domain
+/// (the barrier's `F`). The implicit integrator uses it as its Newton matrix; its
+/// derivation is in docs/controller.md. With `G = ∂F/∂A = Σ_k φ_k (k/n) A^{k−1}` and
+/// `g_k = ∇_x m_k`,
+///
+/// `∇²F = Σ_k φ_kk g_k g_kᵀ + Jᵀ (Σ_k φ_k ∇²_A m_k) J + Σ_{i<j} 2G_ij ∇²a_ij`,
+///
+/// where `J = ∂A/∂x`. A unit direction moves one robot, so `J` maps it to a matrix
+/// `E = e_i ωᵀ + ω e_iᵀ` of rank two, and `d(A^{k−1})[E] = Σ_{r+q=k−2} A^r E A^q` is a
+/// sum of rank-one terms `(A^r e_i)(A^q ω)ᵀ` that are pulled back without ever being
+/// formed: `O(s n²d)` per direction, `O(s n³ d²)` for the whole matrix, where `nd`
+/// gradients for finite differences cost `O(s n⁴ d)`.
+///
+/// ```
+/// use spectral_design::costs::{evaluate, hessian, MomentCost};
+/// use spectral_design::{Metric, NetworkModel};
+/// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+/// let x = [0.0, 0.0, 1.0, 0.2, 0.3, 0.9];
+/// let cost = MomentCost::paper(vec![0.0, 0.2, 0.05]);
+/// let h = hessian(&model, &x, &cost).unwrap();
+/// // Column 0 against central differences of the gradient.
+/// let step = 1e-6;
+/// let (mut p, mut m) = (x, x);
+/// p[0] += step;
+/// m[0] -= step;
+/// let (gp, gm) = (evaluate(&model, &p, &cost).gradient, evaluate(&model, &m, &cost).gradient);
+/// for i in 0..6 {
+///     assert!((h[(i, 0)] - (gp[i] - gm[i]) / (2.0 * step)).abs() < 1e-6);
+/// }
+/// ```
+pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Option<DMatrix<f64>> {
+    let s = cost.moment_order()?;
+    if s > POWERS_UP_TO {
+        return None;
+    }
+    let d = model.dim;
+    let a = model.adjacency(x);
+    let n = a.nrows();
+    let nf = n as f64;
+    // powers[r] = A^r, r = 0..s−1.
+    let mut powers: Vec<DMatrix<f64>> = vec![DMatrix::identity(n, n)];
+    while powers.len() < s {
+        let next = crate::spectrum::product(powers.last().expect("A^0"), &a);
+        powers.push(next);
+    }
+    let m: Vec<f64> = (1..=s)
+        .map(|k| powers[k - 1].dot(&a) / nf)
+        .collect();
+    let mut first = vec![0.0; s];
+    let value = cost.value_and_moment_derivative(&m, &mut first);
+    let mut second = vec![0.0; s];
+    if !value.is_finite() || !cost.moment_second_derivative(&m, &mut second) {
+        return None;
+    }
+    // c_k = φ_k k/n: G = Σ_k c_k A^{k−1}; the first-order term needs it too.
+    let c: Vec<f64> = (1..=s).map(|k| first[k - 1] * k as f64 / nf).collect();
+    let mut g = DMatrix::zeros(n, n);
+    for k in 1..=s {
+        g += &powers[k - 1] * c[k - 1];
+    }
+    // w[(i, j)][r] = ∂a_ij/∂x_ir = −c a_ij u_ij,r, with u_ij = ∂‖x_i − x_j‖/∂x_i.
+    let mut w = vec![[0.0; 3]; n * n];
+    let mut dir = [0.0; 3];
+    for i in 0..n {
+        for j in 0..n {
+            if i != j {
+                model.distance_gradient(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d], &mut dir[..d]);
+                for r in 0..d {
+                    w[i * n + j][r] = -model.c * a[(i, j)] * dir[r];
+                }
+            }
+        }
+    }
+    // (W z)_l,r = Σ_j w_lj,r z_j.
+    let apply_w = |z: &[f64], out: &mut [f64]| {
+        out.iter_mut().for_each(|v| *v = 0.0);
+        for l in 0..n {
+            for j in 0..n {
+                let wl = &w[l * n + j];
+                for r in 0..d {
+                    out[l * d + r] += wl[r] * z[j];
+                }
+            }
+        }
+    };
+    let nd = n * d;
+    let mut h = DMatrix::zeros(nd, nd);
+    // Σ_k φ_kk g_k g_kᵀ, g_k = P((k/n) A^{k−1}).
+    for k in 1..=s {
+        if second[k - 1] == 0.0 {
+            continue;
+        }
+        let gk = model.pull_back(x, &a, &(&powers[k - 1] * (k as f64 / nf)));
+        let gk = nalgebra::DVector::from_vec(gk);
+        h += &gk * gk.transpose() * second[k - 1];
+    }
+    // The middle term, one direction (i, r) at a time, into column i·d + r. With
+    // α_p = A^p e_i and β_p = A^p ω, P(D)_l = 2 Σ_{p+q=k−2} c_k [α_p,l (W β_q)_l +
+    // β_p,l (W α_q)_l].
+    let orders = s.saturating_sub(1);
+    let mut alpha_w = vec![vec![0.0; nd]; orders];
+    let mut beta_w = vec![vec![0.0; nd]; orders];
+    let mut betas = vec![vec![0.0; n]; orders];
+    for i in 0..n {
+        // α_q = A^q e_i is column i of A^q (contiguous: column-major), and W α_q does not
+        // depend on the coordinate r.
+        for q in 0..orders {
+            apply_w(&powers[q].as_slice()[i * n..(i + 1) * n], &mut alpha_w[q]);
+        }
+        for r in 0..d {
+            for (j, b) in betas[0].iter_mut().enumerate() {
+                *b = w[i * n + j][r];
+            }
+            // β_q = A β_{q−1}; A is symmetric, so row l is column l.
+            for q in 1..orders {
+                let (done, rest) = betas.split_at_mut(q);
+                let prev = &done[q - 1];
+                for (l, b) in rest[0].iter_mut().enumerate() {
+                    let column = &a.as_slice()[l * n..(l + 1) * n];
+                    *b = column.iter().zip(prev).map(|(p, q)| p * q).sum();
+                }
+            }
+            for q in 0..orders {
+                apply_w(&betas[q], &mut beta_w[q]);
+            }
+            let col = i * d + r;
+            let column = &mut h.as_mut_slice()[col * nd..(col + 1) * nd];
+            for k in 2..=s {
+                let ck = 2.0 * c[k - 1];
+                if ck == 0.0 {
+                    continue;
+                }
+                for p in 0..=(k - 2) {
+                    let q = k - 2 - p;
+                    let alpha = &powers[p].as_slice()[i * n..(i + 1) * n];
+                    let (bw, aw, beta) = (&beta_w[q], &alpha_w[q], &betas[p]);
+                    for l in 0..n {
+                        let (al, bl) = (ck * alpha[l], ck * beta[l]);
+                        for rr in 0..d {
+                            let at = l * d + rr;
+                            column[at] += al * bw[at] + bl * aw[at];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Σ_{i<j} 2G_ij ∇²a_ij: blocks [[M, −M], [−M, M]] with
+    // M = c² a uuᵀ − c a ∂u/∂x_i, ∂u/∂x_i = (I − uuᵀ)/‖x_i − x_j‖ for ℓ2, 0 for ℓ1.
+    for i in 0..n {
+        for j in (i + 1)..n {
+            let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+            model.distance_gradient(xi, xj, &mut dir[..d]);
+            let aij = a[(i, j)];
+            let weight = g[(i, j)] + g[(j, i)];
+            let dist = model.metric.distance(xi, xj);
+            for p in 0..d {
+                for q in 0..d {
+                    let mut mpq = model.c * model.c * aij * dir[p] * dir[q];
+                    if model.metric == crate::network::Metric::L2 && dist > 0.0 {
+                        let identity = if p == q { 1.0 } else { 0.0 };
+                        mpq -= model.c * aij * (identity - dir[p] * dir[q]) / dist;
+                    }
+                    let v = weight * mpq;
+                    h[(i * d + p, i * d + q)] += v;
+                    h[(j * d + p, j * d + q)] += v;
+                    h[(i * d + p, j * d + q)] -= v;
+                    h[(j * d + p, i * d + q)] -= v;
+                }
+            }
+        }
+    }
+    h.iter().all(|v| v.is_finite()).then_some(h)
 }
 
 /// `(F, ∂F/∂A)` through one symmetric eigendecomposition.

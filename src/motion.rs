@@ -720,12 +720,19 @@ pub fn integrate(
     // The problem from a state: the start, or where a switch of method takes over.
     let problem_from = |t: f64, x: &[f64]| {
         let start = x.to_vec();
+        // The first step: a millionth of the horizon, or less where the robots start
+        // fast, so that it moves them by about 1% of the formation's size (Hairer's
+        // rule of thumb); the controller grows it from there.
+        let speed = loop_
+            .applied(x)
+            .map_or(0.0, |u| u.iter().map(|v| v * v).sum::<f64>().sqrt());
+        let size = 1.0 + x.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let h0 = (settings.horizon * 1e-6).min(1e-2 * size / speed.max(1e-300));
         OdeBuilder::<FaerMat<f64>>::new()
             .t0(t)
             .rtol(settings.rtol)
             .atol([settings.atol])
-            // A first step of a millionth of the horizon; the controller grows it.
-            .h0((settings.horizon * 1e-6).max(1e-12))
+            .h0(h0.max(1e-300))
             .rhs_implicit(
                 move |x: &[f64], p: &[f64], t: f64, y: &mut [f64]| rhs(x, p, t, y),
                 move |x: &[f64], p: &[f64], t: f64, v: &[f64], y: &mut [f64]| jac(x, p, t, v, y),
@@ -754,6 +761,9 @@ pub fn integrate(
     run.finish(safety)
 }
 
+/// How often (in accepted steps) the loop projects how many steps the horizon is away.
+const PACE_CHECK: usize = 20_000;
+
 /// Consecutive rejected retries after which a motion counts as blocked: each retry
 /// quarters the step, so 30 of them shrink it by 10¹⁸.
 const MAX_RETRIES: usize = 30;
@@ -762,6 +772,7 @@ const MAX_RETRIES: usize = 30;
 struct Run<'a, 'b> {
     loop_: &'b ClosedLoop<'a>,
     settings: Integration,
+    t_start: f64,
     t_end: f64,
     samples: Vec<f64>,
     next_sample: usize,
@@ -796,6 +807,7 @@ impl<'a, 'b> Run<'a, 'b> {
         Run {
             loop_,
             settings,
+            t_start: t0,
             t_end: t0 + settings.horizon,
             samples,
             next_sample: 0,
@@ -919,6 +931,10 @@ impl<'a, 'b> Run<'a, 'b> {
             let config = solver.config_mut();
             let base = config.as_base_mut();
             *base.maximum_number_timesteps = usize::MAX;
+            // diffsol's floor is an absolute ε; the paper's flows start with transients of
+            // 10⁻¹² time units (velocities of 10¹¹), which need steps below it. Steps too
+            // small to advance the time are caught below instead.
+            *base.minimum_timestep = f64::MIN_POSITIVE;
         }
         if let Err(e) = solver.set_stop_time(self.t_end) {
             self.fail(
@@ -943,16 +959,36 @@ impl<'a, 'b> Run<'a, 'b> {
         while self.ending.is_none() {
             if self.steps >= self.settings.max_steps {
                 let why = format!(
-                    "the step limit ({} steps) was reached at t = {:.6} before the horizon",
-                    self.settings.max_steps, self.t
+                    "the step limit ({} steps) was reached at t = {} before the horizon",
+                    self.settings.max_steps,
+                    Time(self.t)
                 );
                 self.fail(Ending::StepLimit, why);
                 break;
             }
+            // A motion whose steps have shrunk so far that the horizon lies a thousand
+            // step limits away at the present pace is stopped now rather than after the
+            // limit: it would not get there anyway.
+            if self.steps > 0 && self.steps.is_multiple_of(PACE_CHECK) {
+                let done = self.t - self.t_start;
+                let pace = self.steps as f64 / done.max(f64::MIN_POSITIVE);
+                let ahead = pace * (self.t_end - self.t);
+                if ahead > 1e3 * self.settings.max_steps as f64 {
+                    let why = format!(
+                        "the steps have shrunk to about {:.1e} time units at t = {}: at this \
+                         pace the horizon is about {ahead:.0e} steps away, beyond any step \
+                         limit, so the flow stops here",
+                        done / self.steps as f64,
+                        Time(self.t)
+                    );
+                    self.fail(Ending::StepLimit, why);
+                    break;
+                }
+            }
             if let Some(e) = self.loop_.failure.borrow().clone() {
                 let why = format!(
-                    "the safety filter failed at t = {:.6}: {e}; the robots stopped",
-                    self.t
+                    "the safety filter failed at t = {}: {e}; the robots stopped",
+                    Time(self.t)
                 );
                 self.fail(Ending::SafetyStop, why);
                 break;
@@ -997,9 +1033,9 @@ impl<'a, 'b> Run<'a, 'b> {
                 if retries > MAX_RETRIES {
                     if let Some(e) = self.loop_.trial_failure.borrow().clone() {
                         let why = format!(
-                            "the safety filter could not be solved near t = {:.6}: {e}; the \
+                            "the safety filter could not be solved near t = {}: {e}; the \
                              robots stopped",
-                            self.t
+                            Time(self.t)
                         );
                         self.loop_.failure.borrow_mut().get_or_insert(e);
                         self.fail(Ending::SafetyStop, why);
@@ -1007,14 +1043,14 @@ impl<'a, 'b> Run<'a, 'b> {
                     }
                     let why = if t_new <= self.t {
                         format!(
-                            "the steps fell below the resolution of the time axis at t = {:.6}",
-                            self.t
+                            "the steps fell below the resolution of the time axis at t = {}",
+                            Time(self.t)
                         )
                     } else {
                         format!(
-                            "every step from t = {:.6} left the controller's domain or the safe \
+                            "every step from t = {} left the controller's domain or the safe \
                              set, however short: the motion cannot go on from there",
-                            self.t
+                            Time(self.t)
                         )
                     };
                     self.fail(Ending::Blocked, why);
@@ -1048,7 +1084,7 @@ impl<'a, 'b> Run<'a, 'b> {
             }
             if let Some((ta, xa)) = arrival {
                 self.accept(ta, xa);
-                self.fail(Ending::Converged, format!("arrived at t = {ta:.6}"));
+                self.fail(Ending::Converged, format!("arrived at t = {}", Time(ta)));
                 break;
             }
             self.accept(t_new, x_new.clone());
@@ -1142,6 +1178,26 @@ impl<'a, 'b> Run<'a, 'b> {
     }
 }
 
+/// A time for a message: six decimals, or scientific where that would show only zeros
+/// (the paper's flows can fail within 10⁻¹² of their start).
+///
+/// ```
+/// use spectral_design::motion::Time;
+/// assert_eq!(Time(12.5).to_string(), "12.500000");
+/// assert_eq!(Time(2.9e-12).to_string(), "2.900e-12");
+/// ```
+pub struct Time(pub f64);
+
+impl std::fmt::Display for Time {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.0 != 0.0 && self.0.abs() < 1e-4 {
+            write!(f, "{:.3e}", self.0)
+        } else {
+            write!(f, "{:.6}", self.0)
+        }
+    }
+}
+
 /// An integrator failure in plain words, with the time it happened.
 fn plain_words(e: &diffsol::DiffsolError, t: f64) -> String {
     use diffsol::error::OdeSolverError as E;
@@ -1161,7 +1217,7 @@ fn plain_words(e: &diffsol::DiffsolError, t: f64) -> String {
         }
         _ => "it reported an internal error",
     };
-    format!("the integrator could not continue past t = {t:.6}: {what}")
+    format!("the integrator could not continue past t = {}: {what}", Time(t))
 }
 
 /// The Dormand–Prince 5(4) tableau with its order-4 continuous extension (Hairer and

@@ -173,7 +173,7 @@ impl NetworkModel {
     }
 
     /// `∂‖x_i − x_j‖/∂x_i`, with the zero subgradient where it is not differentiable.
-    fn distance_gradient(&self, xi: &[f64], xj: &[f64], out: &mut [f64]) {
+    pub(crate) fn distance_gradient(&self, xi: &[f64], xj: &[f64], out: &mut [f64]) {
         match self.metric {
             Metric::L1 => {
                 for r in 0..out.len() {

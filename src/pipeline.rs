@@ -646,7 +646,7 @@ fn compare(
     if s < target.n {
         notes.push(format!(
             "the flow matches the first {s} of {} moments (the paper's relaxation; --moments {} \
-             for the full cost, which is stiff and much slower)",
+             for the full cost)",
             target.n, target.n
         ));
     }

@@ -129,8 +129,8 @@ pub fn flow_table(
     );
     let _ = writeln!(
         s,
-        "stopped at t = {:.4}: {} ({})",
-        r.motion.t_final,
+        "stopped at t = {}: {} ({})",
+        spectral_design::motion::Time(r.motion.t_final),
         r.motion.stop_reason,
         if r.motion.converged {
             "converged"
@@ -153,11 +153,28 @@ pub fn flow_table(
             let _ = writeln!(s, "workspace: every robot stayed inside along the whole path");
         }
     }
+    use spectral_design::motion::Ending;
+    if matches!(
+        r.motion.ended_by,
+        Ending::StepLimit | Ending::Blocked | Ending::IntegratorError
+    ) && r.cost == spectral_design::control::CostKind::Moments
+        && r.moments_matched > spectral_design::target::DEFAULT_FLOW_MOMENTS
+    {
+        let _ = writeln!(
+            s,
+            "note: the paper's full moment cost is dominated here by its highest moments and \
+             pins the low ones against the barrier, too stiff for any error-controlled \
+             integrator (docs/controller.md); --moments {} or --cost weighted reach the \
+             horizon, and `spectral-design optimize` finds the formation offline",
+            spectral_design::target::DEFAULT_FLOW_MOMENTS
+        );
+    }
     let method = match r.motion.switched_to_explicit_at {
         Some(t) => format!(
-            "{}: BDF, then Dopri5 from t = {t:.4} (BDF stalled where the velocity field is not \
-             smooth)",
-            r.motion.integrator.name()
+            "{}: BDF, then Dopri5 from t = {} (BDF stalled, its Newton iterations failing \
+             step after step)",
+            r.motion.integrator.name(),
+            spectral_design::motion::Time(t)
         ),
         None => r.motion.integrator.name().to_string(),
     };

@@ -464,8 +464,31 @@ pub fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
     product_impl(p, q, true)
 }
 
+/// Below this size a plain triple loop beats nalgebra's product, which allocates packing
+/// buffers on every call (a quarter of a hexagon flow's time went to the allocator).
+const NAIVE_UP_TO: usize = 12;
+
 fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatrix<f64> {
     let n = p.nrows();
+    if n <= NAIVE_UP_TO && p.ncols() == n && q.nrows() == n && q.ncols() == n {
+        let (ps, qs) = (p.as_slice(), q.as_slice());
+        let mut out = DMatrix::<f64>::zeros(n, n);
+        let os = out.as_mut_slice();
+        // Column-major: out[:, j] = Σ_k p[:, k] q[k, j] (q[j, k] when transposed).
+        for j in 0..n {
+            for k in 0..n {
+                let qkj = if transpose_q { qs[k * n + j] } else { qs[j * n + k] };
+                if qkj == 0.0 {
+                    continue;
+                }
+                let (column, pk) = (&mut os[j * n..(j + 1) * n], &ps[k * n..(k + 1) * n]);
+                for (o, v) in column.iter_mut().zip(pk) {
+                    *o += v * qkj;
+                }
+            }
+        }
+        return out;
+    }
     if n < FAER_FROM {
         return if transpose_q {
             p * q.transpose()

@@ -3,7 +3,9 @@
 mod common;
 
 use proptest::prelude::*;
-use spectral_design::costs::{Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate};
+use spectral_design::costs::{
+    Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, hessian,
+};
 use spectral_design::spectrum::{eigenvalues, moments};
 use spectral_design::{Metric, NetworkModel};
 
@@ -373,4 +375,53 @@ fn routes_agree_when_high_powers_amplify_eigenvalue_error() {
         0.18456368455941383,
     ];
     routes_agree(&model, &x, &other).unwrap();
+}
+
+/// The analytic Hessian of every moment cost (of order up to 8, where it exists) against
+/// fourth-order central differences of the analytic gradient, relative to the Hessian's
+/// norm; the eigenvalue cost has none.
+fn hessians_match(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), TestCaseError> {
+    let nd = x.len();
+    for (name, cost) in costs(model, x, other) {
+        let Some(h) = hessian(model, x, cost.as_ref()) else {
+            prop_assert!(
+                name == "eigenvalues"
+                    || cost.moment_order().is_some_and(|s| s > 8),
+                "{name}: no Hessian"
+            );
+            continue;
+        };
+        let step = 1e-5;
+        let mut worst: f64 = 0.0;
+        for j in 0..nd {
+            let at = |t: f64| {
+                let mut y = x.to_vec();
+                y[j] += t;
+                evaluate(model, &y, cost.as_ref()).gradient
+            };
+            let (p1, m1, p2, m2) = (at(step), at(-step), at(2.0 * step), at(-2.0 * step));
+            for i in 0..nd {
+                let fd = (8.0 * (p1[i] - m1[i]) - (p2[i] - m2[i])) / (12.0 * step);
+                worst = worst.max((h[(i, j)] - fd).abs());
+            }
+        }
+        let scale = h.norm().max(1e-8);
+        prop_assert!(
+            worst / scale <= 1e-6,
+            "{name} ({:?}, d = {}): relative error {:.3e}",
+            model.metric,
+            model.dim,
+            worst / scale
+        );
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(common::property_cases(128))]
+
+    #[test]
+    fn hessians_match_central_differences((model, x, other) in case()) {
+        hessians_match(&model, &x, &other)?;
+    }
 }
