@@ -237,8 +237,10 @@ fn main() {
                 1e3 * r.time_s,
                 mark(r.reached)
             )),
-            r.as_ref().map_or("n/a".into(), |r| r.evaluations.to_string()),
-            r.as_ref().map_or("n/a".into(), |r| format!("{:.4}", r.error)),
+            r.as_ref()
+                .map_or("n/a".into(), |r| r.evaluations.to_string()),
+            r.as_ref()
+                .map_or("n/a".into(), |r| format!("{:.4}", r.error)),
             r.as_ref()
                 .map_or("n/a".into(), |r| format!("{:.0}×", r.time_s / a.time_s)),
         );

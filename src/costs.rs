@@ -568,9 +568,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
         let next = crate::spectrum::product(powers.last().expect("A^0"), &a);
         powers.push(next);
     }
-    let m: Vec<f64> = (1..=s)
-        .map(|k| powers[k - 1].dot(&a) / nf)
-        .collect();
+    let m: Vec<f64> = (1..=s).map(|k| powers[k - 1].dot(&a) / nf).collect();
     let mut first = vec![0.0; s];
     let value = cost.value_and_moment_derivative(&m, &mut first);
     let mut second = vec![0.0; s];
@@ -589,7 +587,11 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     for i in 0..n {
         for j in 0..n {
             if i != j {
-                model.distance_gradient(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d], &mut dir[..d]);
+                model.distance_gradient(
+                    &x[i * d..(i + 1) * d],
+                    &x[j * d..(j + 1) * d],
+                    &mut dir[..d],
+                );
                 for r in 0..d {
                     w[i * n + j][r] = -model.c * a[(i, j)] * dir[r];
                 }

@@ -601,7 +601,7 @@ fn run_sweep(
     );
     let (rows, summary) = pipeline::sweep(&target, seeds, &settings, tolerance, &|| bar.inc(1));
     bar.finish_and_clear();
-    let csv = pipeline::sweep_csv(&rows);
+    let csv = pipeline::sweep_csv(&rows)?;
     if let Some(dir) = out_dir {
         let summary_json = serde_json::to_value(&summary)?;
         write_output(

@@ -1217,7 +1217,10 @@ fn plain_words(e: &diffsol::DiffsolError, t: f64) -> String {
         }
         _ => "it reported an internal error",
     };
-    format!("the integrator could not continue past t = {}: {what}", Time(t))
+    format!(
+        "the integrator could not continue past t = {}: {what}",
+        Time(t)
+    )
 }
 
 /// The Dormand–Prince 5(4) tableau with its order-4 continuous extension (Hairer and

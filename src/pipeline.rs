@@ -848,6 +848,28 @@ pub struct SweepRow {
 }
 
 impl SweepRow {
+    /// The CSV header: the field names, in order (headers are written even when there are
+    /// no rows, which serde cannot do by itself).
+    pub const COLUMNS: [&'static str; 17] = [
+        "seed",
+        "error",
+        "flow_error",
+        "direct_error",
+        "flow_min_distance",
+        "direct_min_distance",
+        "flow_total_path",
+        "direct_total_path",
+        "flow_settling_time",
+        "direct_settling_time",
+        "flow_time_s",
+        "direct_time_s",
+        "flow_evaluations",
+        "design_evaluations",
+        "flow_converged",
+        "direct_converged",
+        "safety_stop",
+    ];
+
     fn of(seed: u64, result: Result<PipelineRun, PipelineError>) -> SweepRow {
         let empty = |error: String| SweepRow {
             seed,
@@ -1007,39 +1029,53 @@ pub fn sweep(
     (rows, summary)
 }
 
-/// A sweep's rows as CSV, one line per run, columns named as [`SweepRow`]'s fields.
-pub fn sweep_csv(rows: &[SweepRow]) -> String {
-    let mut s = String::from(
-        "seed,error,flow_error,direct_error,flow_min_distance,direct_min_distance,\
-         flow_total_path,direct_total_path,flow_settling_time,direct_settling_time,\
-         flow_time_s,direct_time_s,flow_evaluations,design_evaluations,flow_converged,\
-         direct_converged,safety_stop\n",
-    );
+/// A sweep's rows as CSV, one line per run, columns named as [`SweepRow`]'s fields, written
+/// by the `csv` crate from the row's `Serialize` (fields quoted and escaped as RFC 4180
+/// wants).
+///
+/// ```
+/// use spectral_design::pipeline::sweep_csv;
+/// let csv = sweep_csv(&[]).unwrap();
+/// assert!(csv.starts_with("seed,error,flow_error"));
+/// ```
+pub fn sweep_csv(rows: &[SweepRow]) -> Result<String, csv::Error> {
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(Vec::new());
+    w.write_record(SweepRow::COLUMNS)?;
     for r in rows {
-        let error = r
-            .error
-            .as_deref()
-            .map(|e| format!("\"{}\"", e.replace('"', "'")))
-            .unwrap_or_default();
-        s.push_str(&format!(
-            "{},{error},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.seed,
-            r.flow_error,
-            r.direct_error,
-            r.flow_min_distance,
-            r.direct_min_distance,
-            r.flow_total_path,
-            r.direct_total_path,
-            r.flow_settling_time,
-            r.direct_settling_time,
-            r.flow_time_s,
-            r.direct_time_s,
-            r.flow_evaluations,
-            r.design_evaluations,
-            r.flow_converged,
-            r.direct_converged,
-            r.safety_stop
-        ));
+        w.serialize(r)?;
     }
-    s
+    let bytes = w
+        .into_inner()
+        .map_err(|e| csv::Error::from(e.into_error()))?;
+    Ok(String::from_utf8(bytes).expect("the CSV of numbers and messages is UTF-8"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_columns_are_the_row_fields_in_order_and_messages_are_escaped() {
+        let row = SweepRow::of(
+            7,
+            Err(PipelineError::Start(
+                "a message, with \"quotes\", a comma\nand a newline".into(),
+            )),
+        );
+        let mut w = csv::Writer::from_writer(Vec::new());
+        w.serialize(&row).unwrap();
+        let text = String::from_utf8(w.into_inner().unwrap()).unwrap();
+        let header = text.lines().next().unwrap();
+        assert_eq!(header, SweepRow::COLUMNS.join(","));
+        let ours = sweep_csv(std::slice::from_ref(&row)).unwrap();
+        let mut reader = csv::Reader::from_reader(ours.as_bytes());
+        let record = reader.records().next().unwrap().unwrap();
+        assert_eq!(
+            &record[1],
+            "a message, with \"quotes\", a comma\nand a newline"
+        );
+        assert_eq!(&record[0], "7");
+    }
 }

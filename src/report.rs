@@ -150,7 +150,10 @@ pub fn flow_table(
                  the end); the pipeline's safety filter keeps them inside"
             );
         } else {
-            let _ = writeln!(s, "workspace: every robot stayed inside along the whole path");
+            let _ = writeln!(
+                s,
+                "workspace: every robot stayed inside along the whole path"
+            );
         }
     }
     use spectral_design::motion::Ending;

@@ -420,8 +420,20 @@ impl SafetyFilter {
             status => {
                 if std::env::var_os("SD_DUMP").is_some() {
                     eprintln!("QP {status:?} sigma={sigma:e} reach={reach:e} push={push:e} m={m}");
-                    eprintln!("pairs: {:?}", rows.pairs.iter().map(|p| (p.i, p.j, p.h, p.bound)).collect::<Vec<_>>());
-                    eprintln!("faces: {:?}", rows.faces.iter().map(|f| (f.k, f.sign, f.bound)).collect::<Vec<_>>());
+                    eprintln!(
+                        "pairs: {:?}",
+                        rows.pairs
+                            .iter()
+                            .map(|p| (p.i, p.j, p.h, p.bound))
+                            .collect::<Vec<_>>()
+                    );
+                    eprintln!(
+                        "faces: {:?}",
+                        rows.faces
+                            .iter()
+                            .map(|f| (f.k, f.sign, f.bound))
+                            .collect::<Vec<_>>()
+                    );
                     eprintln!("uhat: {u_hat:?}");
                 }
                 Err(SafetyError::Solver(format!("{status:?}")))

@@ -477,7 +477,11 @@ fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatri
         // Column-major: out[:, j] = Σ_k p[:, k] q[k, j] (q[j, k] when transposed).
         for j in 0..n {
             for k in 0..n {
-                let qkj = if transpose_q { qs[k * n + j] } else { qs[j * n + k] };
+                let qkj = if transpose_q {
+                    qs[k * n + j]
+                } else {
+                    qs[j * n + k]
+                };
                 if qkj == 0.0 {
                     continue;
                 }

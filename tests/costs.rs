@@ -385,8 +385,7 @@ fn hessians_match(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), 
     for (name, cost) in costs(model, x, other) {
         let Some(h) = hessian(model, x, cost.as_ref()) else {
             prop_assert!(
-                name == "eigenvalues"
-                    || cost.moment_order().is_some_and(|s| s > 8),
+                name == "eigenvalues" || cost.moment_order().is_some_and(|s| s > 8),
                 "{name}: no Hessian"
             );
             continue;

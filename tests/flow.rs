@@ -5,8 +5,8 @@ mod common;
 
 use common::*;
 use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
-use spectral_design::motion::Integrator;
 use spectral_design::design::TargetSpectrum;
+use spectral_design::motion::Integrator;
 use spectral_design::{Formation, Target};
 
 fn hex() -> (Target, TargetSpectrum) {
@@ -144,7 +144,10 @@ fn bdf_and_dopri5_reach_the_same_hexagon_state() {
             .zip(explicit.final_formation.concat())
             .map(|(p, q)| (p - q).abs())
             .fold(0.0, f64::max);
-        assert!(apart < 1e-2, "s = {s}, seed {seed}: formations {apart} apart");
+        assert!(
+            apart < 1e-2,
+            "s = {s}, seed {seed}: formations {apart} apart"
+        );
         assert!(
             bdf.motion.rhs_evaluations * 10 < explicit.motion.rhs_evaluations,
             "s = {s}: {} vs {}",
@@ -173,7 +176,11 @@ fn the_trajectory_is_bounded_by_the_sample_count() {
         // Dopri5 takes hundreds of thousands of steps here; the trajectory keeps the
         // start, at most `samples` samples, and the end.
         assert!(flow.report.motion.steps > 10_000);
-        assert!(flow.times.len() <= samples + 2, "{} > {samples} + 2", flow.times.len());
+        assert!(
+            flow.times.len() <= samples + 2,
+            "{} > {samples} + 2",
+            flow.times.len()
+        );
         assert_eq!(flow.times.len(), flow.states.len());
         assert_eq!(flow.report.motion.samples, flow.times.len());
         assert!(flow.times.windows(2).all(|w| w[0] < w[1]));
@@ -191,18 +198,38 @@ fn a_flow_that_hits_a_limit_says_so_in_plain_words() {
     let m = &flow.report.motion;
     assert_eq!(m.ended_by, spectral_design::motion::Ending::StepLimit);
     assert!(
-        m.stop_reason.starts_with("the step limit (20 steps) was reached at t = "),
+        m.stop_reason
+            .starts_with("the step limit (20 steps) was reached at t = "),
         "{}",
         m.stop_reason
     );
-    assert!(!m.stop_reason.contains("Need more"), "raw solver text: {}", m.stop_reason);
+    assert!(
+        !m.stop_reason.contains("Need more"),
+        "raw solver text: {}",
+        m.stop_reason
+    );
     assert!(m.t_final < 2000.0);
     // The table says it too.
-    let out = run(&["flow", &target("rgg10.json"), "--moments", "10", "--horizon", "1"]);
-    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = run(&[
+        "flow",
+        &target("rgg10.json"),
+        "--moments",
+        "10",
+        "--horizon",
+        "1",
+    ]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("stopped at t = "), "{text}");
-    assert!(!text.contains("Error") && !text.contains("OdeSolverError"), "{text}");
+    assert!(
+        !text.contains("Error") && !text.contains("OdeSolverError"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -223,7 +250,10 @@ fn accepted_states_stay_in_the_barriers_set() {
             let flow = c.flow(&random_start(7, 2, seed)).unwrap();
             assert!(flow.report.start.barrier_active);
             for (time, x) in flow.times.iter().zip(&flow.states) {
-                assert!(c.in_feasible_set(x), "{integrator:?} seed {seed}: left F at {time}");
+                assert!(
+                    c.in_feasible_set(x),
+                    "{integrator:?} seed {seed}: left F at {time}"
+                );
             }
         }
     }

@@ -176,8 +176,16 @@ fn apply(text: &str, m: &Mutation) -> String {
         }
         Mutation::Field(which, v) => {
             let fields = [
-                "n", "dim", "c", "metric", "spacing", "moments", "eigenvalues", "workspace",
-                "tolerance", "moments_to_match",
+                "n",
+                "dim",
+                "c",
+                "metric",
+                "spacing",
+                "moments",
+                "eigenvalues",
+                "workspace",
+                "tolerance",
+                "moments_to_match",
             ];
             let field = fields[which % fields.len()];
             let value = if field == "n" && v % 2 == 0 {
@@ -187,11 +195,7 @@ fn apply(text: &str, m: &Mutation) -> String {
             };
             // Add (or, by the duplicate key, replace) the field at the front.
             match text.find('{') {
-                Some(k) => format!(
-                    "{}{{\"{field}\": {value}, {}",
-                    &text[..k],
-                    &text[k + 1..]
-                ),
+                Some(k) => format!("{}{{\"{field}\": {value}, {}", &text[..k], &text[k + 1..]),
                 None => text.to_string(),
             }
         }
@@ -245,7 +249,12 @@ fn run_bounded(args: &[String]) -> (Option<i32>, String, Duration) {
     loop {
         if let Some(status) = child.try_wait().unwrap() {
             let mut err = String::new();
-            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+            child
+                .stderr
+                .take()
+                .unwrap()
+                .read_to_string(&mut err)
+                .unwrap();
             return (status.code(), err, clock.elapsed());
         }
         if clock.elapsed() > LIMIT {
@@ -312,7 +321,11 @@ proptest! {
 fn deep_nesting_and_huge_n_are_refused_quickly() {
     let dir = tempfile::tempdir().unwrap();
     let deep = dir.path().join("deep.json");
-    std::fs::write(&deep, format!("{}{}", "[".repeat(100_000), "]".repeat(100_000))).unwrap();
+    std::fs::write(
+        &deep,
+        format!("{}{}", "[".repeat(100_000), "]".repeat(100_000)),
+    )
+    .unwrap();
     let huge = dir.path().join("huge.json");
     std::fs::write(
         &huge,

@@ -73,7 +73,10 @@ fn a_tolerance_field_overrides_the_inference() {
     // Bad tolerances are bad input, with the file named.
     let dir = tempfile::tempdir().unwrap();
     for (text, needle) in [
-        (format!("{{{base}, \"tolerance\": -1}}"), "`tolerance` must be"),
+        (
+            format!("{{{base}, \"tolerance\": -1}}"),
+            "`tolerance` must be",
+        ),
         (format!("{{{base}, \"tolerance\": \"x\"}}"), "invalid type"),
         (
             r#"{"dim": 1, "c": 1, "metric": "l2", "formation": [[0], [1]], "tolerance": 0.1}"#
@@ -129,7 +132,13 @@ fn a_moments_target_reports_a_moment_error() {
         "--json",
     ]));
     assert_eq!(v["error_measure"], "moments");
-    let v = json(&run(&["optimize", &target("hex.json"), "--starts", "2", "--json"]));
+    let v = json(&run(&[
+        "optimize",
+        &target("hex.json"),
+        "--starts",
+        "2",
+        "--json",
+    ]));
     assert_eq!(v["error_measure"], "eigenvalues");
 }
 
@@ -152,7 +161,16 @@ fn collisions_between_recorded_states_are_measured() {
     let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
     let mut settings = Integration::new(20.0, 1e-6, 1e-9);
     settings.samples = 1;
-    let m = integrate(&Swap, None, &model, None, 0.0, &[0.0, 1.0], settings, &|_| {});
+    let m = integrate(
+        &Swap,
+        None,
+        &model,
+        None,
+        0.0,
+        &[0.0, 1.0],
+        settings,
+        &|_| {},
+    );
     let recorded = m
         .states
         .iter()
