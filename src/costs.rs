@@ -553,6 +553,8 @@ pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Eva
 ///     assert!((h[(i, 0)] - (gp[i] - gm[i]) / (2.0 * step)).abs() < 1e-6);
 /// }
 /// ```
+// The loops index several arrays by the same robot, coordinate and power at once.
+#[allow(clippy::needless_range_loop)]
 pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Option<DMatrix<f64>> {
     let s = cost.moment_order()?;
     if s > POWERS_UP_TO {
