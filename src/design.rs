@@ -799,17 +799,14 @@ impl TargetSpectrum {
     /// ```
     pub fn error(&self, got: &[f64]) -> f64 {
         match &self.eigenvalues {
-            Some(l) => got
-                .iter()
-                .zip(l)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max),
-            None => moments(got, self.moments.len())
-                .iter()
-                .zip(&self.moments)
-                .skip(1)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max),
+            Some(l) => crate::spectrum::worst(got.iter().zip(l).map(|(a, b)| (a - b).abs())),
+            None => crate::spectrum::worst(
+                moments(got, self.moments.len())
+                    .iter()
+                    .zip(&self.moments)
+                    .skip(1)
+                    .map(|(a, b)| (a - b).abs()),
+            ),
         }
     }
 }

@@ -11,8 +11,8 @@ pub enum ModelError {
     /// `dim` outside 1..=3.
     #[error("dim must be 1, 2 or 3, got {0}")]
     Dimension(usize),
-    /// `c` not finite and positive.
-    #[error("c must be a finite number > 0, got {0}")]
+    /// `c` outside [`crate::NetworkModel::C_RANGE`].
+    #[error("c must be a number in [1e-100, 1e100], got {0:e}")]
     DecayConstant(f64),
     /// Stacked coordinates whose length is not a multiple of the dimension.
     #[error("{len} coordinates do not split into rows of dim = {dim}")]

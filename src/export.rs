@@ -480,11 +480,12 @@ fn spectral_error_svg(
 ) -> String {
     use crate::plot::{Chart, Series};
     let error = |x: &[f64]| {
-        crate::spectrum::eigenvalues(&model.adjacency(x))
-            .iter()
-            .zip(target)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max)
+        crate::spectrum::worst(
+            crate::spectrum::eigenvalues(&model.adjacency(x))
+                .iter()
+                .zip(target)
+                .map(|(a, b)| (a - b).abs()),
+        )
     };
     let mut chart = Chart::new(
         "Max eigenvalue error against time",

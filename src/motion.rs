@@ -1428,12 +1428,8 @@ impl SpectralOutcome {
         let l = crate::spectrum::eigenvalues(&model.adjacency(x));
         let m = crate::spectrum::moments(&l, l.len());
         SpectralOutcome {
-            max_eigenvalue_error: target_eigenvalues.map(|t| {
-                t.iter()
-                    .zip(&l)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max)
-            }),
+            max_eigenvalue_error: target_eigenvalues
+                .map(|t| crate::spectrum::worst(t.iter().zip(&l).map(|(a, b)| (a - b).abs()))),
             moment_errors: target_moments.iter().zip(&m).map(|(t, v)| v - t).collect(),
             final_eigenvalues: l,
             final_moments: m,

@@ -81,12 +81,17 @@ pub struct NetworkModel {
 }
 
 impl NetworkModel {
-    /// A validated model: `1 ≤ dim ≤ 3`, `c` finite and positive.
+    /// The decay constants accepted. Formations live on the length scale 1/c, and the
+    /// code squares distances (ℓ2 norms, the barrier); outside this range the squares of
+    /// typical coordinates overflow or underflow a double.
+    pub const C_RANGE: std::ops::RangeInclusive<f64> = 1e-100..=1e100;
+
+    /// A validated model: `1 ≤ dim ≤ 3`, `c` in [`NetworkModel::C_RANGE`].
     pub fn new(dim: usize, c: f64, metric: Metric) -> Result<Self, ModelError> {
         if !(1..=3).contains(&dim) {
             return Err(ModelError::Dimension(dim));
         }
-        if !(c.is_finite() && c > 0.0) {
+        if !Self::C_RANGE.contains(&c) {
             return Err(ModelError::DecayConstant(c));
         }
         Ok(NetworkModel { dim, c, metric })

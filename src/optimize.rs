@@ -348,7 +348,10 @@ pub struct DesignReport {
 
 /// Runs the multi-start design for one target.
 pub struct Designer<'a> {
-    target: &'a Target,
+    /// The target in search units ([`Designer::SEARCH_C`]).
+    target: Target,
+    /// Lengths in search units per length in the target's units.
+    unit: f64,
     spectrum: &'a TargetSpectrum,
     settings: DesignSettings,
     cost: Box<dyn SpectralCost>,
@@ -356,6 +359,11 @@ pub struct Designer<'a> {
 }
 
 impl<'a> Designer<'a> {
+    /// The decay constants the search runs at. From c = 10 on, L-BFGS's first step
+    /// overshoots into regions where every weight underflows (measured on the hexagon's
+    /// moments: solved up to c = 3, not at 10).
+    pub const SEARCH_C: std::ops::RangeInclusive<f64> = 0.01..=1.0;
+
     /// A designer for a target. Fails on infeasible constraints (a spacing that does not
     /// fit in the workspace) and on a cost the target cannot support.
     pub fn new(
@@ -405,8 +413,30 @@ impl<'a> Designer<'a> {
                     .map_err(DesignError::Setting)?,
             ),
         };
+        // The spectrum depends on positions only through c·x, so a target can be searched
+        // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and
+        // the absolute tolerances are not scale-free, and they were tuned, and measured,
+        // for c of order one: a target whose c lies outside that range is searched in
+        // units that bring it to the nearest end.
+        let search_c = target
+            .model
+            .c
+            .clamp(*Self::SEARCH_C.start(), *Self::SEARCH_C.end());
+        let unit = target.model.c / search_c;
+        let mut target = target.clone();
+        if unit != 1.0 {
+            target.model.c = search_c;
+            target.constraints.spacing *= unit;
+            if let Some(w) = &mut target.constraints.workspace {
+                w.min
+                    .iter_mut()
+                    .chain(w.max.iter_mut())
+                    .for_each(|v| *v *= unit);
+            }
+        }
         Ok(Designer {
             target,
+            unit,
             spectrum,
             settings,
             cost,
@@ -414,7 +444,7 @@ impl<'a> Designer<'a> {
         })
     }
 
-    fn constraint_set(&self) -> ConstraintSet<'a> {
+    fn constraint_set(&self) -> ConstraintSet<'_> {
         ConstraintSet {
             constraints: &self.target.constraints,
             metric: self.target.model.metric,
@@ -423,10 +453,25 @@ impl<'a> Designer<'a> {
         }
     }
 
-    /// The spectral error of a formation ([`TargetSpectrum::error`]).
+    /// The spectral error of a formation, stacked positions in the target's units
+    /// ([`TargetSpectrum::error`]).
     pub fn error(&self, x: &[f64]) -> f64 {
+        let scaled: Vec<f64> = x.iter().map(|v| v * self.unit).collect();
+        self.search_error(&scaled)
+    }
+
+    /// [`Designer::error`] of positions in search units.
+    fn search_error(&self, x: &[f64]) -> f64 {
         self.spectrum
             .error(&spectrum::eigenvalues(&self.target.model.adjacency(x)))
+    }
+
+    /// Search units back to the target's.
+    fn physical(&self, x: &[f64]) -> Vec<f64> {
+        if self.unit == 1.0 {
+            return x.to_vec();
+        }
+        x.iter().map(|v| v / self.unit).collect()
     }
 
     /// The side of the box random starts are drawn from: the typical distance at which
@@ -435,7 +480,7 @@ impl<'a> Designer<'a> {
         let n = self.target.n;
         let m2 = self.spectrum.moments.get(1).copied().unwrap_or(0.5);
         let rms = (m2 / (n - 1) as f64).sqrt().clamp(1e-6, 0.99);
-        1.5 * (-rms.ln() / self.target.model.c).max(0.1)
+        1.5 * (-rms.ln()).max(0.1) / self.target.model.c
     }
 
     /// A random start: uniform in the workspace when there is one, else in a box of side
@@ -459,6 +504,18 @@ impl<'a> Designer<'a> {
     /// Lagrangian with multiplier updates, each round ended by a Clarabel projection onto
     /// the constraints.
     pub fn run_start(&self, index: usize) -> StartResult {
+        self.to_physical(self.search_start(index))
+    }
+
+    /// A start's result with its formation and violation in the target's units.
+    fn to_physical(&self, mut r: StartResult) -> StartResult {
+        r.x = self.physical(&r.x);
+        r.violation /= self.unit;
+        r
+    }
+
+    /// [`Designer::run_start`] in search units.
+    fn search_start(&self, index: usize) -> StartResult {
         let clock = Instant::now();
         let cs = self.constraint_set();
         let constrained = cs.count() > 0;
@@ -477,7 +534,7 @@ impl<'a> Designer<'a> {
             let (xn, failed, used) = self.minimise(self.cost.as_ref(), &x, &multipliers, mu);
             evaluations += used;
             line_search_failures += usize::from(failed);
-            let xn = if self.error(&xn) <= POLISH_FROM {
+            let xn = if self.search_error(&xn) <= POLISH_FROM {
                 let (polished, used) = self.polish(&xn);
                 evaluations += used;
                 polished
@@ -495,10 +552,15 @@ impl<'a> Designer<'a> {
                 }
                 mu = (mu * 4.0).min(1e8);
             }
-            let error = self.error(&x);
+            let error = self.search_error(&x);
             let violation = cs.violation(&x);
-            // Feasible beats infeasible; then the smaller error.
-            if (violation > FEASIBILITY_TOLERANCE, error) < (best.1 > FEASIBILITY_TOLERANCE, best.0)
+            // Feasible beats infeasible; then the smaller error. A point that left the
+            // doubles (NaN error, infinite coordinate) is never kept: the report must hold
+            // a formation.
+            let finite = !error.is_nan() && x.iter().all(|v| v.is_finite());
+            if finite
+                && (violation > FEASIBILITY_TOLERANCE, error)
+                    < (best.1 > FEASIBILITY_TOLERANCE, best.0)
             {
                 best = (error, violation, x.clone());
             }
@@ -640,7 +702,7 @@ impl<'a> Designer<'a> {
         let clock = Instant::now();
         let mut runs: Vec<StartResult> = (0..self.settings.starts)
             .into_par_iter()
-            .map(|i| self.run_start(i))
+            .map(|i| self.search_start(i))
             .collect();
         runs.sort_by_key(|r| r.start);
         let mut order: Vec<usize> = (0..runs.len()).collect();
@@ -655,7 +717,7 @@ impl<'a> Designer<'a> {
         let model = self.target.model;
         let d = model.dim;
         let eigenvalues = spectrum::eigenvalues(&model.adjacency(&best.x));
-        let formation = Formation::new(d, best.x.clone()).expect("starts keep the shape");
+        let formation = Formation::new(d, self.physical(&best.x)).expect("kept starts are finite");
         let successes = runs.iter().filter(|r| r.success).count();
         let mut verdict = check.verdict;
         if verdict == crate::design::Verdict::Unknown && best.success {
@@ -674,13 +736,14 @@ impl<'a> Designer<'a> {
                 solutions.push(r.x.clone());
             }
         }
+        let (best_error, best_violation) = (best.error, best.violation / self.unit);
         DesignReport {
             verdict,
             formation: formation.rows(),
             moments: spectrum::moments(&eigenvalues, self.target.n),
             eigenvalues,
             target_eigenvalues: self.spectrum.eigenvalues.clone(),
-            max_error: best.error,
+            max_error: best_error,
             error_measure: self.spectrum.error_measure(),
             unrealizable_because: check
                 .checks
@@ -689,15 +752,15 @@ impl<'a> Designer<'a> {
                 .map(|c| format!("{}: {}", c.name, c.detail))
                 .collect(),
             min_distance: formation.min_distance(model.metric).0,
-            violation: best.violation,
+            violation: best_violation,
             starts: runs.len(),
             successes,
             cost: self.kind,
             solutions: solutions
                 .iter()
-                .map(|x| x.chunks(d).map(<[f64]>::to_vec).collect())
+                .map(|x| self.physical(x).chunks(d).map(<[f64]>::to_vec).collect())
                 .collect(),
-            runs,
+            runs: runs.into_iter().map(|r| self.to_physical(r)).collect(),
             time_s: clock.elapsed().as_secs_f64(),
         }
     }

@@ -36,9 +36,27 @@ pub struct Spectrum {
 /// (docs/performance.md has the measurements).
 pub const FAER_FROM: usize = 32;
 
+/// A power of two `p` such that `a / p` has its largest entry of order one, when that
+/// entry is far from one; else `None`. The QR iterations underflow to NaN on matrices
+/// whose entries are all near the bottom of the double range (robots many times 1/c
+/// apart have weights like 1e-200). Dividing by a power of two is exact, and the
+/// eigenvectors and the scaled eigenvalues do not change.
+fn rescaling(a: &DMatrix<f64>) -> Option<f64> {
+    let top = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if top == 0.0 || !top.is_finite() || (1e-30..=1e30).contains(&top) {
+        return None;
+    }
+    Some(2f64.powi(top.log2().round() as i32))
+}
+
 impl Spectrum {
     /// Decompose a symmetric matrix.
     pub fn of(a: &DMatrix<f64>) -> Self {
+        if let Some(p) = rescaling(a) {
+            let mut s = Self::of(&(a / p));
+            s.values *= p;
+            return s;
+        }
         if a.nrows() >= FAER_FROM {
             return Self::of_faer(a, true);
         }
@@ -110,6 +128,18 @@ impl Spectrum {
     }
 }
 
+/// The largest of some errors, NaN when any is NaN: a failed evaluation must never read
+/// as a perfect one (`f64::max` drops NaNs).
+pub(crate) fn worst(errors: impl IntoIterator<Item = f64>) -> f64 {
+    errors.into_iter().fold(0.0, |m: f64, e| {
+        if m.is_nan() || e.is_nan() {
+            f64::NAN
+        } else {
+            m.max(e)
+        }
+    })
+}
+
 /// The eigenvalues of a symmetric matrix, ascending.
 ///
 /// ```
@@ -118,6 +148,9 @@ impl Spectrum {
 /// assert_eq!(spectral_design::spectrum::eigenvalues(&a), vec![-2.0, 2.0]);
 /// ```
 pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
+    if let Some(p) = rescaling(a) {
+        return eigenvalues(&(a / p)).into_iter().map(|l| l * p).collect();
+    }
     if a.nrows() >= FAER_FROM {
         return Spectrum::of_faer(a, false).values.as_slice().to_vec();
     }
@@ -410,6 +443,48 @@ fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64)
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn matrices_at_the_bottom_of_the_double_range_keep_finite_spectra() {
+        // Robots 6–30 apart at c = 30: weights from 1e-84 down to 1e-287, on which the
+        // unscaled QR iterations returned NaN and inf (a target at c = 30 then read as
+        // solved exactly).
+        let b = DMatrix::from_row_slice(3, 3, &[0.0, 0.9, 0.1, 0.9, 0.0, 0.4, 0.1, 0.4, 0.0]);
+        let unit = eigenvalues(&b);
+        for (n, scale) in [(3, 1e-200), (3, 1e200), (40, 1e-250)] {
+            let a = if n == 3 {
+                &b * scale
+            } else {
+                DMatrix::from_fn(n, n, |i, j| {
+                    if i == j {
+                        0.0
+                    } else {
+                        scale * (-((i as f64) - (j as f64)).abs()).exp()
+                    }
+                })
+            };
+            let l = eigenvalues(&a);
+            let s = Spectrum::of(&a);
+            assert!(l.iter().all(|v| v.is_finite()), "{l:?}");
+            assert!(s.values.iter().all(|v| v.is_finite()));
+            for (p, q) in l.iter().zip(s.values.iter()) {
+                assert!((p - q).abs() <= 1e-12 * scale, "{p} vs {q}");
+            }
+            if n == 3 {
+                for (p, q) in l.iter().zip(&unit) {
+                    assert!((p / scale - q).abs() < 1e-14, "{p} vs {q}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_worst_error_is_nan_when_any_is() {
+        assert_eq!(worst([0.1, 0.3, 0.2]), 0.3);
+        assert!(worst([0.1, f64::NAN, 0.2]).is_nan());
+        assert!(worst([f64::NAN, 0.1]).is_nan());
+        assert_eq!(worst(std::iter::empty()), 0.0);
+    }
 
     #[test]
     fn spectrum_is_sorted_with_matching_vectors() {

@@ -705,10 +705,14 @@ mod tests {
             problem(r#"{"dim": 4, "c": 1, "metric": "l2", "eigenvalues": [1, -1]}"#)
                 .contains("dim must be")
         );
-        assert!(
-            problem(r#"{"dim": 2, "c": 0, "metric": "l2", "eigenvalues": [1, -1]}"#)
-                .contains("c must be")
-        );
+        for c in ["0", "1e-320", "1e-101", "2e100", "-1"] {
+            let p = problem(&format!(
+                r#"{{"dim": 2, "c": {c}, "metric": "l2", "eigenvalues": [1, -1]}}"#
+            ));
+            assert!(p.contains("c must be a number in [1e-100, 1e100]"), "{p}");
+            // One short line, not the 320 digits of a subnormal.
+            assert!(p.len() < 120, "{p}");
+        }
         assert!(
             problem(r#"{"dim": 2, "c": 1, "metric": "l3", "eigenvalues": [1, -1]}"#)
                 .contains("unknown variant")

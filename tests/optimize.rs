@@ -53,34 +53,40 @@ fn random_targets() -> Vec<Target> {
 #[test]
 fn random_realizable_targets_are_solved_by_16_starts() {
     let mut failures = Vec::new();
-    for t in random_targets() {
-        let r = design(&t, 16, 1);
-        let solved = r.max_error <= 1e-8 && r.violation <= 1e-9;
-        // The verdict follows the certificate exactly.
-        assert_eq!(
-            r.verdict == Verdict::Realizable,
-            solved,
-            "{}",
-            t.display_name()
-        );
-        if !solved {
-            failures.push((
-                t.model.dim,
-                format!(
-                    "{}: n = {}, d = {}, error {:.2e}",
-                    t.display_name(),
-                    t.n,
+    // Four seeds: which 1-D targets a seed misses varies from seed to seed, so a single
+    // seed's count is too noisy to guard against a regression.
+    for seed in 1..=4 {
+        for t in random_targets() {
+            let r = design(&t, 16, seed);
+            let solved = r.max_error <= 1e-8 && r.violation <= 1e-9;
+            // The verdict follows the certificate exactly.
+            assert_eq!(
+                r.verdict == Verdict::Realizable,
+                solved,
+                "{}",
+                t.display_name()
+            );
+            if !solved {
+                failures.push((
                     t.model.dim,
-                    r.max_error
-                ),
-            ));
+                    format!(
+                        "seed {seed}, {}: n = {}, d = {}, c = {:.2}, error {:.2e}",
+                        t.display_name(),
+                        t.n,
+                        t.model.dim,
+                        t.model.c,
+                        r.max_error
+                    ),
+                ));
+            }
         }
     }
-    // Measured: every 2-D and 3-D target is solved; three of the eight 1-D targets, all
-    // with n ≥ 18, are not (docs/optimizer.md). The target was all 24.
+    // Measured: every 2-D and 3-D target is solved by every seed. Of the 32 runs on the
+    // eight 1-D targets, 11 are not, all with n ≥ 14 (docs/optimizer.md); 11 also before
+    // targets with c > 1 were searched at c = 1 (Designer::SEARCH_C). The target was all.
     eprintln!("unsolved: {failures:#?}");
     assert!(failures.iter().all(|(d, _)| *d == 1), "{failures:#?}");
-    assert!(failures.len() <= 3, "{failures:#?}");
+    assert!(failures.len() <= 11, "{failures:#?}");
 }
 
 #[test]
@@ -318,4 +324,64 @@ fn optimize_bad_input_exits_2() {
         .map(|e| e.unwrap().file_name())
         .collect();
     assert_eq!(leftovers.len(), 2, "{leftovers:?}");
+}
+
+/// The spectrum depends on positions only through c·x: a target at a decay constant
+/// outside [`Designer::SEARCH_C`] is designed in rescaled units, so it is solved as well
+/// as at the nearest end of that range, and its formation is that one, scaled.
+#[test]
+fn designs_at_extreme_decay_constants_are_the_rescaled_designs() {
+    let at = |c: &str, extra: &str| {
+        Target::from_json(&format!(
+            r#"{{"dim": 2, "c": {c}, "metric": "l2", "n": 7,
+                "moments": [0, 0.53, 0.64, 1.22]{extra}}}"#
+        ))
+        .unwrap()
+    };
+    for (c, edge, spacing_and_box) in [
+        ("1e6", 1.0, None),
+        ("30", 1.0, None),
+        ("1e-5", 0.01, None),
+        // Spacing and workspace scale with the positions.
+        ("300", 1.0, Some((0.1, 3.0))),
+    ] {
+        let far_c: f64 = c.parse().unwrap();
+        let unit = far_c / edge;
+        let extra = |scale: f64| match spacing_and_box {
+            None => String::new(),
+            Some((r, side)) => format!(
+                r#", "spacing": {}, "workspace": {{"min": [0, 0], "max": [{s}, {s}]}}"#,
+                r * scale,
+                s = side * scale
+            ),
+        };
+        let far = at(c, &extra(1.0 / unit));
+        let near = at(&edge.to_string(), &extra(1.0));
+        let (rf, rn) = (design(&far, 4, 3), design(&near, 4, 3));
+        assert!(
+            rn.max_error <= 1e-8,
+            "c = {edge} {spacing_and_box:?}: {}",
+            rn.max_error
+        );
+        assert!((rf.max_error - rn.max_error).abs() <= 1e-9, "c = {c}");
+        assert_eq!(rf.verdict, rn.verdict);
+        if spacing_and_box.is_some() {
+            // The constraints cross a decimal text and back, which moves them by an ulp:
+            // the paths part, so only the outcome is compared.
+            assert!(rf.violation <= 1e-9 / unit && rf.max_error <= 1e-8);
+            continue;
+        }
+        for (p, q) in rf
+            .formation
+            .iter()
+            .flatten()
+            .zip(rn.formation.iter().flatten())
+        {
+            assert!(
+                (p * unit - q).abs() <= 1e-9 * (1.0 + q.abs()),
+                "c = {c}: {p} vs {q}"
+            );
+        }
+        assert!((rf.min_distance * unit - rn.min_distance).abs() <= 1e-9);
+    }
 }
