@@ -370,6 +370,20 @@ struct TargetFile {
     workspace: Option<Workspace>,
 }
 
+/// Lengths in a target live on the scale 1/c, and the code works with c·x and with
+/// squared distances: a length beyond 1e100/c (with c ≤ 1e100, beyond 1e100 times the
+/// scale) would leave the range of a double there, so it is refused.
+fn within_length_range(what: &str, v: f64, c: f64) -> Result<(), TargetProblem> {
+    if (v * c).abs() > 1e100 {
+        return Err(invalid(format!(
+            "{what} is {v:e}, beyond ±1e100/c = ±{:e}: lengths that far out leave the range \
+             of a double",
+            1e100 / c
+        )));
+    }
+    Ok(())
+}
+
 fn invalid(why: impl Into<String>) -> TargetProblem {
     TargetProblem::Invalid(why.into())
 }
@@ -458,7 +472,7 @@ impl Target {
             n,
             spec,
             moments_to_match: file.moments_to_match,
-            constraints: Self::constraints_of(&file)?,
+            constraints: Self::constraints_of(&file, model.c)?,
             precision,
         })
     }
@@ -492,6 +506,9 @@ impl Target {
                 .into());
             }
             let f = Formation::from_rows(rows)?;
+            for v in f.coords() {
+                within_length_range("a formation coordinate", *v, file.c)?;
+            }
             if let Some((i, j)) = f.coincident_pair() {
                 return Err(invalid(format!(
                     "robots {i} and {j} are at the same position"
@@ -539,12 +556,13 @@ impl Target {
         Ok((spec, n, decimals))
     }
 
-    /// The spacing and workspace of the file.
-    fn constraints_of(file: &TargetFile) -> Result<Constraints, TargetProblem> {
+    /// The spacing and workspace of the file; `c` is the validated decay constant.
+    fn constraints_of(file: &TargetFile, c: f64) -> Result<Constraints, TargetProblem> {
         let spacing = file.spacing.unwrap_or(0.0);
         if spacing < 0.0 {
             return Err(invalid(format!("`spacing` must be ≥ 0, got {spacing}")));
         }
+        within_length_range("`spacing`", spacing, c)?;
         let workspace = match &file.workspace {
             None => None,
             Some(w) => {
@@ -555,6 +573,9 @@ impl Target {
                         w.max.len(),
                         file.dim
                     )));
+                }
+                for v in w.min.iter().chain(&w.max) {
+                    within_length_range("a `workspace` bound", *v, c)?;
                 }
                 Some(Workspace::new(w.min.clone(), w.max.clone()).map_err(invalid)?)
             }
@@ -705,6 +726,21 @@ mod tests {
             problem(r#"{"dim": 4, "c": 1, "metric": "l2", "eigenvalues": [1, -1]}"#)
                 .contains("dim must be")
         );
+        for (c, extra, what) in [
+            ("2", r#", "spacing": 1e300"#, "`spacing`"),
+            (
+                "1e-50",
+                r#", "workspace": {"min": [0, -1e151], "max": [1, 1]}"#,
+                "a `workspace` bound",
+            ),
+        ] {
+            let p = problem(&format!(
+                r#"{{"dim": 2, "c": {c}, "metric": "l2", "eigenvalues": [1, -1]{extra}}}"#
+            ));
+            assert!(p.starts_with(what) && p.contains("beyond ±1e100/c"), "{p}");
+        }
+        let p = problem(r#"{"dim": 1, "c": 1, "metric": "l2", "formation": [[0], [1e101]]}"#);
+        assert!(p.contains("a formation coordinate is 1e101"), "{p}");
         for c in ["0", "1e-320", "1e-101", "2e100", "-1"] {
             let p = problem(&format!(
                 r#"{{"dim": 2, "c": {c}, "metric": "l2", "eigenvalues": [1, -1]}}"#
