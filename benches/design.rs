@@ -3,8 +3,8 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use spectral_design::Target;
+use spectral_design::design::{DesignSettings, Designer};
 use spectral_design::design::{TargetSpectrum, check};
-use spectral_design::optimize::{DesignSettings, Designer};
 
 fn bench(c: &mut Criterion) {
     let hex =

@@ -18,9 +18,9 @@ use std::process::Command;
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
-use spectral_design::control::{Controller, FlowSettings, random_start};
+use spectral_design::control::Integrator;
+use spectral_design::control::flow::{Controller, FlowSettings, random_start};
 use spectral_design::design::TargetSpectrum;
-use spectral_design::motion::Integrator;
 use spectral_design::{Formation, Target};
 
 struct Case {

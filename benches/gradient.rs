@@ -2,11 +2,11 @@
 //! and s = n (docs/performance.md records the numbers).
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use spectral_design::control::random_start;
-use spectral_design::costs::{
+use spectral_design::control::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
 };
-use spectral_design::spectrum::{eigenvalues, moments};
+use spectral_design::control::flow::random_start;
+use spectral_design::model::spectrum::{eigenvalues, moments};
 use spectral_design::{Metric, NetworkModel};
 
 /// Random positions spread over `[0, √n]²`, so the typical weight stays moderate as `n`

@@ -4,7 +4,7 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
-use spectral_design::safety::SafetyFilter;
+use spectral_design::control::safety::SafetyFilter;
 
 fn crowd(n_side: (usize, usize), seed: u64) -> (Vec<f64>, Vec<f64>) {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);

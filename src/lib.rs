@@ -4,47 +4,51 @@
 //! spectrum, after Zavlanos, Preciado and Jadbabaie, *Spectral Control of Mobile Robot
 //! Networks*.
 //!
-//! The pipeline, one module per stage, over shared mathematics:
+//! The crate follows the pipeline, with the shared mathematics written once in
+//! [`model`]:
 //!
-//! | stage | module |
+//! ```text
+//!  target file ──► model::target ──► model::spectrum ──► design::check ──► verdict
+//!                                                            │
+//!                                          design::Designer ◄┘ (realizable or unknown)
+//!                                                 │ formation
+//!              control::flow (gradient flow) ◄────┼────► control::direct (design-then-go)
+//!                         └──────── control::motion, control::safety ───────┘
+//!                                                 │ motions
+//!                                     pipeline (compare) ──► output (JSON, CSV, SVG)
+//! ```
+//!
+//! | module | holds |
 //! |---|---|
-//! | target files | [`target`] |
-//! | design: eigenvalues ↔ moments, realizability | [`design`] |
-//! | optimize: offline multi-start designer | [`optimize`] |
-//! | control: the paper's gradient flow | [`control`] |
-//! | direct: design-then-go (alignment, Hungarian assignment) | [`direct`] |
-//! | compare: the whole pipeline and sweeps | [`pipeline`] |
-//! | moving robots: integration loop, path statistics | [`motion`] |
-//! | safety: the control-barrier-function filter | [`safety`] |
-//! | shared mathematics: network, spectrum, costs and gradients | [`network`], [`spectrum`], [`costs`] |
-//! | SVG plots | [`plot`] |
-//! | output files, written atomically | [`export`] |
+//! | [`model`] | robots and their network, spectra and moments, target files, their errors |
+//! | [`design`] | realizability check ([`design::check`]) and the offline designer ([`design::Designer`]) |
+//! | [`control`] | spectral costs, the paper's controller ([`control::Controller`]), design-then-go, the safety filter, the integration loop |
+//! | [`pipeline`] | the whole job on one target ([`pipeline::run`]) and sweeps over seeds |
+//! | [`output`] | output files, written atomically, and SVG charts |
+//!
+//! The binary (`src/cli/`) is a thin layer over [`pipeline`] and the stages.
 //!
 //! ```
-//! use spectral_design::{design, Target};
+//! use spectral_design::{Target, Verdict, check};
 //! let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
 //!     "formation": [[0, 0], [1, 0], [0, 1]]}"#).unwrap();
-//! let report = design::check(&t);
-//! assert_eq!(report.verdict, design::Verdict::Realizable);
+//! let report = check(&t);
+//! assert_eq!(report.verdict, Verdict::Realizable);
 //! ```
 #![warn(missing_docs)]
 
 pub mod control;
-pub mod costs;
 pub mod design;
-pub mod direct;
-pub mod error;
-pub mod export;
-pub mod motion;
-pub mod network;
-pub mod optimize;
+pub mod model;
+pub mod output;
 pub mod pipeline;
-pub mod plot;
-pub mod safety;
-pub mod spectrum;
-pub mod target;
 
-pub use error::{ModelError, SpectrumError, TargetError, TargetProblem};
-pub use network::{Formation, Metric, NetworkModel};
-pub use spectrum::Spectrum;
-pub use target::{Constraints, Target, Workspace};
+pub use control::{Controller, FlowReport, FlowSettings, Integrator, SafetyFilter};
+pub use design::{
+    CheckReport, DesignReport, DesignSettings, Designer, TargetSpectrum, Verdict, check,
+};
+pub use model::error::{ModelError, SpectrumError, TargetError, TargetProblem};
+pub use model::network::{Formation, Metric, NetworkModel};
+pub use model::spectrum::Spectrum;
+pub use model::target::{Constraints, Target, Workspace};
+pub use pipeline::{PipelineReport, PipelineSettings};

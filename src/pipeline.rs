@@ -1,29 +1,32 @@
 //! The tool's main job: check → design → flow → direct → compare.
 //!
-//! - **check**: realizability of the requested spectrum ([`crate::design`]);
-//! - **design**: the offline optimizer finds a feasible formation ([`crate::optimize`]);
+//! - **check**: realizability of the requested spectrum ([`crate::design::realizability`]);
+//! - **design**: the offline optimizer finds a feasible formation ([`crate::design::optimizer`]);
 //! - **flow**: the paper's gradient controller drives the robots from the start to the
-//!   *designed* formation's spectrum ([`crate::control`]). When the requested spectrum is
+//!   *designed* formation's spectrum ([`crate::control::flow`]). When the requested spectrum is
 //!   not met exactly, that is the nearest feasible one found, and the report says so;
 //! - **direct**: the same robots drive straight to the designed formation, aligned and
-//!   assigned for least travel ([`crate::direct`]);
+//!   assigned for least travel ([`crate::control::direct`]);
 //! - **comparison**: both motions measured the same way.
 //!
-//! Both motions can pass through the safety filter ([`crate::safety`]).
+//! Both motions can pass through the safety filter ([`crate::control::safety`]).
 
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::control::{Controller, Flow, FlowError, FlowReport, FlowSettings, random_start};
-use crate::design::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
-use crate::direct::{Direct, DirectReport, drive};
-use crate::motion::{Integrator, MotionReport};
-use crate::network::{Formation, Metric};
-use crate::optimize::{DesignError, DesignReport, DesignSettings, Designer, SUCCESS_TOLERANCE};
-use crate::safety::{SafetyError, SafetyFilter};
-use crate::target::{Spec, Target, Workspace};
+use crate::control::direct::{Direct, DirectReport, drive};
+use crate::control::flow::{Controller, Flow, FlowError, FlowReport, FlowSettings};
+use crate::control::motion::{Integrator, MotionReport};
+use crate::control::safety::{SafetyError, SafetyFilter};
+use crate::design::optimizer::{
+    DesignError, DesignReport, DesignSettings, Designer, SUCCESS_TOLERANCE,
+};
+use crate::design::realizability::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
+use crate::model::error::SettingError;
+use crate::model::network::{Formation, Metric, uniform_in_box};
+use crate::model::target::{Spec, Target, Workspace};
 
-pub use crate::target::DEFAULT_FLOW_MOMENTS;
+pub use crate::model::target::DEFAULT_FLOW_MOMENTS;
 
 /// The default safety radius as a fraction of the target's spacing. Designed formations
 /// usually have pairs exactly at the spacing; with the radius equal to it, the last
@@ -33,19 +36,35 @@ pub const SAFETY_MARGIN: f64 = 0.9;
 
 /// Why the pipeline could not run.
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum PipelineError {
     /// The designer cannot run (infeasible constraints, bad settings).
-    #[error("{0}")]
+    #[error(transparent)]
     Design(#[from] DesignError),
     /// The flow cannot run, or produced non-finite values.
-    #[error("{0}")]
+    #[error(transparent)]
     Flow(#[from] FlowError),
     /// A safety setting is out of range.
-    #[error("{0}")]
+    #[error(transparent)]
     Safety(#[from] SafetyError),
-    /// No random start could be drawn.
-    #[error("{0}")]
-    Start(String),
+    /// No random start keeps the safety radius.
+    #[error(transparent)]
+    Start(#[from] StartError),
+}
+
+/// No random start could be drawn.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[error(
+    "cannot draw {n} robots {radius} apart at random in the {}; give a start formation",
+    if *in_workspace { "workspace" } else { "start box" }
+)]
+pub struct StartError {
+    /// Robots.
+    pub n: usize,
+    /// The safety radius they must keep.
+    pub radius: f64,
+    /// Whether they were drawn in the target's workspace (else in a growing box).
+    pub in_workspace: bool,
 }
 
 /// Settings of a pipeline run, validated by their `with_*` builders.
@@ -97,7 +116,7 @@ impl PipelineSettings {
                     None => f,
                 }),
             integrator: Integrator::Auto,
-            samples: crate::motion::DEFAULT_SAMPLES,
+            samples: crate::control::motion::DEFAULT_SAMPLES,
         }
     }
 
@@ -108,7 +127,7 @@ impl PipelineSettings {
     }
 
     /// How many trajectory samples each motion keeps (default
-    /// [`crate::motion::DEFAULT_SAMPLES`], at least 1).
+    /// [`crate::control::motion::DEFAULT_SAMPLES`], at least 1).
     pub fn with_samples(mut self, samples: usize) -> Result<Self, PipelineError> {
         FlowSettings::default().with_samples(samples)?;
         self.samples = samples;
@@ -123,12 +142,10 @@ impl PipelineSettings {
 
     /// Moments `s ≥ 1` the flow matches (checked against `n` when the run starts).
     pub fn with_moments(mut self, s: usize) -> Result<Self, PipelineError> {
-        if s == 0 {
-            return Err(PipelineError::Flow(FlowError::Setting(
-                "--moments must be at least 1".into(),
-            )));
-        }
-        self.moments = Some(s);
+        self.moments = Some(
+            SettingError::at_least("the number of moments matched", s, 1)
+                .map_err(FlowError::from)?,
+        );
         Ok(self)
     }
 
@@ -193,7 +210,7 @@ pub struct MethodSummary {
     /// Whether the controller's own stopping rule ended the motion.
     pub converged: bool,
     /// How the motion ended.
-    pub ended_by: crate::motion::Ending,
+    pub ended_by: crate::control::motion::Ending,
     /// Wall-clock compute time (for design-then-go: the design plus the motion).
     pub compute_time_s: f64,
     /// Gradient evaluations of a spectral cost (the flow's right-hand sides; the
@@ -371,7 +388,7 @@ pub struct PipelineRun {
 /// ```
 /// use spectral_design::pipeline::random_safe_start;
 /// let f = random_safe_start(7, 2, 3, Some(0.2), None).unwrap();
-/// assert!(spectral_design::safety::min_euclidean_distance(f.coords(), 2).0 >= 0.2);
+/// assert!(spectral_design::control::safety::min_euclidean_distance(f.coords(), 2).0 >= 0.2);
 /// let w = spectral_design::Workspace::new(vec![0.0], vec![1.0]).unwrap();
 /// assert!(random_safe_start(50, 1, 3, Some(0.5), Some(&w)).is_err());
 /// ```
@@ -381,23 +398,22 @@ pub fn random_safe_start(
     seed: u64,
     radius: Option<f64>,
     workspace: Option<&Workspace>,
-) -> Result<Formation, String> {
-    use rand::{Rng, SeedableRng};
+) -> Result<Formation, StartError> {
+    use rand::SeedableRng;
     let (lo, mut side): (Vec<f64>, Vec<f64>) = match workspace {
         Some(w) => (w.min.clone(), w.sides()),
         None => (vec![0.0; dim], vec![1.0; dim]),
     };
-    let place = |x: &mut Vec<f64>, side: &[f64]| {
-        for (k, v) in x.iter_mut().enumerate() {
-            *v = lo[k % dim] + side[k % dim] * *v;
-        }
-    };
-    let mut plain = random_start(n, dim, seed).coords().to_vec();
-    place(&mut plain, &side);
+    let plain = uniform_in_box(
+        &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+        n,
+        &lo,
+        &side,
+    );
     let Some(r) = radius else {
         return Ok(Formation::new(dim, plain).expect("n ≥ 2 robots of dim coordinates"));
     };
-    if crate::safety::min_euclidean_distance(&plain, dim).0 >= r {
+    if crate::control::safety::min_euclidean_distance(&plain, dim).0 >= r {
         return Ok(Formation::new(dim, plain).expect("n ≥ 2 robots of dim coordinates"));
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -406,9 +422,7 @@ pub fn random_safe_start(
             let mut x: Vec<f64> = Vec::with_capacity(n * dim);
             'robots: for _ in 0..n {
                 for _ in 0..20_000 {
-                    let p: Vec<f64> = (0..dim)
-                        .map(|k| lo[k] + side[k] * rng.random::<f64>())
-                        .collect();
+                    let p = uniform_in_box(&mut rng, 1, &lo, &side);
                     if x.chunks(dim).all(|q| Metric::L2.distance(q, &p) >= r) {
                         x.extend(p);
                         continue 'robots;
@@ -425,14 +439,11 @@ pub fn random_safe_start(
         }
         side.iter_mut().for_each(|s| *s *= 1.25);
     }
-    Err(format!(
-        "cannot draw {n} robots {r} apart at random in the {}; give a start with --from",
-        if workspace.is_some() {
-            "workspace"
-        } else {
-            "start box"
-        }
-    ))
+    Err(StartError {
+        n,
+        radius: r,
+        in_workspace: workspace.is_some(),
+    })
 }
 
 /// Run the pipeline on `target` from `start` (default: a random start from the seed).
@@ -472,12 +483,12 @@ pub fn run_with_progress(
 ) -> Result<PipelineRun, PipelineError> {
     let spectrum = TargetSpectrum::of(target);
     let s = settings.moments.unwrap_or(target.flow_moments());
-    if s > target.n {
-        return Err(FlowError::Setting(format!(
-            "{s} moments asked for: outside 1..={}, the moments the target determines \
-             (n = {})",
-            target.n, target.n
-        ))
+    if s < 1 || s > target.n {
+        return Err(FlowError::Moments {
+            asked: s,
+            available: target.n,
+            n: target.n,
+        }
         .into());
     }
     let flow_settings = FlowSettings::default()
@@ -501,7 +512,7 @@ pub fn run_with_progress(
     };
     // Refuse a bad start before any work: its shape, its coordinates, and the safety
     // radius and workspace when the filter is on.
-    crate::control::check_start(target, settings.safety.as_ref(), &start)?;
+    crate::control::flow::check_start(target, settings.safety.as_ref(), &start)?;
 
     let check = check_spectrum(target, &spectrum);
     let mut stages = vec![StageStatus::ran("check", None)];
@@ -557,7 +568,7 @@ pub fn run_with_progress(
         spec: Spec::Formation(designed_formation),
         moments_to_match: Some(s),
         constraints: target.constraints.clone(),
-        precision: crate::target::Precision::EXACT,
+        precision: crate::model::target::Precision::EXACT,
     };
     let designed_spectrum = TargetSpectrum::of(&designed);
     let flow = Controller::new(&designed, &designed_spectrum, flow_settings)
@@ -633,7 +644,7 @@ fn compare(
 ) -> Comparison {
     let requested_met = design.verdict == Verdict::Realizable
         && design.max_error <= SUCCESS_TOLERANCE
-        && design.violation <= crate::optimize::FEASIBILITY_TOLERANCE;
+        && design.violation <= crate::design::optimizer::FEASIBILITY_TOLERANCE;
     let mut notes = Vec::new();
     if !requested_met {
         notes.push(format!(
@@ -672,7 +683,7 @@ fn compare(
         ));
     }
     if let Some(w) = &target.constraints.workspace {
-        let tolerance = crate::safety::WORKSPACE_TOLERANCE * (1.0 + w.scale());
+        let tolerance = crate::control::safety::WORKSPACE_TOLERANCE * (1.0 + w.scale());
         for (name, m) in [("flow", &flow.motion), ("design-then-go", &direct.motion)] {
             let out = m.path.max_workspace_violation;
             if out > tolerance {
@@ -702,8 +713,11 @@ fn compare(
         ));
     }
     if let Some(f) = &settings.safety {
-        let designed_gap =
-            crate::safety::min_euclidean_distance(&design.formation.concat(), target.model.dim).0;
+        let designed_gap = crate::control::safety::min_euclidean_distance(
+            &design.formation.concat(),
+            target.model.dim,
+        )
+        .0;
         if designed_gap < f.radius {
             notes.push(format!(
                 "the designed formation has two robots {designed_gap:.4} apart, inside the \
@@ -796,7 +810,7 @@ impl Comparison {
                 format_quantity(m.settling_time)
             }),
             both("motion ended by", &|m| match m.ended_by {
-                crate::motion::Ending::Converged => m.ended_by.describe().to_string(),
+                crate::control::motion::Ending::Converged => m.ended_by.describe().to_string(),
                 other => format!("{} at t = {}", other.describe(), format_quantity(m.t_final)),
             }),
             both("compute time (s)", &|m| format_quantity(m.compute_time_s)),
@@ -1060,9 +1074,11 @@ mod tests {
     fn csv_columns_are_the_row_fields_in_order_and_messages_are_escaped() {
         let row = SweepRow::of(
             7,
-            Err(PipelineError::Start(
-                "a message, with \"quotes\", a comma\nand a newline".into(),
-            )),
+            Err(PipelineError::Design(DesignError::Infeasible {
+                n: 2,
+                spacing: 1.0,
+                detail: "a message, with \"quotes\", a comma\nand a newline".into(),
+            })),
         );
         let mut w = csv::Writer::from_writer(Vec::new());
         w.serialize(&row).unwrap();
@@ -1074,7 +1090,8 @@ mod tests {
         let record = reader.records().next().unwrap().unwrap();
         assert_eq!(
             &record[1],
-            "a message, with \"quotes\", a comma\nand a newline"
+            "infeasible constraints: 2 robots at spacing 1 do not fit in the workspace (a \
+             message, with \"quotes\", a comma\nand a newline)"
         );
         assert_eq!(&record[0], "7");
     }

@@ -260,7 +260,7 @@ fn bad_input_exits_2_with_one_line_naming_the_file() {
 #[test]
 fn moments_of_a_real_formation_are_never_unrealizable_when_eigenvalues_are_clustered() {
     use spectral_design::design::TargetSpectrum;
-    use spectral_design::spectrum::{eigenvalues, moments};
+    use spectral_design::model::spectrum::{eigenvalues, moments};
     use spectral_design::{Metric, NetworkModel};
     let c = 0.32838213718657994;
     let model = NetworkModel::new(1, c, Metric::L1).unwrap();
@@ -312,8 +312,8 @@ fn moments_of_a_real_formation_are_never_unrealizable_when_eigenvalues_are_clust
 
 #[test]
 fn eigenvalue_uncertainty_matches_perturbed_moments() {
-    use spectral_design::design::eigenvalue_uncertainty;
-    use spectral_design::spectrum::{moments, moments_to_eigenvalues};
+    use spectral_design::design::realizability::eigenvalue_uncertainty;
+    use spectral_design::model::spectrum::{moments, moments_to_eigenvalues};
     // Well-separated eigenvalues: moving one moment by δ moves λ_j by
     // |[t^{k−1}] L_j|·(n/k)·δ to first order; the reported uncertainty is twice the sum of
     // those over k.

@@ -3,10 +3,10 @@
 mod common;
 
 use proptest::prelude::*;
-use spectral_design::costs::{
+use spectral_design::control::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, hessian,
 };
-use spectral_design::spectrum::{eigenvalues, moments};
+use spectral_design::model::spectrum::{eigenvalues, moments};
 use spectral_design::{Metric, NetworkModel};
 
 /// Random positions with every coordinate difference at least 1e-3 (so central
@@ -242,7 +242,7 @@ fn moment_gradient_is_the_papers_lemma() {
     let target = [0.0, 0.3, 0.2, 0.25, 0.2];
     let n = 5;
     let a = model.adjacency(&x);
-    let m = spectral_design::spectrum::moments_of_matrix(&a, n);
+    let m = spectral_design::model::spectrum::moments_of_matrix(&a, n);
     let mut u = vec![0.0; 10];
     let mut power = nalgebra::DMatrix::<f64>::identity(n, n);
     for k in 1..=n {
@@ -276,7 +276,7 @@ fn moment_gradient_is_the_papers_lemma() {
 /// solver's constant) through the cost itself. It returns the propagated errors of the
 /// value and of ∂F/∂A; the test adds the relative 1e-10 and 1e-9 it always allowed.
 fn routes_tolerance(a: &nalgebra::DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, f64) {
-    use spectral_design::spectrum::moments_of_matrix;
+    use spectral_design::model::spectrum::moments_of_matrix;
     let n = a.nrows();
     let u = f64::EPSILON / 2.0;
     let rho = eigenvalues(a).iter().fold(0.0f64, |r, l| r.max(l.abs()));
@@ -314,7 +314,7 @@ fn routes_tolerance(a: &nalgebra::DMatrix<f64>, s: usize, cost: &dyn SpectralCos
 }
 
 fn routes_agree(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), TestCaseError> {
-    use spectral_design::costs::{POWERS_UP_TO, by_eigendecomposition, by_powers};
+    use spectral_design::control::costs::{POWERS_UP_TO, by_eigendecomposition, by_powers};
     let a = model.adjacency(x);
     for (name, cost) in costs(model, x, other) {
         let Some(s) = cost.moment_order() else {

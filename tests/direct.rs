@@ -5,8 +5,8 @@ mod common;
 
 use common::*;
 use rand::{Rng, SeedableRng};
-use spectral_design::direct::{align, assign, drive};
-use spectral_design::network::Metric;
+use spectral_design::control::direct::{align, assign, drive};
+use spectral_design::model::network::Metric;
 use spectral_design::{NetworkModel, Target, Workspace};
 
 fn points(rng: &mut impl Rng, n: usize, d: usize, scale: f64) -> Vec<f64> {
@@ -87,8 +87,8 @@ fn aligned_assignment_is_optimal_for_its_placement_and_keeps_the_spectrum() {
             let a = align(&model, None, &robots, &design);
             let goals: Vec<f64> = a.goals.concat();
             // The goals are the designed formation moved by an isometry of the metric.
-            let l0 = spectral_design::spectrum::eigenvalues(&model.adjacency(&design));
-            let l1 = spectral_design::spectrum::eigenvalues(&model.adjacency(&goals));
+            let l0 = spectral_design::model::spectrum::eigenvalues(&model.adjacency(&design));
+            let l1 = spectral_design::model::spectrum::eigenvalues(&model.adjacency(&goals));
             for (u, v) in l0.iter().zip(&l1) {
                 assert!((u - v).abs() < 1e-12, "{metric:?} d = {d}: {u} vs {v}");
             }
@@ -109,7 +109,7 @@ fn a_moved_copy_of_the_design_is_reached_without_travel() {
     // Rotate the hexagon by 40°, reflect it and relabel: the alignment undoes all three.
     let hex = Target::load(target("hex.json").as_ref()).unwrap();
     let design = match &hex.spec {
-        spectral_design::target::Spec::Formation(f) => f.coords().to_vec(),
+        spectral_design::model::target::Spec::Formation(f) => f.coords().to_vec(),
         _ => unreachable!(),
     };
     let (s, c) = 40f64.to_radians().sin_cos();
@@ -127,10 +127,10 @@ fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
     let t = Target::load(target("grid9-spaced.json").as_ref()).unwrap();
     let w: &Workspace = t.constraints.workspace.as_ref().unwrap();
     let spectrum = spectral_design::design::TargetSpectrum::of(&t);
-    let designer = spectral_design::optimize::Designer::new(
+    let designer = spectral_design::design::Designer::new(
         &t,
         &spectrum,
-        spectral_design::optimize::DesignSettings::default(),
+        spectral_design::design::DesignSettings::default(),
     )
     .unwrap();
     let report = designer.run(&spectral_design::design::check_spectrum(&t, &spectrum));
@@ -145,7 +145,7 @@ fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
         &spectrum.moments[..4],
         None,
         100.0,
-        spectral_design::motion::Integrator::Bdf,
+        spectral_design::control::Integrator::Bdf,
     );
     for g in &run.report.alignment.goals {
         assert!(w.contains(g), "goal {g:?} outside the workspace");

@@ -4,9 +4,9 @@
 mod common;
 
 use common::*;
-use spectral_design::control::{Controller, CostKind, FlowSettings, random_start};
+use spectral_design::control::Integrator;
+use spectral_design::control::flow::{Controller, CostKind, FlowSettings, random_start};
 use spectral_design::design::TargetSpectrum;
-use spectral_design::motion::Integrator;
 use spectral_design::{Formation, Target};
 
 fn hex() -> (Target, TargetSpectrum) {
@@ -196,7 +196,7 @@ fn a_flow_that_hits_a_limit_says_so_in_plain_words() {
         .flow(&random_start(7, 2, 1))
         .unwrap();
     let m = &flow.report.motion;
-    assert_eq!(m.ended_by, spectral_design::motion::Ending::StepLimit);
+    assert_eq!(m.ended_by, spectral_design::control::Ending::StepLimit);
     assert!(
         m.stop_reason
             .starts_with("the step limit (20 steps) was reached at t = "),
@@ -408,14 +408,19 @@ fn flow_bad_input_exits_2() {
         let start = write(name, contents);
         assert_bad_input(&run(&["flow", &hex, "--from", &start]), name, needle);
     }
+    assert_bad_input(
+        &run(&["flow", &hex, "--moments", "8"]),
+        "hex.json",
+        "outside 1..=7",
+    );
     for (flag, value, needle) in [
-        ("--moments", "8", "outside 1..=7"),
         ("--moments", "0", "at least 1"),
-        ("--horizon", "0", "horizon"),
-        ("--horizon", "-5", "horizon"),
-        ("--epsilon", "-1", "barrier constant"),
+        ("--horizon", "0", "finite number > 0"),
+        ("--horizon", "-5", "finite number > 0"),
+        ("--epsilon", "-1", "finite number > 0"),
+        ("--samples", "0", "at least 1"),
     ] {
-        assert_bad_input(&run(&["flow", &hex, flag, value]), "hex.json", needle);
+        assert_flag_error(&run(&["flow", &hex, flag, value]), flag, needle);
     }
     let truncated = target("hex-moments4.json");
     assert_bad_input(

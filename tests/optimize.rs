@@ -4,12 +4,12 @@ mod common;
 
 use common::*;
 use rand::{Rng, SeedableRng};
+use spectral_design::design::{DesignSettings, Designer};
 use spectral_design::design::{TargetSpectrum, Verdict, check};
-use spectral_design::optimize::{DesignSettings, Designer};
-use spectral_design::spectrum::eigenvalues;
+use spectral_design::model::spectrum::eigenvalues;
 use spectral_design::{Formation, Metric, Target};
 
-fn design(t: &Target, starts: usize, seed: u64) -> spectral_design::optimize::DesignReport {
+fn design(t: &Target, starts: usize, seed: u64) -> spectral_design::design::DesignReport {
     let ts = TargetSpectrum::of(t);
     let settings = DesignSettings::default()
         .with_starts(starts)
@@ -186,7 +186,7 @@ fn exported_formations_meet_spacing_and_workspace() {
         }
         for p in exported {
             let back = Target::load(&p).unwrap();
-            let spectral_design::target::Spec::Formation(f) = &back.spec else {
+            let spectral_design::model::target::Spec::Formation(f) = &back.spec else {
                 panic!()
             };
             assert!(
@@ -288,15 +288,15 @@ fn optimize_bad_input_exits_2() {
         "{text}"
     );
     let hex = target("hex.json");
-    assert_bad_input(
+    assert_flag_error(
         &run(&["optimize", &hex, "--starts", "0"]),
-        "hex.json",
-        "--starts must be at least 1",
+        "--starts",
+        "must be at least 1",
     );
-    assert_bad_input(
+    assert_flag_error(
         &run(&["optimize", &hex, "--keep", "0"]),
-        "hex.json",
-        "--keep must be at least 1",
+        "--keep",
+        "must be at least 1",
     );
     // An --out that is a file, and one under /proc: clear error, nothing left behind.
     let file = dir.path().join("a-file");

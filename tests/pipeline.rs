@@ -382,20 +382,7 @@ fn bad_input_exits_2_with_one_line() {
     let far = far.to_str().unwrap();
     let cases: Vec<(Vec<&str>, &str, &str)> = vec![
         (vec!["missing.json"], "missing.json", "cannot read file"),
-        (vec![&hex, "--moments", "0"], "hex.json", "at least 1"),
         (vec![&hex, "--moments", "99"], "hex.json", "outside 1..=7"),
-        (vec![&hex, "--horizon", "-1"], "hex.json", "horizon"),
-        (vec![&hex, "--starts", "0"], "hex.json", "--starts"),
-        (
-            vec![&hex, "--safety-radius", "0"],
-            "hex.json",
-            "safety radius",
-        ),
-        (
-            vec![&hex, "--safety-radius", "0.1", "--max-speed", "-2"],
-            "hex.json",
-            "speed limit",
-        ),
         (
             vec![&hex, "--max-speed", "2"],
             "hex.json",
@@ -428,6 +415,29 @@ fn bad_input_exits_2_with_one_line() {
     for (args, file, needle) in cases {
         let out = run(&args);
         assert_bad_input(&out, file, needle);
+    }
+    // Flag values that can never be right are refused by the command line, naming the flag.
+    for (args, flag, needle) in [
+        (vec![&hex, "--moments", "0"], "--moments", "at least 1"),
+        (
+            vec![&hex, "--horizon", "-1"],
+            "--horizon",
+            "finite number > 0",
+        ),
+        (vec![&hex, "--starts", "0"], "--starts", "at least 1"),
+        (vec![&hex, "--safety-radius", "0"], "--safety-radius", "> 0"),
+        (
+            vec![&hex, "--safety-radius", "0.1", "--max-speed", "-2"],
+            "--max-speed",
+            "> 0",
+        ),
+        (
+            vec!["sweep", &hex, "--seeds", "1..2", "--safety-gain", "inf"],
+            "--safety-gain",
+            "finite",
+        ),
+    ] {
+        assert_flag_error(&run(&args), flag, needle);
     }
     // An output directory that cannot be written: refused before any work, nothing left.
     let blocker = dir.path().join("file");

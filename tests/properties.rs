@@ -4,8 +4,8 @@ mod common;
 
 use nalgebra::DMatrix;
 use proptest::prelude::*;
-use spectral_design::design::{Verdict, check, eigenvalue_uncertainty};
-use spectral_design::spectrum::{
+use spectral_design::design::realizability::{Verdict, check, eigenvalue_uncertainty};
+use spectral_design::model::spectrum::{
     eigenvalues, elementary_from_moments, moments, moments_of_matrix, moments_to_eigenvalues,
 };
 use spectral_design::{Formation, Metric, NetworkModel, Target};

@@ -5,8 +5,8 @@
 mod common;
 
 use common::*;
+use spectral_design::control::motion::{Ending, Integration, Velocity, VelocityField, integrate};
 use spectral_design::design::{Verdict, check};
-use spectral_design::motion::{Ending, Integration, Velocity, VelocityField, integrate};
 use spectral_design::{Metric, NetworkModel, Target};
 
 fn write(dir: &tempfile::TempDir, name: &str, text: &str) -> String {

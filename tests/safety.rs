@@ -5,8 +5,8 @@ mod common;
 
 use common::*;
 use spectral_design::Target;
+use spectral_design::control::safety::{SafetyFilter, min_euclidean_distance};
 use spectral_design::pipeline::{self, PipelineSettings};
-use spectral_design::safety::{SafetyFilter, min_euclidean_distance};
 
 fn min_along(states: &[Vec<f64>], d: usize) -> f64 {
     states

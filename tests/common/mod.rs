@@ -49,6 +49,24 @@ pub fn json(out: &Output) -> serde_json::Value {
 
 /// Assert a bad-input failure: exit 2, one line on stderr naming `file` and containing
 /// `needle`, no panic.
+/// A command line with a bad flag value: exit 2, one line that names the flag and says
+/// what it must be.
+pub fn assert_flag_error(out: &Output, flag: &str, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "exit code for {flag}: {err}");
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "one line expected: {err}"
+    );
+    assert!(
+        err.contains(&format!("'{flag} ")),
+        "error should name {flag}: {err}"
+    );
+    assert!(err.contains(needle), "error should say `{needle}`: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
 pub fn assert_bad_input(out: &Output, file: &str, needle: &str) {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(

@@ -16,12 +16,12 @@ use pathfinding::kuhn_munkres::kuhn_munkres_min;
 use pathfinding::matrix::Matrix;
 use serde::Serialize;
 
-use crate::motion::{
+use crate::control::motion::{
     Ending, Integration, Integrator, MotionReport, Velocity, VelocityField, integrate,
 };
-use crate::network::{Metric, NetworkModel};
-use crate::safety::SafetyFilter;
-use crate::target::Workspace;
+use crate::control::safety::SafetyFilter;
+use crate::model::network::{Metric, NetworkModel};
+use crate::model::target::Workspace;
 
 /// The placement of the designed formation chosen for the robots.
 #[derive(Debug, Clone, Serialize)]
@@ -51,7 +51,7 @@ pub struct Alignment {
 /// is therefore optimal to a relative `n·10⁻¹²`.
 ///
 /// ```
-/// use spectral_design::direct::assign;
+/// use spectral_design::control::direct::assign;
 /// let robots = [0.0, 0.0, 1.0, 0.0];
 /// let slots = [1.1, 0.0, 0.1, 0.0];
 /// let (a, total) = assign(&robots, &slots, 2);
@@ -151,7 +151,7 @@ fn fit_translation(
         return Some(wanted.to_vec());
     };
     // The designer accepts constraint violations up to FEASIBILITY_TOLERANCE.
-    let slack = crate::optimize::FEASIBILITY_TOLERANCE
+    let slack = crate::design::optimizer::FEASIBILITY_TOLERANCE
         * (1.0 + w.sides().iter().copied().fold(0.0, f64::max));
     (0..dim)
         .map(|r| {
@@ -181,7 +181,7 @@ fn fit_translation(
 ///
 /// ```
 /// use spectral_design::{Metric, NetworkModel};
-/// use spectral_design::direct::align;
+/// use spectral_design::control::direct::align;
 /// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
 /// // The designed pair, turned by 90° and moved: aligned with no travel at all.
 /// let p = [0.0, 0.0, 1.0, 0.0];
@@ -396,8 +396,8 @@ pub struct Direct {
 ///
 /// ```
 /// use spectral_design::{Metric, NetworkModel};
-/// use spectral_design::direct::drive;
-/// use spectral_design::motion::Integrator;
+/// use spectral_design::control::direct::drive;
+/// use spectral_design::control::Integrator;
 /// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
 /// let designed = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0];
 /// let start = [3.0, 3.0, 3.5, 3.0, 3.0, 4.0];
@@ -428,7 +428,7 @@ pub fn drive(
     let mut settings = Integration::new(horizon, 1e-8, 1e-12 * scale);
     settings.integrator = integrator;
     let motion = integrate(&field, safety, model, workspace, 0.0, x0, settings, &|_| {});
-    let target_eigenvalues = crate::spectrum::eigenvalues(&model.adjacency(designed));
+    let target_eigenvalues = crate::model::spectrum::eigenvalues(&model.adjacency(designed));
     let report = DirectReport {
         gain: 1.0,
         final_formation: motion

@@ -1,6 +1,6 @@
 //! The control stage: the paper's closed loop `ẋ = u = −∇_x(f_s + b_s)` (its eq. (8)),
 //! integrated as the stiff system it is, by default with variable-order BDF
-//! ([`crate::motion`]).
+//! ([`crate::control::motion`]).
 //!
 //! The problem (which cost, which target) is kept apart from the integration loop: a
 //! [`Controller`] holds the model and the cost, [`Controller::flow`] runs it.
@@ -12,21 +12,23 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::costs::{
+use crate::control::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
 };
-use crate::design::TargetSpectrum;
-use crate::motion::{
+use crate::control::motion::{
     DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport, Velocity,
     VelocityField, integrate,
 };
-use crate::network::{Formation, NetworkModel};
-use crate::safety::{SafetyError, SafetyFilter};
-use crate::target::{Target, Workspace};
+use crate::control::safety::{SafetyError, SafetyFilter};
+use crate::design::realizability::TargetSpectrum;
+use crate::model::error::{SettingError, SpectrumError};
+use crate::model::network::{Formation, NetworkModel};
+use crate::model::target::{Target, Workspace};
 
 /// Which spectral cost the controller descends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
+#[non_exhaustive]
 pub enum CostKind {
     /// The paper's `f_s = Σ_{k≤s} (1/4k)(m_k − m*_k)²`, with its barrier `b_s`.
     Moments,
@@ -34,6 +36,9 @@ pub enum CostKind {
     Weighted,
     /// Eigenvalue matching `½ Σ (λ_i − λ*_i)²` (no barrier: it has no moment boundary).
     Eigen,
+    /// A cost of the caller's, given to [`Controller::with_spectral_cost`] (no barrier).
+    /// As a setting it stands for the eigenvalue cost until that call replaces it.
+    Custom,
 }
 
 impl CostKind {
@@ -43,12 +48,14 @@ impl CostKind {
             CostKind::Moments => "moments",
             CostKind::Weighted => "weighted",
             CostKind::Eigen => "eigen",
+            CostKind::Custom => "custom",
         }
     }
 }
 
 /// A flow that could not be set up or did not produce a usable result.
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum FlowError {
     /// The start does not fit the target.
     #[error("start formation has {got_n} robots in {got_d} dimensions, the target has {n} in {d}")]
@@ -66,8 +73,20 @@ pub enum FlowError {
     #[error("start formation has robots {0} and {1} at the same position")]
     Coincident(usize, usize),
     /// A setting is out of range.
-    #[error("{0}")]
-    Setting(String),
+    #[error(transparent)]
+    Setting(#[from] SettingError),
+    /// More moments asked for than the target determines.
+    #[error(
+        "{asked} moments asked for: outside 1..={available}, the moments the target determines (n = {n})"
+    )]
+    Moments {
+        /// Moments asked for.
+        asked: usize,
+        /// Moments the target determines.
+        available: usize,
+        /// Robots.
+        n: usize,
+    },
     /// A start coordinate too large for the model (the weights underflow to zero).
     #[error(
         "start formation: robot {robot} has coordinate {value:e}; coordinates must be within \
@@ -85,14 +104,27 @@ pub enum FlowError {
     )]
     UnsafeStart(SafetyError),
     /// The eigenvalue cost needs a full spectrum.
-    #[error("the eigenvalue cost needs the full target spectrum, but {0}")]
-    NoSpectrum(String),
+    #[error("the eigenvalue cost needs the full target spectrum")]
+    NoSpectrum(#[source] SpectrumError),
     /// The integration produced NaN or infinity.
     #[error("the flow produced non-finite values at t = {t}; no result is reported")]
     NonFinite {
         /// Time of the first non-finite state.
         t: f64,
     },
+}
+
+/// A safety filter built for the target's dimension.
+fn same_dimension(filter: &SafetyFilter, dim: usize) -> Result<(), SettingError> {
+    if filter.dim() == dim {
+        Ok(())
+    } else {
+        Err(SettingError::Dimension {
+            what: "the safety filter",
+            got: filter.dim(),
+            expected: dim,
+        })
+    }
 }
 
 /// Settings of a flow, validated by their `with_*` builders.
@@ -148,62 +180,46 @@ impl FlowSettings {
     /// Number of moments `s` matched (default: [`Target::flow_moments`]). Checked against
     /// `n` when the flow starts.
     pub fn with_moments(mut self, s: usize) -> Result<Self, FlowError> {
-        if s == 0 {
-            return Err(FlowError::Setting(
-                "the number of moments matched must be at least 1".into(),
-            ));
-        }
-        self.moments = Some(s);
+        self.moments = Some(SettingError::at_least(
+            "the number of moments matched",
+            s,
+            1,
+        )?);
         Ok(self)
     }
 
     /// Barrier constant `ε > 0` (default `1e-12`, so moments settle about
     /// `ε^{1/4} = 0.001` above target).
     pub fn with_epsilon(mut self, epsilon: f64) -> Result<Self, FlowError> {
-        if !(epsilon.is_finite() && epsilon > 0.0) {
-            return Err(FlowError::Setting(format!(
-                "barrier constant must be finite and > 0, got {epsilon}"
-            )));
-        }
-        self.epsilon = epsilon;
+        self.epsilon = SettingError::positive("the barrier constant ε", epsilon)?;
         Ok(self)
     }
 
     /// Time horizon `T > 0`.
     pub fn with_horizon(mut self, horizon: f64) -> Result<Self, FlowError> {
-        if !(horizon.is_finite() && horizon > 0.0) {
-            return Err(FlowError::Setting(format!(
-                "the horizon must be a finite number > 0, got {horizon}"
-            )));
-        }
-        self.horizon = horizon;
+        self.horizon = SettingError::positive("the horizon", horizon)?;
         Ok(self)
     }
 
     /// Stop when the cost falls below `cost` or the gradient norm below `gradient`.
     pub fn with_tolerances(mut self, cost: f64, gradient: f64) -> Result<Self, FlowError> {
-        if !(cost >= 0.0 && gradient >= 0.0 && cost.is_finite() && gradient.is_finite()) {
-            return Err(FlowError::Setting(
-                "tolerances must be finite and ≥ 0".into(),
-            ));
-        }
-        self.cost_tolerance = cost;
-        self.gradient_tolerance = gradient;
+        self.cost_tolerance = SettingError::non_negative("the cost tolerance", cost)?;
+        self.gradient_tolerance = SettingError::non_negative("the gradient tolerance", gradient)?;
         Ok(self)
     }
 
     /// Relative and absolute error tolerances of the integrator (default `1e-6`, `1e-8`;
     /// the relative one at most `1e-2`).
     pub fn with_integrator_tolerances(mut self, rtol: f64, atol: f64) -> Result<Self, FlowError> {
-        if !(rtol > 0.0 && atol > 0.0 && rtol.is_finite() && atol.is_finite()) {
-            return Err(FlowError::Setting(
-                "integrator tolerances must be finite and > 0".into(),
-            ));
-        }
+        SettingError::positive("the relative integrator tolerance", rtol)?;
+        SettingError::positive("the absolute integrator tolerance", atol)?;
         if rtol > 1e-2 {
-            return Err(FlowError::Setting(format!(
-                "the relative integrator tolerance must be at most 1e-2, got {rtol}"
-            )));
+            return Err(SettingError::TooLarge {
+                name: "the relative integrator tolerance",
+                max: 1e-2,
+                value: rtol,
+            }
+            .into());
         }
         self.rtol = rtol;
         self.atol = atol;
@@ -212,12 +228,7 @@ impl FlowSettings {
 
     /// Largest number of accepted integration steps (default 1 000 000).
     pub fn with_max_steps(mut self, steps: usize) -> Result<Self, FlowError> {
-        if steps == 0 {
-            return Err(FlowError::Setting(
-                "the step limit must be at least 1".into(),
-            ));
-        }
-        self.max_steps = steps;
+        self.max_steps = SettingError::at_least("the step limit", steps, 1)?;
         Ok(self)
     }
 
@@ -230,12 +241,7 @@ impl FlowSettings {
     /// How many trajectory samples to keep besides the start and the end (default
     /// [`DEFAULT_SAMPLES`], at least 1). Memory does not grow with the number of steps.
     pub fn with_samples(mut self, samples: usize) -> Result<Self, FlowError> {
-        if samples == 0 {
-            return Err(FlowError::Setting(
-                "the number of trajectory samples must be at least 1".into(),
-            ));
-        }
-        self.samples = samples;
+        self.samples = SettingError::at_least("the number of trajectory samples", samples, 1)?;
         Ok(self)
     }
 
@@ -407,9 +413,9 @@ impl VelocityField for GradientField<'_> {
     }
 
     /// `∂u/∂x = −∇²(f_s + b_s)`, in closed form for the moment costs
-    /// ([`crate::costs::hessian`]); the eigenvalue cost falls back to finite differences.
+    /// ([`crate::control::costs::hessian`]); the eigenvalue cost falls back to finite differences.
     fn jacobian(&self, x: &[f64], out: &mut DMatrix<f64>) -> bool {
-        match crate::costs::hessian(&self.controller.model, x, self.cost) {
+        match crate::control::costs::hessian(&self.controller.model, x, self.cost) {
             Some(h) => {
                 *out = -h;
                 true
@@ -466,7 +472,25 @@ impl VelocityField for Contraction<'_> {
 const CONTRACTION_HORIZON: f64 = 25.0;
 
 impl Controller {
-    /// A controller for a target's resolved spectrum.
+    /// The paper's controller for a target's resolved spectrum: the moment cost `f_s` on
+    /// the first `s` moments (default [`Target::flow_moments`]) with the barrier `b_s`,
+    /// or the cost [`FlowSettings::with_cost`] names.
+    ///
+    /// ```
+    /// use spectral_design::{Controller, FlowSettings, Target, TargetSpectrum};
+    /// use spectral_design::control::flow::random_start;
+    /// let t = Target::load("targets/hex.json".as_ref()).unwrap();
+    /// let spectrum = TargetSpectrum::of(&t);
+    /// let settings = FlowSettings::default().with_moments(4).unwrap();
+    /// let controller = Controller::new(&t, &spectrum, settings).unwrap();
+    /// // The paper's random start: 7 robots uniform in the unit square.
+    /// let flow = controller.flow(&random_start(7, 2, 1)).unwrap();
+    /// let r = &flow.report;
+    /// // The barrier keeps m_2..m_4 above target; the flow ends close to it.
+    /// let above = &r.motion.outcome.moment_errors[1..];
+    /// assert!(above.iter().all(|e| *e > 0.0 && *e < 0.05), "{above:?}");
+    /// assert!(r.motion.ended_by == spectral_design::control::Ending::Horizon);
+    /// ```
     pub fn new(
         target: &Target,
         spectrum: &TargetSpectrum,
@@ -476,10 +500,11 @@ impl Controller {
         let s = settings.moments.unwrap_or(target.flow_moments());
         let available = spectrum.moments.len();
         if s < 1 || s > available {
-            return Err(FlowError::Setting(format!(
-                "{s} moments asked for: outside 1..={available}, the moments the target \
-                 determines (n = {n})"
-            )));
+            return Err(FlowError::Moments {
+                asked: s,
+                available,
+                n,
+            });
         }
         let target_moments: Vec<f64> = spectrum.moments[..s].to_vec();
         let sigma = moment_scale(n, s);
@@ -488,11 +513,14 @@ impl Controller {
             Box<dyn SpectralCost>,
             Option<Barrier>,
         ) = match settings.cost {
-            CostKind::Eigen => {
+            CostKind::Eigen | CostKind::Custom => {
                 let l = spectrum.eigenvalues.clone().ok_or_else(|| {
                     FlowError::NoSpectrum(match &spectrum.failure {
                         Some(why) => why.clone(),
-                        None => "the target gives only truncated moments".into(),
+                        None => SpectrumError::Truncated {
+                            s: spectrum.moments.len(),
+                            n: target.n,
+                        },
                     })
                 })?;
                 (
@@ -539,15 +567,49 @@ impl Controller {
         })
     }
 
+    /// Descend a cost of the caller's instead of the one [`FlowSettings::with_cost`]
+    /// picked: any [`SpectralCost`], a function of the sorted eigenvalues (and, if it
+    /// says so, of the moments). The paper's barrier belongs to its moment cost, so this
+    /// flow runs without one; the target is still used for the report's errors.
+    ///
+    /// ```
+    /// use spectral_design::control::costs::SpectralCost;
+    /// use spectral_design::{Controller, FlowSettings, Target, TargetSpectrum};
+    ///
+    /// /// Only the largest eigenvalue, driven to 1.5.
+    /// struct Perron;
+    /// impl SpectralCost for Perron {
+    ///     fn value_and_derivative(&self, l: &[f64], d: &mut [f64]) -> f64 {
+    ///         d.fill(0.0);
+    ///         let top = l.len() - 1;
+    ///         d[top] = l[top] - 1.5;
+    ///         0.5 * d[top] * d[top]
+    ///     }
+    /// }
+    ///
+    /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
+    ///     "formation": [[0, 0], [1, 0], [0, 1], [1, 1]]}"#).unwrap();
+    /// let spectrum = TargetSpectrum::of(&t);
+    /// let settings = FlowSettings::default().with_horizon(200.0).unwrap();
+    /// let controller = Controller::new(&t, &spectrum, settings)
+    ///     .unwrap()
+    ///     .with_spectral_cost(Box::new(Perron));
+    /// let start = spectral_design::control::flow::random_start(4, 2, 1);
+    /// let flow = controller.flow(&start).unwrap();
+    /// let top = *flow.report.motion.outcome.final_eigenvalues.last().unwrap();
+    /// assert!((top - 1.5).abs() < 1e-3, "{top}");
+    /// ```
+    pub fn with_spectral_cost(mut self, cost: Box<dyn SpectralCost>) -> Controller {
+        // `unbarred` is only descended when a barrier exists: left as it is.
+        self.cost = cost;
+        self.barrier = None;
+        self.settings.cost = CostKind::Custom;
+        self
+    }
+
     /// Pass the controller's velocities through a safety filter.
     pub fn with_safety(mut self, filter: SafetyFilter) -> Result<Controller, FlowError> {
-        if filter.dim() != self.model.dim {
-            return Err(FlowError::Setting(format!(
-                "the safety filter is for dim = {}, the target has dim = {}",
-                filter.dim(),
-                self.model.dim
-            )));
-        }
+        same_dimension(&filter, self.model.dim)?;
         self.safety = Some(filter);
         Ok(self)
     }
@@ -558,7 +620,7 @@ impl Controller {
     }
 
     /// The descended cost and its gradient at stacked positions `x`.
-    pub fn evaluate(&self, x: &[f64]) -> crate::costs::Evaluation {
+    pub fn evaluate(&self, x: &[f64]) -> crate::control::costs::Evaluation {
         evaluate(&self.model, x, self.cost.as_ref())
     }
 
@@ -570,7 +632,7 @@ impl Controller {
     /// `min_{k=2..s} (m_k(x) − m*_k)`: how far `x` is inside `F` (`+∞` for `s = 1`).
     fn feasible_margin(&self, x: &[f64]) -> f64 {
         let a = self.model.adjacency(x);
-        let m = crate::spectrum::moments_of_matrix(&a, self.s);
+        let m = crate::model::spectrum::moments_of_matrix(&a, self.s);
         (2..=self.s)
             .map(|k| m[k - 1] - self.target_moments[k - 1])
             .fold(f64::INFINITY, f64::min)
@@ -765,7 +827,7 @@ impl Controller {
 /// formation safe; it cannot repair an unsafe one.
 ///
 /// ```
-/// use spectral_design::{control::check_start, Formation, Target};
+/// use spectral_design::{control::flow::check_start, Formation, Target};
 /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
 ///     "formation": [[0], [1], [3]]}"#).unwrap();
 /// let ok = Formation::new(1, vec![0.0, 0.5, 2.0]).unwrap();
@@ -805,13 +867,7 @@ fn check_start_shape(
         return Err(FlowError::Coincident(i, j));
     }
     if let Some(f) = safety {
-        if f.dim() != model.dim {
-            return Err(FlowError::Setting(format!(
-                "the safety filter is for dim = {}, the target has dim = {}",
-                f.dim(),
-                model.dim
-            )));
-        }
+        same_dimension(f, model.dim)?;
         if let Some(e) = f.violation(start.coords()) {
             return Err(FlowError::UnsafeStart(e));
         }
@@ -823,14 +879,15 @@ fn check_start_shape(
 /// reproducible from `seed`.
 ///
 /// ```
-/// use spectral_design::control::random_start;
+/// use spectral_design::control::flow::random_start;
 /// let a = random_start(7, 2, 42);
 /// assert_eq!(a, random_start(7, 2, 42));
 /// assert!(a.coords().iter().all(|v| (0.0..1.0).contains(v)));
 /// ```
 pub fn random_start(n: usize, dim: usize, seed: u64) -> Formation {
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let coords = (0..n * dim).map(|_| rng.random::<f64>()).collect();
+    let coords =
+        crate::model::network::uniform_in_box(&mut rng, n, &vec![0.0; dim], &vec![1.0; dim]);
     Formation::new(dim, coords).expect("n ≥ 2 and 1 ≤ dim ≤ 3 are the caller's to ensure")
 }

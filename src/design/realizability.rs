@@ -10,11 +10,12 @@
 use nalgebra::DMatrix;
 use serde::Serialize;
 
-use crate::network::{Formation, Metric};
-use crate::spectrum::{self, moments, moments_to_eigenvalues, nearest_real_spectrum};
-use crate::target::{Constraints, Spec, Target};
+use crate::model::error::SpectrumError;
+use crate::model::network::{Formation, Metric};
+use crate::model::spectrum::{self, moments, moments_to_eigenvalues, nearest_real_spectrum};
+use crate::model::target::{Constraints, Spec, Target};
 
-pub use crate::target::{NUMERICAL, Precision};
+pub use crate::model::target::{NUMERICAL, Precision};
 
 /// The spectrum and moments a target asks for, resolved from whichever form it was given
 /// in.
@@ -36,7 +37,8 @@ pub struct TargetSpectrum {
     /// How the eigenvalues were obtained, when not given directly.
     pub note: Option<String>,
     /// Why no real spectrum could be found, for full-moment targets.
-    pub failure: Option<String>,
+    #[serde(serialize_with = "crate::output::export::display_or_null")]
+    pub failure: Option<SpectrumError>,
 }
 
 impl TargetSpectrum {
@@ -46,7 +48,7 @@ impl TargetSpectrum {
     /// spectrum within the rounding tolerance.
     ///
     /// ```
-    /// use spectral_design::{design::TargetSpectrum, Target};
+    /// use spectral_design::{design::realizability::TargetSpectrum, Target};
     /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
     ///     "moments": [0, 0.25], "n": 2}"#).unwrap();
     /// let s = TargetSpectrum::of(&t);
@@ -99,10 +101,10 @@ impl TargetSpectrum {
                             ));
                             out.recovered(l);
                         } else {
-                            out.failure = Some(format!(
-                                "{e}; the nearest real spectrum misses a moment by {worst:.3e} \
-                                 times its tolerance"
-                            ));
+                            out.failure = Some(SpectrumError::NoNearbyRealSpectrum {
+                                why: Box::new(e),
+                                worst,
+                            });
                         }
                     }
                 }
@@ -189,7 +191,7 @@ fn undetermined(tolerance: &[f64]) -> String {
 /// is in docs/realizability.md.
 ///
 /// ```
-/// use spectral_design::design::eigenvalue_uncertainty;
+/// use spectral_design::design::realizability::eigenvalue_uncertainty;
 /// // Two robots: m_2 = λ², so to first order δλ = δm_2/(2|λ|) = 1e-6 at λ = ±0.5.
 /// let t = eigenvalue_uncertainty(&[-0.5, 0.5], &[0.0, 1e-6]);
 /// assert!((t[0] - 2e-6).abs() < 1e-15 && (t[1] - 2e-6).abs() < 1e-15);
@@ -336,7 +338,7 @@ fn complete_graph_moment(n: usize, k: usize) -> f64 {
 /// Run every necessary condition on a target and give the verdict.
 ///
 /// ```
-/// use spectral_design::{design::{check, Verdict}, Target};
+/// use spectral_design::{design::realizability::{check, Verdict}, Target};
 /// // λ_min = -1.2 breaks positive-definiteness of I + A.
 /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
 ///     "eigenvalues": [-1.2, 0.1, 1.1]}"#).unwrap();
@@ -349,7 +351,24 @@ pub fn check(target: &Target) -> CheckReport {
     check_spectrum(target, &resolved)
 }
 
-/// [`check`] with the target's spectrum already resolved.
+/// [`check`] with the target's spectrum already resolved (the designer and the flow
+/// need it too, so the pipeline resolves it once).
+///
+/// ```
+/// use spectral_design::design::{TargetSpectrum, Verdict, check_spectrum};
+/// use spectral_design::Target;
+/// // The first three moments of a star's spectrum: m_2 = 2·(n − 1)w²/n needs w ≤ 1.
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "n": 4,
+///     "moments": [0, 0.5, 0.0]}"#).unwrap();
+/// let spectrum = TargetSpectrum::of(&t);
+/// let report = check_spectrum(&t, &spectrum);
+/// assert_ne!(report.verdict, Verdict::Unrealizable);
+/// // Too much weight for four robots: every a_ij < 1 bounds m_2 by n − 1.
+/// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "n": 4,
+///     "moments": [0, 3.5]}"#).unwrap();
+/// let report = check_spectrum(&t, &TargetSpectrum::of(&t));
+/// assert_eq!(report.verdict, Verdict::Unrealizable);
+/// ```
 pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
     let n = target.n;
     let delta = ts.precision.delta;
@@ -368,7 +387,7 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
             passed: false,
             margin: f64::NAN,
             tolerance: delta,
-            detail: why.clone(),
+            detail: why.to_string(),
         }),
         (Some(l), None) => {
             let finite = l.len() == n && l.iter().all(|v| v.is_finite());
@@ -792,15 +811,15 @@ impl TargetSpectrum {
     /// ([`ErrorMeasure`]).
     ///
     /// ```
-    /// use spectral_design::{design::TargetSpectrum, Target};
+    /// use spectral_design::{design::realizability::TargetSpectrum, Target};
     /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
     ///     "eigenvalues": [-0.5, 0.5]}"#).unwrap();
     /// assert!((TargetSpectrum::of(&t).error(&[-0.4, 0.4]) - 0.1).abs() < 1e-15);
     /// ```
     pub fn error(&self, got: &[f64]) -> f64 {
         match &self.eigenvalues {
-            Some(l) => crate::spectrum::worst(got.iter().zip(l).map(|(a, b)| (a - b).abs())),
-            None => crate::spectrum::worst(
+            Some(l) => crate::model::spectrum::worst(got.iter().zip(l).map(|(a, b)| (a - b).abs())),
+            None => crate::model::spectrum::worst(
                 moments(got, self.moments.len())
                     .iter()
                     .zip(&self.moments)
@@ -816,7 +835,7 @@ impl TargetSpectrum {
 /// optimizer to upgrade an `unknown` verdict.
 ///
 /// ```
-/// use spectral_design::{design::certify, Target, target::Spec};
+/// use spectral_design::{design::realizability::certify, Target, model::target::Spec};
 /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l1",
 ///     "formation": [[0], [1], [3]]}"#).unwrap();
 /// let Spec::Formation(f) = &t.spec else { unreachable!() };

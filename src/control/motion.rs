@@ -1,6 +1,6 @@
-//! Moving robots: the integration loop shared by the gradient flow ([`crate::control`])
-//! and the design-then-go controller ([`crate::direct`]), with the optional safety filter
-//! ([`crate::safety`]) between the controller and the robots, and the path statistics
+//! Moving robots: the integration loop shared by the gradient flow ([`crate::control::flow`])
+//! and the design-then-go controller ([`crate::control::direct`]), with the optional safety filter
+//! ([`crate::control::safety`]) between the controller and the robots, and the path statistics
 //! both report.
 //!
 //! A controller is a [`VelocityField`]; [`integrate`] runs it with one of diffsol's
@@ -26,9 +26,9 @@ use diffsol::{
 use nalgebra::DMatrix;
 use serde::Serialize;
 
-use crate::network::{Metric, NetworkModel};
-use crate::safety::{SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE};
-use crate::target::Workspace;
+use crate::control::safety::{SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE};
+use crate::model::network::{Metric, NetworkModel};
+use crate::model::target::Workspace;
 
 /// What a controller asks of the robots at one point.
 pub enum Velocity {
@@ -175,7 +175,7 @@ impl Integration {
     /// [`DEFAULT_SAMPLES`] samples.
     ///
     /// ```
-    /// use spectral_design::motion::{Integration, Integrator};
+    /// use spectral_design::control::motion::{Integration, Integrator};
     /// let s = Integration::new(10.0, 1e-6, 1e-9);
     /// assert_eq!(s.integrator, Integrator::Auto);
     /// ```
@@ -197,7 +197,7 @@ impl Integration {
 /// motion ends are simply not reached.
 ///
 /// ```
-/// use spectral_design::motion::sample_times;
+/// use spectral_design::control::motion::sample_times;
 /// let t = sample_times(0.0, 2000.0, 2000);
 /// assert_eq!(t[0], 0.0);
 /// assert!(t.len() <= 2001 && *t.last().unwrap() == 2000.0);
@@ -262,7 +262,7 @@ pub struct PathStats {
 /// zero.
 ///
 /// ```
-/// use spectral_design::motion::segment_distance;
+/// use spectral_design::control::motion::segment_distance;
 /// use spectral_design::Metric;
 /// // Two robots swapping places on a line pass through each other.
 /// assert_eq!(segment_distance(Metric::L2, &[0.0], &[1.0], &[1.0], &[0.0]), 0.0);
@@ -650,8 +650,8 @@ impl ClosedLoop<'_> {
 /// the motion ends at the last accepted state before the failure.
 ///
 /// ```
-/// use spectral_design::motion::{integrate, Ending, Integration, Velocity, VelocityField};
-/// use spectral_design::safety::SafetyFilter;
+/// use spectral_design::control::motion::{integrate, Ending, Integration, Velocity, VelocityField};
+/// use spectral_design::control::safety::SafetyFilter;
 /// use spectral_design::{Metric, NetworkModel};
 /// // Two robots on a line driven into each other; the filter keeps them 0.5 apart.
 /// struct Squeeze;
@@ -1182,7 +1182,7 @@ impl<'a, 'b> Run<'a, 'b> {
 /// (the paper's flows can fail within 10⁻¹² of their start).
 ///
 /// ```
-/// use spectral_design::motion::Time;
+/// use spectral_design::control::motion::Time;
 /// assert_eq!(Time(12.5).to_string(), "12.500000");
 /// assert_eq!(Time(2.9e-12).to_string(), "2.900e-12");
 /// ```
@@ -1412,7 +1412,7 @@ impl SpectralOutcome {
     ///
     /// ```
     /// use spectral_design::{Metric, NetworkModel};
-    /// use spectral_design::motion::SpectralOutcome;
+    /// use spectral_design::control::motion::SpectralOutcome;
     /// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
     /// // Two robots 1 apart: eigenvalues ±e⁻¹.
     /// let e = (-1.0f64).exp();
@@ -1425,11 +1425,12 @@ impl SpectralOutcome {
         target_eigenvalues: Option<&[f64]>,
         target_moments: &[f64],
     ) -> SpectralOutcome {
-        let l = crate::spectrum::eigenvalues(&model.adjacency(x));
-        let m = crate::spectrum::moments(&l, l.len());
+        let l = crate::model::spectrum::eigenvalues(&model.adjacency(x));
+        let m = crate::model::spectrum::moments(&l, l.len());
         SpectralOutcome {
-            max_eigenvalue_error: target_eigenvalues
-                .map(|t| crate::spectrum::worst(t.iter().zip(&l).map(|(a, b)| (a - b).abs()))),
+            max_eigenvalue_error: target_eigenvalues.map(|t| {
+                crate::model::spectrum::worst(t.iter().zip(&l).map(|(a, b)| (a - b).abs()))
+            }),
             moment_errors: target_moments.iter().zip(&m).map(|(t, v)| v - t).collect(),
             final_eigenvalues: l,
             final_moments: m,

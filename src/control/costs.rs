@@ -12,10 +12,11 @@
 //! `O(n³)` whatever the number of moments `s`, where forming the powers `A^{k−1}` would
 //! cost `O(s·n³)`. The derivations are in `docs/controller.md`.
 
+use crate::model::error::SettingError;
 use nalgebra::DMatrix;
 
-use crate::network::NetworkModel;
-use crate::spectrum::Spectrum;
+use crate::model::network::NetworkModel;
+use crate::model::spectrum::Spectrum;
 
 /// A cost that depends on a formation only through its sorted adjacency eigenvalues.
 ///
@@ -23,7 +24,7 @@ use crate::spectrum::Spectrum;
 /// [`evaluate`] turns that into the gradient with respect to positions.
 ///
 /// ```
-/// use spectral_design::costs::{EigenvalueCost, SpectralCost};
+/// use spectral_design::control::costs::{EigenvalueCost, SpectralCost};
 /// let cost = EigenvalueCost::new(vec![-0.5, 0.5]);
 /// let mut d = vec![0.0; 2];
 /// let f = cost.value_and_derivative(&[-0.4, 0.4], &mut d);
@@ -95,7 +96,7 @@ fn add_moment_derivative(eigenvalues: &[f64], c: &[f64], sigma: f64, derivative:
 /// every `|λ_i|` obeys (`a_ij < 1`).
 ///
 /// ```
-/// use spectral_design::costs::moment_scale;
+/// use spectral_design::control::costs::moment_scale;
 /// assert_eq!(moment_scale(7, 7), 1.0);
 /// assert_eq!(moment_scale(1000, 1000), 999.0);
 /// ```
@@ -108,20 +109,12 @@ pub fn moment_scale(n: usize, s: usize) -> f64 {
     }
 }
 
-fn valid_scale(sigma: f64) -> Result<f64, String> {
-    if sigma.is_finite() && sigma > 0.0 {
-        Ok(sigma)
-    } else {
-        Err(format!("scale must be finite and > 0, got {sigma}"))
-    }
-}
-
 /// The paper's moment cost `f_s = Σ_{k≤s} w_k (m̃_k − m̃*_k)²`, with `w_k = 1/(4k)` and
 /// `σ = 1` by default (its eq. (3) and (6)); other weights give the weighted-moments
 /// variant.
 ///
 /// ```
-/// use spectral_design::costs::{MomentCost, SpectralCost};
+/// use spectral_design::control::costs::{MomentCost, SpectralCost};
 /// let cost = MomentCost::paper(vec![0.0, 0.25]);
 /// let mut d = vec![0.0; 2];
 /// // Eigenvalues ±0.6: m_2 = 0.36, f = (1/8)(0.36 − 0.25)².
@@ -170,16 +163,16 @@ impl MomentCost {
     }
 
     /// Replace the weights; one finite, non-negative weight per target moment.
-    pub fn with_weights(mut self, weights: Vec<f64>) -> Result<MomentCost, String> {
+    pub fn with_weights(mut self, weights: Vec<f64>) -> Result<MomentCost, SettingError> {
         if weights.len() != self.target.len() {
-            return Err(format!(
-                "{} weights for {} moments",
-                weights.len(),
-                self.target.len()
-            ));
+            return Err(SettingError::Length {
+                name: "the moment weights",
+                got: weights.len(),
+                expected: self.target.len(),
+            });
         }
-        if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
-            return Err("weights must be finite and ≥ 0".into());
+        for w in &weights {
+            SettingError::non_negative("a moment weight", *w)?;
         }
         self.weights = weights;
         Ok(self)
@@ -187,8 +180,8 @@ impl MomentCost {
 
     /// Match the moments of `A/σ` instead of `A` (see [`moment_scale`]); `σ > 0`. The
     /// target moments stay unscaled: they are rescaled here.
-    pub fn with_scale(mut self, sigma: f64) -> Result<MomentCost, String> {
-        self.sigma = valid_scale(sigma)?;
+    pub fn with_scale(mut self, sigma: f64) -> Result<MomentCost, SettingError> {
+        self.sigma = SettingError::positive("the moment scale σ", sigma)?;
         Ok(self)
     }
 
@@ -264,7 +257,7 @@ impl SpectralCost for MomentCost {
 /// the wall.
 ///
 /// ```
-/// use spectral_design::costs::{Barrier, SpectralCost};
+/// use spectral_design::control::costs::{Barrier, SpectralCost};
 /// let b = Barrier::new(vec![0.0, 0.25], 1e-8).unwrap();
 /// let mut d = vec![0.0; 2];
 /// let v = b.value_and_derivative(&[-0.6, 0.6], &mut d);
@@ -281,22 +274,17 @@ pub struct Barrier {
 impl Barrier {
     /// A barrier on the target moments `m*_1..m*_s` with one constant `ε > 0` for every
     /// order.
-    pub fn new(target: Vec<f64>, epsilon: f64) -> Result<Barrier, String> {
-        if !(epsilon.is_finite() && epsilon > 0.0) {
-            return Err(format!(
-                "barrier constant must be finite and > 0, got {epsilon}"
-            ));
-        }
+    pub fn new(target: Vec<f64>, epsilon: f64) -> Result<Barrier, SettingError> {
         Ok(Barrier {
             target,
-            epsilon,
+            epsilon: SettingError::positive("the barrier constant ε", epsilon)?,
             sigma: 1.0,
         })
     }
 
     /// Use the moments of `A/σ`, as [`MomentCost::with_scale`].
-    pub fn with_scale(mut self, sigma: f64) -> Result<Barrier, String> {
-        self.sigma = valid_scale(sigma)?;
+    pub fn with_scale(mut self, sigma: f64) -> Result<Barrier, SettingError> {
+        self.sigma = SettingError::positive("the moment scale σ", sigma)?;
         Ok(self)
     }
 
@@ -377,7 +365,7 @@ impl SpectralCost for Barrier {
 /// counts alike, where the moments favour the large ones.
 ///
 /// ```
-/// use spectral_design::costs::{EigenvalueCost, SpectralCost};
+/// use spectral_design::control::costs::{EigenvalueCost, SpectralCost};
 /// let mut d = vec![0.0; 2];
 /// assert_eq!(EigenvalueCost::new(vec![0.5, -0.5]).value_and_derivative(&[-0.5, 0.5], &mut d), 0.0);
 /// ```
@@ -409,7 +397,7 @@ impl SpectralCost for EigenvalueCost {
 /// The sum of several costs, such as the paper's `f_s + b_s`.
 ///
 /// ```
-/// use spectral_design::costs::{Barrier, MomentCost, SpectralCost, Sum};
+/// use spectral_design::control::costs::{Barrier, MomentCost, SpectralCost, Sum};
 /// let m = vec![0.0, 0.25];
 /// let total = Sum::new(vec![
 ///     Box::new(MomentCost::paper(m.clone())),
@@ -488,6 +476,7 @@ pub struct Evaluation {
 /// Moment costs of order up to this use matrix powers instead of an eigendecomposition:
 /// `s − 2` products of `n × n` matrices against one symmetric eigendecomposition and one
 /// product `V diag(h) Vᵀ`. Chosen by measurement (docs/performance.md).
+#[doc(hidden)] // Public for the route-agreement property test (tests/costs.rs) only.
 pub const POWERS_UP_TO: usize = 8;
 
 /// The cost and its gradient with respect to the stacked positions `x`.
@@ -502,7 +491,7 @@ pub const POWERS_UP_TO: usize = 8;
 /// Both end in the same chain rule ([`NetworkModel::pull_back`]).
 ///
 /// ```
-/// use spectral_design::costs::{evaluate, EigenvalueCost};
+/// use spectral_design::control::costs::{evaluate, EigenvalueCost};
 /// use spectral_design::{Metric, NetworkModel};
 /// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
 /// let e = evaluate(&model, &[0.0, 1.0], &EigenvalueCost::new(vec![-0.5, 0.5]));
@@ -537,7 +526,7 @@ pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Eva
 /// gradients for finite differences cost `O(s n⁴ d)`.
 ///
 /// ```
-/// use spectral_design::costs::{evaluate, hessian, MomentCost};
+/// use spectral_design::control::costs::{evaluate, hessian, MomentCost};
 /// use spectral_design::{Metric, NetworkModel};
 /// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
 /// let x = [0.0, 0.0, 1.0, 0.2, 0.3, 0.9];
@@ -567,7 +556,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     // powers[r] = A^r, r = 0..s−1.
     let mut powers: Vec<DMatrix<f64>> = vec![DMatrix::identity(n, n)];
     while powers.len() < s {
-        let next = crate::spectrum::product(powers.last().expect("A^0"), &a);
+        let next = crate::model::spectrum::product(powers.last().expect("A^0"), &a);
         powers.push(next);
     }
     let m: Vec<f64> = (1..=s).map(|k| powers[k - 1].dot(&a) / nf).collect();
@@ -589,7 +578,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     for i in 0..n {
         for j in 0..n {
             if i != j {
-                model.distance_gradient(
+                model.metric.distance_gradient(
                     &x[i * d..(i + 1) * d],
                     &x[j * d..(j + 1) * d],
                     &mut dir[..d],
@@ -679,14 +668,14 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     for i in 0..n {
         for j in (i + 1)..n {
             let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
-            model.distance_gradient(xi, xj, &mut dir[..d]);
+            model.metric.distance_gradient(xi, xj, &mut dir[..d]);
             let aij = a[(i, j)];
             let weight = g[(i, j)] + g[(j, i)];
             let dist = model.metric.distance(xi, xj);
             for p in 0..d {
                 for q in 0..d {
                     let mut mpq = model.c * model.c * aij * dir[p] * dir[q];
-                    if model.metric == crate::network::Metric::L2 && dist > 0.0 {
+                    if model.metric == crate::model::network::Metric::L2 && dist > 0.0 {
                         let identity = if p == q { 1.0 } else { 0.0 };
                         mpq -= model.c * aij * (identity - dir[p] * dir[q]) / dist;
                     }
@@ -703,6 +692,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
 }
 
 /// `(F, ∂F/∂A)` through one symmetric eigendecomposition.
+#[doc(hidden)] // Public for the route-agreement property test only.
 pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
     let spectrum = Spectrum::of(a);
     let mut h = vec![0.0; a.nrows()];
@@ -711,13 +701,14 @@ pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64,
 }
 
 /// `(F, ∂F/∂A)` for a moment cost through the powers `A^0..A^{s−1}`.
+#[doc(hidden)] // Public for the route-agreement property test only.
 pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
     let n = a.nrows();
     let nf = n as f64;
     // powers[j] = A^(j+1) for j + 1 ≤ s − 1; m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n.
     let mut powers: Vec<DMatrix<f64>> = vec![a.clone()];
     while powers.len() + 1 < s {
-        let next = crate::spectrum::product(powers.last().unwrap(), a);
+        let next = crate::model::spectrum::product(powers.last().unwrap(), a);
         powers.push(next);
     }
     let mut m = vec![0.0; s];
@@ -743,5 +734,5 @@ fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
     for (j, hj) in h.iter().enumerate() {
         vh.column_mut(j).scale_mut(*hj);
     }
-    crate::spectrum::product_transposed(&vh, v)
+    crate::model::spectrum::product_transposed(&vh, v)
 }

@@ -16,30 +16,33 @@
 //! is therefore numerical, and the caller stops the robots.
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT,
-    SecondOrderConeT, SolverStatus, SupportedConeT,
-};
+use clarabel::solver::{NonnegativeConeT, SecondOrderConeT, SolverStatus, SupportedConeT};
 use serde::Serialize;
 use thiserror::Error;
 
 use nalgebra::DMatrix;
 
-use crate::target::Workspace;
+use crate::model::error::{ModelError, SettingError};
+use crate::model::qp;
+use crate::model::target::Workspace;
 
 /// How far (relative to the workspace's scale) the safety filter lets robots be outside
 /// the workspace it keeps them in: the tolerance to which designs meet their constraints
-/// ([`crate::optimize::FEASIBILITY_TOLERANCE`]), so that a goal the designer placed on a
+/// ([`crate::design::optimizer::FEASIBILITY_TOLERANCE`]), so that a goal the designer placed on a
 /// face can be reached. The filter's QP, solved to about `1e-10` and pulling robots back
 /// at the rate `γ`, keeps them well inside that.
-pub const WORKSPACE_TOLERANCE: f64 = crate::optimize::FEASIBILITY_TOLERANCE;
+pub const WORKSPACE_TOLERANCE: f64 = crate::design::optimizer::FEASIBILITY_TOLERANCE;
 
 /// Why the filter gave no velocity.
-#[derive(Debug, Clone, PartialEq, Error)]
+#[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum SafetyError {
     /// A setting is out of range.
-    #[error("{0}")]
-    Setting(String),
+    #[error(transparent)]
+    Setting(#[from] SettingError),
+    /// The robots' dimension is not 1, 2 or 3.
+    #[error(transparent)]
+    Model(#[from] ModelError),
     /// Two robots are already closer than the safety radius: no filter can make that safe.
     #[error("robots {i} and {j} are {distance:.4} apart, closer than the safety radius {radius}")]
     Unsafe {
@@ -62,15 +65,18 @@ pub enum SafetyError {
         /// How far outside the box it is.
         distance: f64,
     },
-    /// Clarabel did not solve the QP.
-    #[error("the safety QP was not solved (Clarabel status {0})")]
-    Solver(String),
+    /// Clarabel did not solve the QP: it ended with this status.
+    #[error("the safety QP was not solved (Clarabel status {0:?})")]
+    Unsolved(SolverStatus),
+    /// Clarabel refused the QP's data.
+    #[error("the safety QP could not be set up")]
+    Setup(#[source] clarabel::solver::SolverError),
 }
 
 /// The filter's parameters, validated by its constructor and `with_*` builders.
 ///
 /// ```
-/// use spectral_design::safety::SafetyFilter;
+/// use spectral_design::control::safety::SafetyFilter;
 /// let f = SafetyFilter::new(0.2, 2).unwrap().with_max_speed(0.5).unwrap();
 /// // Two robots 0.3 apart asked to run into each other at full speed are slowed down.
 /// let x = [0.0, 0.0, 0.3, 0.0];
@@ -103,15 +109,9 @@ impl SafetyFilter {
     /// A filter with radius `r > 0` for robots in `dim` dimensions, with the default gain
     /// and speed limit.
     pub fn new(radius: f64, dim: usize) -> Result<SafetyFilter, SafetyError> {
-        if !(radius.is_finite() && radius > 0.0) {
-            return Err(SafetyError::Setting(format!(
-                "the safety radius must be a finite number > 0, got {radius}"
-            )));
-        }
+        SettingError::positive("the safety radius", radius)?;
         if !(1..=3).contains(&dim) {
-            return Err(SafetyError::Setting(format!(
-                "dim must be 1, 2 or 3, got {dim}"
-            )));
+            return Err(ModelError::Dimension(dim).into());
         }
         Ok(SafetyFilter {
             radius,
@@ -130,7 +130,7 @@ impl SafetyFilter {
     /// slowed: designs often put robots exactly on the workspace's boundary.
     ///
     /// ```
-    /// use spectral_design::{safety::SafetyFilter, Workspace};
+    /// use spectral_design::{control::safety::SafetyFilter, Workspace};
     /// let w = Workspace::new(vec![0.0], vec![1.0]).unwrap();
     /// let f = SafetyFilter::new(0.1, 1).unwrap().with_workspace(w).unwrap();
     /// // A robot 0.001 from the lower face asked to leave at speed 1 is slowed to γh = 0.1.
@@ -139,11 +139,12 @@ impl SafetyFilter {
     /// ```
     pub fn with_workspace(mut self, workspace: Workspace) -> Result<SafetyFilter, SafetyError> {
         if workspace.min.len() != self.dim {
-            return Err(SafetyError::Setting(format!(
-                "the workspace has {} coordinates, the filter is for dim = {}",
-                workspace.min.len(),
-                self.dim
-            )));
+            return Err(SettingError::Dimension {
+                what: "the workspace",
+                got: workspace.min.len(),
+                expected: self.dim,
+            }
+            .into());
         }
         self.workspace = Some(workspace);
         Ok(self)
@@ -151,23 +152,13 @@ impl SafetyFilter {
 
     /// The barrier gain `γ > 0`.
     pub fn with_gain(mut self, gain: f64) -> Result<SafetyFilter, SafetyError> {
-        if !(gain.is_finite() && gain > 0.0) {
-            return Err(SafetyError::Setting(format!(
-                "the safety gain must be a finite number > 0, got {gain}"
-            )));
-        }
-        self.gain = gain;
+        self.gain = SettingError::positive("the safety gain", gain)?;
         Ok(self)
     }
 
     /// The per-robot speed limit `v_max > 0`.
     pub fn with_max_speed(mut self, speed: f64) -> Result<SafetyFilter, SafetyError> {
-        if !(speed.is_finite() && speed > 0.0) {
-            return Err(SafetyError::Setting(format!(
-                "the speed limit must be a finite number > 0, got {speed}"
-            )));
-        }
-        self.max_speed = speed;
+        self.max_speed = SettingError::positive("the speed limit", speed)?;
         Ok(self)
     }
 
@@ -175,18 +166,14 @@ impl SafetyFilter {
     /// robots stop.
     ///
     /// ```
-    /// use spectral_design::safety::SafetyFilter;
+    /// use spectral_design::control::safety::SafetyFilter;
     /// let f = SafetyFilter::new(0.2, 1).unwrap().with_max_iterations(1).unwrap();
     /// // Too few iterations to solve a QP that binds: reported, not guessed.
     /// assert!(f.filter(&[0.0, 0.3], &[0.5, -0.5]).is_err());
     /// assert!(SafetyFilter::new(0.2, 1).unwrap().with_max_iterations(0).is_err());
     /// ```
     pub fn with_max_iterations(mut self, iterations: u32) -> Result<SafetyFilter, SafetyError> {
-        if iterations == 0 {
-            return Err(SafetyError::Setting(
-                "the QP iteration limit must be at least 1".into(),
-            ));
-        }
+        SettingError::at_least("the QP iteration limit", iterations as usize, 1)?;
         self.max_iterations = iterations;
         Ok(self)
     }
@@ -410,34 +397,17 @@ impl SafetyFilter {
         let a = CscMatrix::new_from_triplets(m, nd, ri, ci, vals);
         let p = CscMatrix::identity(nd);
         let q: Vec<f64> = u_hat.iter().map(|u| -u / sigma).collect();
-        let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings(self.max_iterations))
-            .map_err(|e| SafetyError::Solver(format!("{e:?}")))?;
-        solver.solve();
-        match solver.solution.status {
-            SolverStatus::Solved | SolverStatus::AlmostSolved => {
-                Ok(solver.solution.x.iter().map(|u| u * sigma).collect())
-            }
-            status => {
-                if std::env::var_os("SD_DUMP").is_some() {
-                    eprintln!("QP {status:?} sigma={sigma:e} reach={reach:e} push={push:e} m={m}");
-                    eprintln!(
-                        "pairs: {:?}",
-                        rows.pairs
-                            .iter()
-                            .map(|p| (p.i, p.j, p.h, p.bound))
-                            .collect::<Vec<_>>()
-                    );
-                    eprintln!(
-                        "faces: {:?}",
-                        rows.faces
-                            .iter()
-                            .map(|f| (f.k, f.sign, f.bound))
-                            .collect::<Vec<_>>()
-                    );
-                    eprintln!("uhat: {u_hat:?}");
-                }
-                Err(SafetyError::Solver(format!("{status:?}")))
-            }
+        match qp::solve(
+            &p,
+            &q,
+            &a,
+            &b,
+            &cones,
+            qp::settings(Some(self.max_iterations)),
+        ) {
+            Ok(u) => Ok(u.iter().map(|u| u * sigma).collect()),
+            Err(qp::Failure::Unsolved(status)) => Err(SafetyError::Unsolved(status)),
+            Err(qp::Failure::Setup(e)) => Err(SafetyError::Setup(e)),
         }
     }
 
@@ -535,7 +505,7 @@ impl SafetyFilter {
         let g = DMatrix::from_fn(m, nd, |r, c| rhs_rows[r][c]);
         // (AAᵀ)⁻¹ by SVD: weakly active rows can make it nearly singular.
         let aat = &a * a.transpose();
-        let Some(svd) = crate::spectrum::bounded_svd(aat) else {
+        let Some(svd) = crate::model::spectrum::bounded_svd(aat) else {
             return j_hat.clone();
         };
         let cutoff = 1e-12 * svd.singular_values.max().max(1e-300);
@@ -596,21 +566,10 @@ struct Rows {
     satisfied: bool,
 }
 
-fn settings(max_iterations: u32) -> DefaultSettings<f64> {
-    // Iterative refinement of the KKT solves costs a third of the time of these small
-    // QPs and is not needed: a `Solved` status is judged on the true residuals anyway.
-    DefaultSettingsBuilder::default()
-        .verbose(false)
-        .iterative_refinement_enable(false)
-        .max_iter(max_iterations)
-        .build()
-        .expect("valid settings")
-}
-
 /// The smallest Euclidean distance between two robots of stacked positions `x`, with the
 /// pair.
 pub fn min_euclidean_distance(x: &[f64], dim: usize) -> (f64, usize, usize) {
-    crate::network::min_pair_distance(x, dim, crate::network::Metric::L2)
+    crate::model::network::min_pair_distance(x, dim, crate::model::network::Metric::L2)
 }
 
 /// What the filter did during one motion.

@@ -1,7 +1,7 @@
 //! The optimize stage: find formations whose spectrum matches the target while every pair
 //! of robots keeps the target's spacing and every robot stays in its workspace.
 //!
-//! The problem ([`FormationProblem`]: spectral cost plus an augmented-Lagrangian term for
+//! The problem (`FormationProblem`: spectral cost plus an augmented-Lagrangian term for
 //! the constraints) is kept apart from the solver (argmin's L-BFGS with a More–Thuente line
 //! search) and from the loop that runs it ([`Designer`]: multi-start, multiplier updates,
 //! and Clarabel projections that make each iterate exactly feasible). docs/optimizer.md
@@ -14,20 +14,19 @@ use argmin::core::{CostFunction, Executor, Gradient, State, TerminationReason, T
 use argmin::solver::linesearch::MoreThuenteLineSearch;
 use argmin::solver::quasinewton::LBFGS;
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
-};
+use clarabel::solver::NonnegativeConeT;
 use nalgebra::DVector;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::costs::{EigenvalueCost, MomentCost, SpectralCost, evaluate};
-use crate::design::{TargetSpectrum, packing_condition};
-use crate::network::{Formation, Metric, NetworkModel};
-use crate::spectrum;
-use crate::target::{Constraints, Target};
+use crate::control::costs::{EigenvalueCost, MomentCost, SpectralCost, evaluate};
+use crate::design::realizability::{TargetSpectrum, packing_condition};
+use crate::model::error::SettingError;
+use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
+use crate::model::target::{Constraints, Target};
+use crate::model::{qp, spectrum};
 
 /// Spectral error at or below which a formation counts as matching the target.
 pub const SUCCESS_TOLERANCE: f64 = 1e-8;
@@ -42,14 +41,25 @@ pub const FEASIBILITY_TOLERANCE: f64 = 1e-9;
 #[derive(Debug, Error)]
 pub enum DesignError {
     /// The spacing and workspace cannot hold together.
-    #[error("infeasible constraints: {0}")]
-    Infeasible(String),
+    #[error(
+        "infeasible constraints: {n} robots at spacing {spacing} do not fit in the workspace ({detail})"
+    )]
+    Infeasible {
+        /// Robots.
+        n: usize,
+        /// The spacing.
+        spacing: f64,
+        /// The packing bound that fails, with its numbers.
+        detail: String,
+    },
     /// A setting is out of range.
-    #[error("{0}")]
-    Setting(String),
-    /// The cost needs what the target does not give.
-    #[error("{0}")]
-    Cost(String),
+    #[error(transparent)]
+    Setting(#[from] SettingError),
+    /// The eigenvalue cost on a target that gives only truncated moments.
+    #[error(
+        "the eigenvalue cost needs the full target spectrum, but the target gives only truncated moments"
+    )]
+    NeedsSpectrum,
 }
 
 /// Which cost the spectral search minimises.
@@ -67,7 +77,7 @@ pub enum SearchCost {
 /// Settings of a design run, validated by their `with_*` builders.
 ///
 /// ```
-/// use spectral_design::optimize::DesignSettings;
+/// use spectral_design::design::DesignSettings;
 /// assert!(DesignSettings::default().with_starts(0).is_err());
 /// assert!(DesignSettings::default().with_keep(0).is_err());
 /// assert_eq!(DesignSettings::default().with_starts(4).unwrap().starts(), 4);
@@ -98,10 +108,7 @@ impl Default for DesignSettings {
 impl DesignSettings {
     /// Number of random starts (≥ 1).
     pub fn with_starts(mut self, starts: usize) -> Result<Self, DesignError> {
-        if starts == 0 {
-            return Err(DesignError::Setting("--starts must be at least 1".into()));
-        }
-        self.starts = starts;
+        self.starts = SettingError::at_least("the number of starts", starts, 1)?;
         Ok(self)
     }
 
@@ -113,10 +120,7 @@ impl DesignSettings {
 
     /// Number of distinct solutions to keep (≥ 1).
     pub fn with_keep(mut self, keep: usize) -> Result<Self, DesignError> {
-        if keep == 0 {
-            return Err(DesignError::Setting("--keep must be at least 1".into()));
-        }
-        self.keep = keep;
+        self.keep = SettingError::at_least("the number of solutions kept", keep, 1)?;
         Ok(self)
     }
 
@@ -167,16 +171,12 @@ impl ConstraintSet<'_> {
                 for q in (p + 1)..n {
                     let (xp, xq) = (&x[p * d..(p + 1) * d], &x[q * d..(q + 1) * d]);
                     let dist = self.metric.distance(xp, xq);
+                    let mut dir = [0.0; 3];
+                    self.metric.distance_gradient(xp, xq, &mut dir[..d]);
                     grad.clear();
-                    for k in 0..d {
-                        let diff = xp[k] - xq[k];
-                        let dk = match self.metric {
-                            Metric::L1 => diff.signum() * f64::from(diff != 0.0),
-                            Metric::L2 if dist > 0.0 => diff / dist,
-                            Metric::L2 => 0.0,
-                        };
+                    for (k, dk) in dir[..d].iter().enumerate() {
                         grad.push((p * d + k, -dk));
-                        grad.push((q * d + k, dk));
+                        grad.push((q * d + k, *dk));
                     }
                     visit(j, r - dist, &grad);
                     j += 1;
@@ -204,7 +204,7 @@ impl ConstraintSet<'_> {
 
 /// The spectral cost plus the augmented-Lagrangian term
 /// `(μ/2) Σ_j max(0, g_j + λ_j/μ)²` of the constraints, as an argmin problem.
-pub struct FormationProblem<'a> {
+pub(crate) struct FormationProblem<'a> {
     model: NetworkModel,
     cost: &'a dyn SpectralCost,
     constraints: ConstraintSet<'a>,
@@ -311,7 +311,7 @@ pub struct StartResult {
 #[derive(Debug, Clone, Serialize)]
 pub struct DesignReport {
     /// The check's verdict, upgraded to `realizable` by a certificate.
-    pub verdict: crate::design::Verdict,
+    pub verdict: crate::design::realizability::Verdict,
     /// Best formation, one row per robot.
     pub formation: Vec<Vec<f64>>,
     /// Its eigenvalues, ascending.
@@ -322,7 +322,7 @@ pub struct DesignReport {
     /// error for targets without a known spectrum (see `error_measure`).
     pub max_error: f64,
     /// What `max_error` measures.
-    pub error_measure: crate::design::ErrorMeasure,
+    pub error_measure: crate::design::realizability::ErrorMeasure,
     /// When the check proves the target unrealizable: the conditions that fail. The
     /// formation is then the nearest the search found.
     pub unrealizable_because: Vec<String>,
@@ -359,13 +359,27 @@ pub struct Designer<'a> {
 }
 
 impl<'a> Designer<'a> {
-    /// The decay constants the search runs at. From c = 10 on, L-BFGS's first step
-    /// overshoots into regions where every weight underflows (measured on the hexagon's
-    /// moments: solved up to c = 3, not at 10).
+    /// The decay constants the search runs at. L-BFGS's first step is the raw gradient,
+    /// which grows with c: on the hexagon's moments (4 starts, seeds 1–20) every seed
+    /// solves the target at c ≤ 1, 14 at c = 2, 6 at c = 3 and none from c = 10 on,
+    /// where the step overshoots until every weight underflows (docs/optimizer.md).
     pub const SEARCH_C: std::ops::RangeInclusive<f64> = 0.01..=1.0;
 
     /// A designer for a target. Fails on infeasible constraints (a spacing that does not
     /// fit in the workspace) and on a cost the target cannot support.
+    ///
+    /// ```
+    /// use spectral_design::{DesignSettings, Designer, Target, TargetSpectrum, Verdict, check};
+    /// // Four robots whose network has the spectrum of a unit square's.
+    /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
+    ///     "formation": [[0, 0], [1, 0], [0, 1], [1, 1]], "spacing": 0.5}"#).unwrap();
+    /// let spectrum = TargetSpectrum::of(&t);
+    /// let settings = DesignSettings::default().with_starts(4).unwrap().with_seed(7);
+    /// let report = Designer::new(&t, &spectrum, settings).unwrap().run(&check(&t));
+    /// assert_eq!(report.verdict, Verdict::Realizable);
+    /// assert!(report.max_error <= 1e-8 && report.min_distance >= 0.5);
+    /// assert_eq!(report.formation.len(), 4);
+    /// ```
     pub fn new(
         target: &'a Target,
         spectrum: &'a TargetSpectrum,
@@ -375,10 +389,11 @@ impl<'a> Designer<'a> {
         if let (Some(w), true) = (&c.workspace, c.spacing > 0.0) {
             let cond = packing_condition(target.n, c.spacing, &w.sides(), target.model.metric);
             if !cond.passed {
-                return Err(DesignError::Infeasible(format!(
-                    "{} robots at spacing {} do not fit in the workspace ({})",
-                    target.n, c.spacing, cond.detail
-                )));
+                return Err(DesignError::Infeasible {
+                    n: target.n,
+                    spacing: c.spacing,
+                    detail: cond.detail,
+                });
             }
         }
         let kind = settings.cost.unwrap_or(if spectrum.eigenvalues.is_some() {
@@ -391,27 +406,16 @@ impl<'a> Designer<'a> {
             .unwrap_or(target.moments_available())
             .min(spectrum.moments.len());
         let moments = spectrum.moments[..s].to_vec();
-        let sigma = crate::costs::moment_scale(target.n, s);
+        let sigma = crate::control::costs::moment_scale(target.n, s);
         let cost: Box<dyn SpectralCost> = match kind {
             SearchCost::Eigen => Box::new(EigenvalueCost::new(
-                spectrum.eigenvalues.clone().ok_or_else(|| {
-                    DesignError::Cost(
-                        "the eigenvalue cost needs the full target spectrum, but the target \
-                         gives only truncated moments"
-                            .into(),
-                    )
-                })?,
+                spectrum
+                    .eigenvalues
+                    .clone()
+                    .ok_or(DesignError::NeedsSpectrum)?,
             )),
-            SearchCost::Moments => Box::new(
-                MomentCost::paper(moments)
-                    .with_scale(sigma)
-                    .map_err(DesignError::Setting)?,
-            ),
-            SearchCost::Weighted => Box::new(
-                MomentCost::relative(moments)
-                    .with_scale(sigma)
-                    .map_err(DesignError::Setting)?,
-            ),
+            SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
+            SearchCost::Weighted => Box::new(MomentCost::relative(moments).with_scale(sigma)?),
         };
         // The spectrum depends on positions only through c·x, so a target can be searched
         // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and
@@ -490,13 +494,8 @@ impl<'a> Designer<'a> {
         rng.set_stream(index as u64);
         let (n, d) = (self.target.n, self.target.model.dim);
         match &self.target.constraints.workspace {
-            Some(w) => (0..n * d)
-                .map(|k| w.min[k % d] + rng.random::<f64>() * (w.max[k % d] - w.min[k % d]))
-                .collect(),
-            None => {
-                let side = self.start_side();
-                (0..n * d).map(|_| rng.random::<f64>() * side).collect()
-            }
+            Some(w) => uniform_in_box(&mut rng, n, &w.min, &w.sides()),
+            None => uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![self.start_side(); d]),
         }
     }
 
@@ -666,7 +665,7 @@ impl<'a> Designer<'a> {
                     None => break,
                 }
             } else {
-                let Some(svd) = crate::spectrum::bounded_svd(jac) else {
+                let Some(svd) = crate::model::spectrum::bounded_svd(jac) else {
                     break;
                 };
                 let cutoff = 1e-10 * svd.singular_values.max();
@@ -698,7 +697,7 @@ impl<'a> Designer<'a> {
     }
 
     /// Run every start (in parallel) and collect the report.
-    pub fn run(&self, check: &crate::design::CheckReport) -> DesignReport {
+    pub fn run(&self, check: &crate::design::realizability::CheckReport) -> DesignReport {
         let clock = Instant::now();
         let mut runs: Vec<StartResult> = (0..self.settings.starts)
             .into_par_iter()
@@ -720,8 +719,8 @@ impl<'a> Designer<'a> {
         let formation = Formation::new(d, self.physical(&best.x)).expect("kept starts are finite");
         let successes = runs.iter().filter(|r| r.success).count();
         let mut verdict = check.verdict;
-        if verdict == crate::design::Verdict::Unknown && best.success {
-            verdict = crate::design::Verdict::Realizable;
+        if verdict == crate::design::realizability::Verdict::Unknown && best.success {
+            verdict = crate::design::realizability::Verdict::Realizable;
         }
         let mut solutions: Vec<Vec<f64>> = Vec::new();
         for &k in &order {
@@ -819,35 +818,19 @@ fn project(cs: &ConstraintSet<'_>, x: &[f64]) -> Option<Vec<f64>> {
         }
     }
     for _ in 0..30 {
-        let (mut rows, mut cols, mut vals, mut b) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let mut m = 0;
+        let mut rows = qp::Rows::default();
         cs.for_each(&y, |_, g, dg| {
             // g(y) + ∇g·(z − y) ≤ 0  ⇔  ∇g·z ≤ ∇g·y − g(y).
             let rhs: f64 = dg.iter().map(|&(k, v)| v * y[k]).sum::<f64>() - g;
-            for &(k, v) in dg {
-                rows.push(m);
-                cols.push(k);
-                vals.push(v);
-            }
-            b.push(rhs);
-            m += 1;
+            rows.push(dg.iter().copied(), rhs);
         });
-        let a = CscMatrix::new_from_triplets(m, dim, rows, cols, vals);
+        let m = rows.len();
+        let (a, b) = rows.into_matrix(dim);
         let p = CscMatrix::identity(dim);
         let q: Vec<f64> = x.iter().map(|v| -v).collect();
-        let settings = DefaultSettingsBuilder::default()
-            .verbose(false)
-            .build()
-            .expect("valid settings");
-        let mut solver =
-            DefaultSolver::new(&p, &q, &a, &b, &[NonnegativeConeT(m)], settings).ok()?;
-        solver.solve();
-        match solver.solution.status {
-            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
-            _ => return None,
-        }
-        y = solver.solution.x.clone();
+        // A failed projection is not an error of the design: the caller keeps the point
+        // it had (and its violation is reported).
+        y = qp::solve(&p, &q, &a, &b, &[NonnegativeConeT(m)], qp::settings(None)).ok()?;
         if cs.violation(&y) <= FEASIBILITY_TOLERANCE * 1e-3 {
             return Some(y);
         }
@@ -885,38 +868,21 @@ fn constrained_step(
     }
     let p = CscMatrix::new_from_triplets(dim, dim, pi, pj, pv);
     let q: Vec<f64> = jtr.iter().copied().collect();
-    let (mut rows, mut cols, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut m = 0;
-    cs.for_each(x, |_, g, dg| {
-        // g + ∇g·z ≤ 0
-        for &(k, v) in dg {
-            rows.push(m);
-            cols.push(k);
-            vals.push(v);
-        }
-        b.push(-g);
-        m += 1;
-    });
-    let a = CscMatrix::new_from_triplets(m, dim, rows, cols, vals);
-    let settings = DefaultSettingsBuilder::default()
-        .verbose(false)
-        .build()
-        .expect("valid settings");
-    let mut solver = DefaultSolver::new(&p, &q, &a, &b, &[NonnegativeConeT(m)], settings).ok()?;
-    solver.solve();
-    match solver.solution.status {
-        SolverStatus::Solved | SolverStatus::AlmostSolved => Some(
-            nalgebra::DVector::from_iterator(dim, solver.solution.x.iter().map(|z| -z)),
-        ),
-        _ => None,
-    }
+    let mut rows = qp::Rows::default();
+    // g + ∇g·z ≤ 0
+    cs.for_each(x, |_, g, dg| rows.push(dg.iter().copied(), -g));
+    let m = rows.len();
+    let (a, b) = rows.into_matrix(dim);
+    // A failed step ends the polish; the point before it is kept.
+    let z = qp::solve(&p, &q, &a, &b, &[NonnegativeConeT(m)], qp::settings(None)).ok()?;
+    Some(nalgebra::DVector::from_iterator(dim, z.iter().map(|z| -z)))
 }
 
 /// Whether two formations are the same up to a rigid motion and a relabelling, judged by
 /// their sorted pairwise Euclidean distances (equal to a relative 1e-6). Rigid motions of
 /// ℓ2 and the square's symmetries of ℓ1 preserve these; distinct formations with equal
 /// distance multisets (homometric sets) are rare and would be merged.
-pub fn congruent(a: &[f64], b: &[f64], dim: usize) -> bool {
+pub(crate) fn congruent(a: &[f64], b: &[f64], dim: usize) -> bool {
     let distances = |x: &[f64]| {
         let n = x.len() / dim;
         let mut v = Vec::with_capacity(n * (n - 1) / 2);

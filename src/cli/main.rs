@@ -9,15 +9,16 @@ use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 
 use spectral_design::Target;
-use spectral_design::control::{Controller, CostKind, FlowError, FlowSettings, random_start};
-use spectral_design::design::{self, CheckReport, TargetSpectrum};
-use spectral_design::export;
-use spectral_design::motion::Integrator;
-
-use spectral_design::optimize::{DesignError, DesignSettings, Designer, SearchCost};
+use spectral_design::control::flow::random_start;
+use spectral_design::control::{
+    Controller, CostKind, FlowError, FlowSettings, Integrator, SafetyFilter,
+};
+use spectral_design::design::{
+    self, CheckReport, DesignError, DesignSettings, Designer, SearchCost, TargetSpectrum,
+};
+use spectral_design::model::target::load_formation;
+use spectral_design::output::export;
 use spectral_design::pipeline::{self, PipelineError, PipelineSettings};
-use spectral_design::safety::SafetyFilter;
-use spectral_design::target::load_formation;
 
 mod report;
 
@@ -64,26 +65,26 @@ struct RunArgs {
 #[derive(Args, Clone)]
 struct PipelineArgs {
     /// Moments the flow matches [default: min(4, the target's moments_to_match)].
-    #[arg(long, value_name = "S")]
+    #[arg(long, value_name = "S", value_parser = count)]
     moments: Option<usize>,
     /// Time horizon of both motions [default: 2000].
-    #[arg(long, value_name = "T", allow_negative_numbers = true)]
+    #[arg(long, value_name = "T", allow_negative_numbers = true, value_parser = positive)]
     horizon: Option<f64>,
     /// Random starts of the design.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 16, value_parser = count)]
     starts: usize,
     /// Turn the safety filter on with this Euclidean radius [default: on when the target
     /// has a spacing, at 0.9 × spacing (0.9 × spacing/√d for ℓ1)].
-    #[arg(long, value_name = "R", allow_negative_numbers = true)]
+    #[arg(long, value_name = "R", allow_negative_numbers = true, value_parser = positive)]
     safety_radius: Option<f64>,
     /// Turn the safety filter off.
     #[arg(long, conflicts_with = "safety_radius")]
     no_safety: bool,
     /// Per-robot speed limit of the safety filter [default: 1].
-    #[arg(long, value_name = "V", allow_negative_numbers = true)]
+    #[arg(long, value_name = "V", allow_negative_numbers = true, value_parser = positive)]
     max_speed: Option<f64>,
     /// Barrier gain γ of the safety filter [default: 100].
-    #[arg(long, value_name = "GAMMA", allow_negative_numbers = true)]
+    #[arg(long, value_name = "GAMMA", allow_negative_numbers = true, value_parser = positive)]
     safety_gain: Option<f64>,
     #[command(flatten)]
     motion: MotionArgs,
@@ -99,7 +100,7 @@ struct MotionArgs {
     integrator: IntegratorArg,
     /// Trajectory samples kept per motion (log-spaced early, uniform later), besides the
     /// start and the end.
-    #[arg(long, value_name = "N", default_value_t = spectral_design::motion::DEFAULT_SAMPLES)]
+    #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_SAMPLES, value_parser = count)]
     samples: usize,
 }
 
@@ -141,16 +142,16 @@ struct FlowArgs {
     seed: u64,
     /// Number of moments matched, 1..=n [default: the target's `moments_to_match`, else
     /// min(4, n)].
-    #[arg(long, value_name = "S")]
+    #[arg(long, value_name = "S", value_parser = count)]
     moments: Option<usize>,
     /// Cost descended: the paper's moments, relative (weighted) moments, or eigenvalues.
     #[arg(long, value_enum, default_value_t = CostArg::Moments)]
     cost: CostArg,
     /// Time horizon of the flow [default: 2000].
-    #[arg(long, value_name = "T", allow_negative_numbers = true)]
+    #[arg(long, value_name = "T", allow_negative_numbers = true, value_parser = positive)]
     horizon: Option<f64>,
     /// Barrier constant ε of the moment costs [default: 1e-12].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = positive)]
     epsilon: Option<f64>,
     /// Write the trajectory, final formation and plots into this directory.
     #[arg(long, value_name = "DIR")]
@@ -169,14 +170,14 @@ enum CostArg {
 #[derive(Args, Clone)]
 struct OptimizeArgs {
     /// Number of random starts (run in parallel).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 16, value_parser = count)]
     starts: usize,
     /// Seed of the random starts.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Export up to K distinct solutions (no rigid motion or relabelling maps one onto
     /// another).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count)]
     keep: usize,
     /// Search cost: eigenvalues (default when the spectrum is known), moments, weighted.
     #[arg(long, value_enum)]
@@ -237,6 +238,24 @@ enum Command {
 #[derive(Debug)]
 struct BadInput(String);
 
+/// A count flag: a whole number ≥ 1 (clap names the flag when it is not).
+fn count(text: &str) -> std::result::Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(v) => Ok(v),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// A length, time, speed or constant flag: a finite number > 0.
+fn positive(text: &str) -> std::result::Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        Ok(_) => Err("must be a finite number > 0".into()),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 impl std::fmt::Display for BadInput {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(&self.0)
@@ -260,8 +279,16 @@ fn run_check(path: &std::path::Path, out: Output) -> Result<()> {
     Ok(())
 }
 
-fn bad(path: &std::path::Path, e: impl std::fmt::Display) -> anyhow::Error {
-    BadInput(format!("{}: {e}", path.display())).into()
+/// Bad input about `path`: the error and its causes on one line.
+fn bad(path: &std::path::Path, e: impl Into<Box<dyn std::error::Error>>) -> anyhow::Error {
+    let e = e.into();
+    let mut text = format!("{}: {e}", path.display());
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text.push_str(&format!(": {c}"));
+        cause = c.source();
+    }
+    BadInput(text).into()
 }
 
 /// Fail before any work when the output directory cannot be written.
@@ -358,7 +385,7 @@ fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Res
     let designer = match Designer::new(&target, &spectrum, settings) {
         Ok(d) => d,
         // Robots that cannot all fit: a target that cannot be met, not bad input.
-        Err(e @ DesignError::Infeasible(_)) => {
+        Err(e @ DesignError::Infeasible { .. }) => {
             if out.json {
                 let value = serde_json::json!({
                     "verdict": check.verdict,
@@ -589,7 +616,7 @@ fn run_sweep(
     // Fail on bad settings once, before the sweep.
     let spectrum = TargetSpectrum::of(&target);
     match Designer::new(&target, &spectrum, DesignSettings::default()) {
-        Ok(_) | Err(DesignError::Infeasible(_)) => {}
+        Ok(_) | Err(DesignError::Infeasible { .. }) => {}
         Err(e) => return Err(bad(path, e)),
     }
     prepare_output(out_dir)?;

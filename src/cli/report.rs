@@ -130,7 +130,7 @@ pub fn flow_table(
     let _ = writeln!(
         s,
         "stopped at t = {}: {} ({})",
-        spectral_design::motion::Time(r.motion.t_final),
+        spectral_design::control::motion::Time(r.motion.t_final),
         r.motion.stop_reason,
         if r.motion.converged {
             "converged"
@@ -156,12 +156,12 @@ pub fn flow_table(
             );
         }
     }
-    use spectral_design::motion::Ending;
+    use spectral_design::control::Ending;
     if matches!(
         r.motion.ended_by,
         Ending::StepLimit | Ending::Blocked | Ending::IntegratorError
     ) && r.cost == spectral_design::control::CostKind::Moments
-        && r.moments_matched > spectral_design::target::DEFAULT_FLOW_MOMENTS
+        && r.moments_matched > spectral_design::model::target::DEFAULT_FLOW_MOMENTS
     {
         let _ = writeln!(
             s,
@@ -169,7 +169,7 @@ pub fn flow_table(
              pins the low ones against the barrier, too stiff for any error-controlled \
              integrator (docs/controller.md); --moments {} or --cost weighted reach the \
              horizon, and `spectral-design optimize` finds the formation offline",
-            spectral_design::target::DEFAULT_FLOW_MOMENTS
+            spectral_design::model::target::DEFAULT_FLOW_MOMENTS
         );
     }
     let method = match r.motion.switched_to_explicit_at {
@@ -177,7 +177,7 @@ pub fn flow_table(
             "{}: BDF, then Dopri5 from t = {} (BDF stalled, its Newton iterations failing \
              step after step)",
             r.motion.integrator.name(),
-            spectral_design::motion::Time(t)
+            spectral_design::control::motion::Time(t)
         ),
         None => r.motion.integrator.name().to_string(),
     };
@@ -198,7 +198,7 @@ pub fn flow_table(
 /// An optimizer run as text.
 pub fn design_table(
     target: &spectral_design::Target,
-    r: &spectral_design::optimize::DesignReport,
+    r: &spectral_design::design::DesignReport,
 ) -> String {
     let mut s = String::new();
     let _ = writeln!(

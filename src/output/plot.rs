@@ -71,7 +71,7 @@ pub struct Series {
 /// A 2-D chart of line or marker series, optionally with a logarithmic y axis.
 ///
 /// ```
-/// use spectral_design::plot::{Chart, Series};
+/// use spectral_design::output::plot::{Chart, Series};
 /// let svg = Chart::new("m_2", "t", "moment")
 ///     .series(Series { name: "m_2".into(), points: vec![(0.0, 1.0), (1.0, 0.5)],
 ///                      markers: false, dashed: false, colour: 0 })
@@ -296,7 +296,7 @@ impl Chart {
 /// every edge's width proportional to its weight, as the paper's Fig. 4.
 ///
 /// ```
-/// let svg = spectral_design::plot::formation_svg("pair", 2, &[0.0, 0.0, 1.0, 0.0],
+/// let svg = spectral_design::output::plot::formation_svg("pair", 2, &[0.0, 0.0, 1.0, 0.0],
 ///     &nalgebra::DMatrix::from_row_slice(2, 2, &[0.0, 0.4, 0.4, 0.0]), None);
 /// assert!(svg.contains("<line") && svg.contains("<circle"));
 /// ```

@@ -17,13 +17,24 @@ pub struct ExportError {
     pub source: std::io::Error,
 }
 
+/// Serialize an optional error as its message (or `null`), as the JSON reports show it.
+pub(crate) fn display_or_null<S: serde::Serializer, E: std::fmt::Display>(
+    e: &Option<E>,
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    match e {
+        Some(e) => s.collect_str(e),
+        None => s.serialize_none(),
+    }
+}
+
 /// Write `contents` to `path` atomically: a temporary file in the same directory, flushed
 /// to disk, then renamed over `path`.
 ///
 /// ```
 /// let dir = tempfile::tempdir().unwrap();
 /// let p = dir.path().join("out.txt");
-/// spectral_design::export::write_atomic(&p, b"hello").unwrap();
+/// spectral_design::output::export::write_atomic(&p, b"hello").unwrap();
 /// assert_eq!(std::fs::read(&p).unwrap(), b"hello");
 /// ```
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), ExportError> {
@@ -56,7 +67,7 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), ExportError> {
 ///
 /// ```
 /// let dir = tempfile::tempdir().unwrap();
-/// spectral_design::export::ensure_dir(&dir.path().join("a/b")).unwrap();
+/// spectral_design::output::export::ensure_dir(&dir.path().join("a/b")).unwrap();
 /// ```
 pub fn ensure_dir(dir: &Path) -> Result<(), ExportError> {
     std::fs::create_dir_all(dir).map_err(|source| ExportError {
@@ -70,7 +81,7 @@ pub fn ensure_dir(dir: &Path) -> Result<(), ExportError> {
 ///
 /// ```
 /// let v = serde_json::json!({"formation": [[0.0, 1.0], [2.0, 3.0]]});
-/// let s = spectral_design::export::to_json_pretty(&v);
+/// let s = spectral_design::output::export::to_json_pretty(&v);
 /// assert!(s.contains("[0.0, 1.0]"));
 /// assert_eq!(serde_json::from_str::<serde_json::Value>(&s).unwrap(), v);
 /// ```
@@ -133,7 +144,7 @@ pub fn prepare_dir(dir: &Path) -> Result<(), ExportError> {
 /// A trajectory as CSV: one row per recorded time and robot, `t,robot,x[,y[,z]]`.
 ///
 /// ```
-/// let csv = spectral_design::export::trajectory_csv(&[0.0, 1.0], &[vec![0.0, 1.0], vec![0.5, 1.5]], 1);
+/// let csv = spectral_design::output::export::trajectory_csv(&[0.0, 1.0], &[vec![0.0, 1.0], vec![0.5, 1.5]], 1);
 /// assert_eq!(csv.lines().next(), Some("t,robot,x"));
 /// assert_eq!(csv.lines().count(), 5);
 /// ```
@@ -152,7 +163,7 @@ pub fn trajectory_csv(times: &[f64], states: &[Vec<f64>], dim: usize) -> String 
 /// Positions as CSV, `robot,x[,y[,z]]`.
 ///
 /// ```
-/// let csv = spectral_design::export::positions_csv(&[0.0, 1.0, 2.0, 3.0], 2);
+/// let csv = spectral_design::output::export::positions_csv(&[0.0, 1.0, 2.0, 3.0], 2);
 /// assert_eq!(csv, "robot,x,y\n0,0,1\n1,2,3\n");
 /// ```
 pub fn positions_csv(x: &[f64], dim: usize) -> String {
@@ -218,7 +229,7 @@ fn formation_picture(target: &crate::Target, title: &str, x: &[f64]) -> String {
         .workspace
         .as_ref()
         .map(|w| (w.min.as_slice(), w.max.as_slice()));
-    crate::plot::formation_svg(title, target.model.dim, x, &target.model.adjacency(x), ws)
+    crate::output::plot::formation_svg(title, target.model.dim, x, &target.model.adjacency(x), ws)
 }
 
 /// The files `flow --out` writes: the trajectory CSV, the final formation as a target
@@ -226,10 +237,10 @@ fn formation_picture(target: &crate::Target, title: &str, x: &[f64]) -> String {
 /// formation with weighted edges (its Fig. 4).
 pub fn flow_files(
     target: &crate::Target,
-    flow: &crate::control::Flow,
+    flow: &crate::control::flow::Flow,
     prefix: &str,
 ) -> Vec<(String, Vec<u8>)> {
-    use crate::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Series};
     let model = &target.model;
     let d = model.dim;
     let r = &flow.report;
@@ -249,8 +260,8 @@ pub fn flow_files(
     let picked = thinned(flow.times.len(), 1500);
     let mut per_k: Vec<Vec<(f64, f64)>> = vec![Vec::new(); 3];
     for &k in &picked {
-        let m = crate::spectrum::moments(
-            &crate::spectrum::eigenvalues(&model.adjacency(&flow.states[k])),
+        let m = crate::model::spectrum::moments(
+            &crate::model::spectrum::eigenvalues(&model.adjacency(&flow.states[k])),
             4,
         );
         for (j, pts) in per_k.iter_mut().enumerate() {
@@ -310,9 +321,9 @@ pub fn flow_files(
 /// further distinct solution as `solution-K.json` / `.csv`.
 pub fn design_files(
     target: &crate::Target,
-    report: &crate::optimize::DesignReport,
+    report: &crate::design::optimizer::DesignReport,
 ) -> Vec<(String, Vec<u8>)> {
-    use crate::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Series};
     let d = target.model.dim;
     let mut files = Vec::new();
     for (k, rows) in report.solutions.iter().enumerate() {
@@ -415,7 +426,7 @@ fn drawn(run: &crate::pipeline::PipelineRun) -> Vec<Drawn<'_>> {
 /// Both sets of trajectories over the workspace (the first two coordinates; position
 /// against time in one dimension), with the start and final positions marked.
 fn trajectories_svg(run: &crate::pipeline::PipelineRun, d: usize) -> String {
-    use crate::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Series};
     let (x_label, y_label) = if d == 1 { ("t", "x") } else { ("x", "y") };
     let title = if d == 3 {
         "Trajectories (projected on x, y): flow solid, design-then-go dashed"
@@ -448,7 +459,7 @@ fn trajectories_svg(run: &crate::pipeline::PipelineRun, d: usize) -> String {
                     .collect(),
                 markers: false,
                 dashed: m.dashed,
-                colour: i % crate::plot::PALETTE.len(),
+                colour: i % crate::output::plot::PALETTE.len(),
             });
         }
         let last = m.states.last().expect("a motion has a state");
@@ -478,10 +489,10 @@ fn spectral_error_svg(
     model: &crate::NetworkModel,
     target: &[f64],
 ) -> String {
-    use crate::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Series};
     let error = |x: &[f64]| {
-        crate::spectrum::worst(
-            crate::spectrum::eigenvalues(&model.adjacency(x))
+        crate::model::spectrum::worst(
+            crate::model::spectrum::eigenvalues(&model.adjacency(x))
                 .iter()
                 .zip(target)
                 .map(|(a, b)| (a - b).abs()),
@@ -511,7 +522,7 @@ fn spectral_error_svg(
 
 /// Target against achieved eigenvalues of both motions.
 fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun, designed: &[f64]) -> String {
-    use crate::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Series};
     // Each series is shifted a little sideways so coinciding markers stay visible.
     let indexed = |v: &[f64], shift: f64| -> Vec<(f64, f64)> {
         v.iter()
@@ -642,11 +653,11 @@ pub fn pipeline_files(run: &crate::pipeline::PipelineRun) -> Vec<(String, Vec<u8
     };
     let d = designed.model.dim;
     let formation = match &designed.spec {
-        crate::target::Spec::Formation(f) => f.clone(),
+        crate::model::target::Spec::Formation(f) => f.clone(),
         _ => unreachable!("the designed target is a formation"),
     };
     let designed_eigenvalues =
-        crate::spectrum::eigenvalues(&designed.model.adjacency(formation.coords()));
+        crate::model::spectrum::eigenvalues(&designed.model.adjacency(formation.coords()));
     files.push((
         "trajectories.svg".into(),
         trajectories_svg(run, d).into_bytes(),

@@ -8,7 +8,7 @@
 
 use nalgebra::{DMatrix, DVector, Dyn};
 
-use crate::error::SpectrumError;
+use crate::model::error::SpectrumError;
 
 /// The eigendecomposition of a symmetric matrix, eigenvalues **ascending** with their
 /// eigenvectors as the matching columns.
@@ -34,7 +34,7 @@ pub struct Spectrum {
 /// From this size on, faer's self-adjoint eigendecomposition (divide and conquer) and
 /// matrix product replace nalgebra's, which are faster only for small matrices
 /// (docs/performance.md has the measurements).
-pub const FAER_FROM: usize = 32;
+pub(crate) const FAER_FROM: usize = 32;
 
 /// A power of two `p` such that `a / p` has its largest entry of order one, when that
 /// entry is far from one; else `None`. The QR iterations underflow to NaN on matrices
@@ -145,7 +145,7 @@ pub(crate) fn worst(errors: impl IntoIterator<Item = f64>) -> f64 {
 /// ```
 /// # use nalgebra::DMatrix;
 /// let a = DMatrix::from_row_slice(2, 2, &[0.0, 2.0, 2.0, 0.0]);
-/// assert_eq!(spectral_design::spectrum::eigenvalues(&a), vec![-2.0, 2.0]);
+/// assert_eq!(spectral_design::model::spectrum::eigenvalues(&a), vec![-2.0, 2.0]);
 /// ```
 pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
     if let Some(p) = rescaling(a) {
@@ -162,7 +162,7 @@ pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
 /// The moments `m_1..m_s` of a spectrum, `m_k = (1/n) Σ λ_i^k`.
 ///
 /// ```
-/// let m = spectral_design::spectrum::moments(&[-1.0, 1.0], 3);
+/// let m = spectral_design::model::spectrum::moments(&[-1.0, 1.0], 3);
 /// assert_eq!(m, vec![0.0, 1.0, 0.0]);
 /// ```
 pub fn moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
@@ -186,7 +186,7 @@ pub fn moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
 /// ```
 /// # use nalgebra::DMatrix;
 /// let a = DMatrix::from_row_slice(2, 2, &[0.0, 0.5, 0.5, 0.0]);
-/// let m = spectral_design::spectrum::moments_of_matrix(&a, 2);
+/// let m = spectral_design::model::spectrum::moments_of_matrix(&a, 2);
 /// assert!((m[1] - 0.25).abs() < 1e-15);
 /// ```
 pub fn moments_of_matrix(a: &DMatrix<f64>, s: usize) -> Vec<f64> {
@@ -205,7 +205,7 @@ pub fn moments_of_matrix(a: &DMatrix<f64>, s: usize) -> Vec<f64> {
 ///
 /// ```
 /// // eigenvalues {1, 2}: e_1 = 3, e_2 = 2; moments m_1 = 1.5, m_2 = 2.5.
-/// let e = spectral_design::spectrum::elementary_from_moments(&[1.5, 2.5]);
+/// let e = spectral_design::model::spectrum::elementary_from_moments(&[1.5, 2.5]);
 /// assert!((e[1] - 3.0).abs() < 1e-14 && (e[2] - 2.0).abs() < 1e-14);
 /// ```
 pub fn elementary_from_moments(m: &[f64]) -> Vec<f64> {
@@ -233,7 +233,7 @@ pub fn elementary_from_moments(m: &[f64]) -> Vec<f64> {
 /// moments to a relative `1e-9`: the backward error, not the size of `b`, decides.
 ///
 /// ```
-/// use spectral_design::spectrum::{moments, moments_to_eigenvalues};
+/// use spectral_design::model::spectrum::{moments, moments_to_eigenvalues};
 /// let l = [-0.5, -0.5, 0.2, 0.8];
 /// let back = moments_to_eigenvalues(&moments(&l, 4)).unwrap();
 /// for (a, b) in back.iter().zip(&l) { assert!((a - b).abs() < 1e-6); }
@@ -339,7 +339,7 @@ pub fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
 /// Returns the spectrum (ascending) and the largest `|m_k(λ) − m_k| / w_k`.
 ///
 /// ```
-/// use spectral_design::spectrum::nearest_real_spectrum;
+/// use spectral_design::model::spectrum::nearest_real_spectrum;
 /// let (l, worst) = nearest_real_spectrum(&[0.0, 1.0], &[1e-3, 1e-3]);
 /// assert!(worst < 1e-6);
 /// assert!((l[0] + 1.0).abs() < 1e-6 && (l[1] - 1.0).abs() < 1e-6);
@@ -530,12 +530,12 @@ mod tests {
 }
 
 /// `p · q` for square matrices, through faer from [`FAER_FROM`] on.
-pub fn product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
+pub(crate) fn product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
     product_impl(p, q, false)
 }
 
 /// `p · qᵀ` without forming the transpose.
-pub fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
+pub(crate) fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
     product_impl(p, q, true)
 }
 

@@ -5,8 +5,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, TargetError, TargetProblem};
-use crate::network::{Formation, Metric, NetworkModel};
+use crate::model::error::{ModelError, TargetError, TargetProblem};
+use crate::model::network::{Formation, Metric, NetworkModel};
 
 /// An axis-aligned box the robots must stay in.
 ///
@@ -27,21 +27,21 @@ pub struct Workspace {
 
 impl Workspace {
     /// A box with `min < max` in every coordinate.
-    pub fn new(min: Vec<f64>, max: Vec<f64>) -> Result<Self, String> {
+    pub fn new(min: Vec<f64>, max: Vec<f64>) -> Result<Self, ModelError> {
         if min.len() != max.len() {
-            return Err(format!(
-                "workspace min has {} coordinates but max has {}",
-                min.len(),
-                max.len()
-            ));
+            return Err(ModelError::WorkspaceShape {
+                min: min.len(),
+                max: max.len(),
+            });
         }
         if let Some(r) =
             (0..min.len()).find(|&r| min[r].partial_cmp(&max[r]).is_none_or(|o| o.is_ge()))
         {
-            return Err(format!(
-                "workspace is inverted or empty in coordinate {r}: min {} is not below max {}",
-                min[r], max[r]
-            ));
+            return Err(ModelError::WorkspaceInverted {
+                coordinate: r,
+                min: min[r],
+                max: max[r],
+            });
         }
         Ok(Workspace { min, max })
     }
@@ -173,7 +173,7 @@ impl Precision {
     /// decides, since a list printed to `d` places may end in zeros that were dropped.
     ///
     /// ```
-    /// use spectral_design::target::Precision;
+    /// use spectral_design::model::target::Precision;
     /// assert_eq!(Precision::from_decimals(&[0, 2, 1]).delta, 0.01);
     /// assert_eq!(Precision::from_decimals(&[16, 2]), Precision::EXACT);
     /// ```
@@ -577,7 +577,7 @@ impl Target {
                 for v in w.min.iter().chain(&w.max) {
                     within_length_range("a `workspace` bound", *v, c)?;
                 }
-                Some(Workspace::new(w.min.clone(), w.max.clone()).map_err(invalid)?)
+                Some(Workspace::new(w.min.clone(), w.max.clone())?)
             }
         };
         Ok(Constraints { spacing, workspace })
@@ -639,7 +639,7 @@ impl Target {
 /// let dir = tempfile::tempdir().unwrap();
 /// let p = dir.path().join("start.json");
 /// std::fs::write(&p, "[[0, 0], [1, 0]]").unwrap();
-/// let f = spectral_design::target::load_formation(&p).unwrap();
+/// let f = spectral_design::model::target::load_formation(&p).unwrap();
 /// assert_eq!(f.n(), 2);
 /// ```
 pub fn load_formation(path: &Path) -> Result<Formation, TargetError> {

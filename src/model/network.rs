@@ -8,7 +8,7 @@
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use crate::error::ModelError;
+use crate::model::error::ModelError;
 
 /// The distance used in the edge weights.
 ///
@@ -44,6 +44,34 @@ impl Metric {
                 .map(|(p, q)| (p - q) * (p - q))
                 .sum::<f64>()
                 .sqrt(),
+        }
+    }
+
+    /// `∂‖x_i − x_j‖/∂x_i`, with the zero subgradient where it is not differentiable.
+    pub(crate) fn distance_gradient(self, xi: &[f64], xj: &[f64], out: &mut [f64]) {
+        match self {
+            Metric::L1 => {
+                for r in 0..out.len() {
+                    let diff = xi[r] - xj[r];
+                    out[r] = if diff > 0.0 {
+                        1.0
+                    } else if diff < 0.0 {
+                        -1.0
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            Metric::L2 => {
+                let dist = Metric::L2.distance(xi, xj);
+                for r in 0..out.len() {
+                    out[r] = if dist > 0.0 {
+                        (xi[r] - xj[r]) / dist
+                    } else {
+                        0.0
+                    };
+                }
+            }
         }
     }
 
@@ -167,7 +195,7 @@ impl NetworkModel {
                 // computed once per unordered pair.
                 let s = -self.c * a[(i, j)] * (g[(i, j)] + g[(j, i)]);
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
-                self.distance_gradient(xi, xj, &mut dir[..d]);
+                self.metric.distance_gradient(xi, xj, &mut dir[..d]);
                 for r in 0..d {
                     grad[i * d + r] += s * dir[r];
                     grad[j * d + r] -= s * dir[r];
@@ -175,34 +203,6 @@ impl NetworkModel {
             }
         }
         grad
-    }
-
-    /// `∂‖x_i − x_j‖/∂x_i`, with the zero subgradient where it is not differentiable.
-    pub(crate) fn distance_gradient(&self, xi: &[f64], xj: &[f64], out: &mut [f64]) {
-        match self.metric {
-            Metric::L1 => {
-                for r in 0..out.len() {
-                    let diff = xi[r] - xj[r];
-                    out[r] = if diff > 0.0 {
-                        1.0
-                    } else if diff < 0.0 {
-                        -1.0
-                    } else {
-                        0.0
-                    };
-                }
-            }
-            Metric::L2 => {
-                let dist = Metric::L2.distance(xi, xj);
-                for r in 0..out.len() {
-                    out[r] = if dist > 0.0 {
-                        (xi[r] - xj[r]) / dist
-                    } else {
-                        0.0
-                    };
-                }
-            }
-        }
     }
 }
 
@@ -314,12 +314,27 @@ impl Formation {
     }
 }
 
+/// `n` points drawn uniformly from the box `[lo, lo + side)`, coordinate after coordinate
+/// from `rng`: the one way random starts are drawn (the paper's unit square, the designer's
+/// start boxes, a workspace).
+pub(crate) fn uniform_in_box(
+    rng: &mut impl rand::Rng,
+    n: usize,
+    lo: &[f64],
+    side: &[f64],
+) -> Vec<f64> {
+    let d = lo.len();
+    (0..n * d)
+        .map(|k| lo[k % d] + side[k % d] * rng.random::<f64>())
+        .collect()
+}
+
 /// The closest pair of robots of stacked positions `x` (`dim` coordinates each) under
 /// `metric`: `(distance, i, j)` with `i < j`. For paths, where building a [`Formation`]
 /// per state would copy every state.
 ///
 /// ```
-/// use spectral_design::network::{min_pair_distance, Metric};
+/// use spectral_design::model::network::{min_pair_distance, Metric};
 /// assert_eq!(min_pair_distance(&[0.0, 3.0, 1.0], 1, Metric::L2), (1.0, 0, 2));
 /// ```
 pub fn min_pair_distance(x: &[f64], dim: usize, metric: Metric) -> (f64, usize, usize) {

@@ -1,0 +1,12 @@
+//! Design, offline: from a target spectrum to a formation.
+//!
+//! - [`realizability`]: eigenvalues ↔ moments and the necessary conditions a spectrum
+//!   must meet ([`check`]), with margins and a verdict.
+//! - [`optimizer`]: the multi-start search ([`Designer`]) for formations with the
+//!   spectrum, with Clarabel keeping spacing and workspace.
+
+pub mod optimizer;
+pub mod realizability;
+
+pub use optimizer::{DesignError, DesignReport, DesignSettings, Designer, SearchCost};
+pub use realizability::{CheckReport, Condition, TargetSpectrum, Verdict, check, check_spectrum};

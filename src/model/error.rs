@@ -1,0 +1,268 @@
+//! Error types of the library. Each message is one line, so the CLI can print it after
+//! the file name and exit with code 2.
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+/// A network model or formation that cannot exist.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ModelError {
+    /// `dim` outside 1..=3.
+    #[error("dim must be 1, 2 or 3, got {0}")]
+    Dimension(usize),
+    /// `c` outside [`crate::NetworkModel::C_RANGE`].
+    #[error("c must be a number in [1e-100, 1e100], got {0:e}")]
+    DecayConstant(f64),
+    /// Stacked coordinates whose length is not a multiple of the dimension.
+    #[error("{len} coordinates do not split into rows of dim = {dim}")]
+    Ragged {
+        /// Number of coordinates.
+        len: usize,
+        /// Dimension.
+        dim: usize,
+    },
+    /// A row of a formation with the wrong length.
+    #[error("robot {robot} has {len} coordinates, expected dim = {dim}")]
+    RaggedRow {
+        /// Robot index (0-based).
+        robot: usize,
+        /// Its number of coordinates.
+        len: usize,
+        /// The expected dimension.
+        dim: usize,
+    },
+    /// Workspace corners of different lengths.
+    #[error("workspace min has {min} coordinates but max has {max}")]
+    WorkspaceShape {
+        /// Coordinates of `min`.
+        min: usize,
+        /// Coordinates of `max`.
+        max: usize,
+    },
+    /// A workspace with `min ≥ max` (or NaN) in a coordinate.
+    #[error(
+        "workspace is inverted or empty in coordinate {coordinate}: min {min} is not below max {max}"
+    )]
+    WorkspaceInverted {
+        /// The coordinate.
+        coordinate: usize,
+        /// Its lower bound.
+        min: f64,
+        /// Its upper bound.
+        max: f64,
+    },
+    /// Fewer than two robots.
+    #[error("a formation needs at least 2 robots, got {0}")]
+    TooFewRobots(usize),
+    /// A NaN or infinite coordinate.
+    #[error("robot {robot} coordinate {coordinate} is not a finite number")]
+    NonFinite {
+        /// Robot index (0-based).
+        robot: usize,
+        /// Coordinate index (0-based).
+        coordinate: usize,
+    },
+}
+
+/// A setting out of its range, from a constructor or a `with_*` builder. The `name` is
+/// the setting as the library calls it; front ends map it to their own spelling.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[non_exhaustive]
+pub enum SettingError {
+    /// A number that must be finite and positive.
+    #[error("{name} must be a finite number > 0, got {value}")]
+    NotPositive {
+        /// The setting.
+        name: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A number that must be finite and non-negative.
+    #[error("{name} must be a finite number ≥ 0, got {value}")]
+    Negative {
+        /// The setting.
+        name: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A number above its largest meaningful value.
+    #[error("{name} must be at most {max}, got {value}")]
+    TooLarge {
+        /// The setting.
+        name: &'static str,
+        /// The largest value allowed.
+        max: f64,
+        /// The value given.
+        value: f64,
+    },
+    /// A count outside its range.
+    #[error("{name} must be {}, got {value}", count_range(*min, *max))]
+    Count {
+        /// The setting.
+        name: &'static str,
+        /// The smallest count allowed.
+        min: usize,
+        /// The largest count allowed.
+        max: usize,
+        /// The count given.
+        value: usize,
+    },
+    /// Parts built for different dimensions.
+    #[error("{what} is for dim = {got}, expected dim = {expected}")]
+    Dimension {
+        /// The part.
+        what: &'static str,
+        /// Its dimension.
+        got: usize,
+        /// The dimension it is used with.
+        expected: usize,
+    },
+    /// A list of the wrong length.
+    #[error("{name} has {got} entries, expected {expected}")]
+    Length {
+        /// The setting.
+        name: &'static str,
+        /// Entries given.
+        got: usize,
+        /// Entries expected.
+        expected: usize,
+    },
+}
+
+fn count_range(min: usize, max: usize) -> String {
+    if max == usize::MAX {
+        format!("at least {min}")
+    } else {
+        format!("in {min}..={max}")
+    }
+}
+
+impl SettingError {
+    /// `value` if it is finite and > 0.
+    pub fn positive(name: &'static str, value: f64) -> Result<f64, SettingError> {
+        if value.is_finite() && value > 0.0 {
+            Ok(value)
+        } else {
+            Err(SettingError::NotPositive { name, value })
+        }
+    }
+
+    /// `value` if it is finite and ≥ 0.
+    pub fn non_negative(name: &'static str, value: f64) -> Result<f64, SettingError> {
+        if value.is_finite() && value >= 0.0 {
+            Ok(value)
+        } else {
+            Err(SettingError::Negative { name, value })
+        }
+    }
+
+    /// `value` if it is in `min..=max`.
+    pub fn count(
+        name: &'static str,
+        value: usize,
+        min: usize,
+        max: usize,
+    ) -> Result<usize, SettingError> {
+        if (min..=max).contains(&value) {
+            Ok(value)
+        } else {
+            Err(SettingError::Count {
+                name,
+                min,
+                max,
+                value,
+            })
+        }
+    }
+
+    /// `value` if it is at least `min` (no upper limit).
+    pub fn at_least(name: &'static str, value: usize, min: usize) -> Result<usize, SettingError> {
+        Self::count(name, value, min, usize::MAX)
+    }
+}
+
+/// The inverse map from moments to eigenvalues failed.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum SpectrumError {
+    /// No moments given.
+    #[error("no moments given")]
+    Empty,
+    /// A NaN or infinite moment.
+    #[error("moment m_{index} is not a finite number")]
+    NonFinite {
+        /// 1-based moment order.
+        index: usize,
+    },
+    /// The characteristic polynomial has genuinely complex roots.
+    #[error(
+        "the moments admit no real spectrum: the characteristic polynomial has complex roots \
+         (largest imaginary part {max_imag:.3e}; real parts miss the moments by {residual:.3e})"
+    )]
+    NoRealSpectrum {
+        /// Largest imaginary part among the roots.
+        max_imag: f64,
+        /// Relative moment mismatch of the real parts.
+        residual: f64,
+    },
+    /// Full moments without an exactly real spectrum, and none within their rounding.
+    #[error("{why}; the nearest real spectrum misses a moment by {worst:.3e} times its tolerance")]
+    NoNearbyRealSpectrum {
+        /// Why the exact inverse map failed.
+        why: Box<SpectrumError>,
+        /// The nearest real spectrum's worst moment error, in units of its tolerance.
+        worst: f64,
+    },
+    /// Truncated moments `m_1..m_s` with `s < n` do not determine the eigenvalues.
+    #[error(
+        "the target gives only {s} of its n = {n} moments, which do not determine the eigenvalues"
+    )]
+    Truncated {
+        /// Moments given.
+        s: usize,
+        /// Robots.
+        n: usize,
+    },
+    /// Neither eigenvalue solver converged on the characteristic polynomial.
+    #[error(
+        "the roots of the characteristic polynomial (degree {n}) could not be computed: the \
+         eigenvalue iteration on its companion matrix did not converge"
+    )]
+    RootsDidNotConverge {
+        /// Degree of the polynomial.
+        n: usize,
+    },
+}
+
+/// A target file that cannot be used, with the file it came from.
+#[derive(Debug, Error)]
+#[error("{}: {problem}", path.display())]
+pub struct TargetError {
+    /// The file.
+    pub path: PathBuf,
+    /// What is wrong with it.
+    pub problem: TargetProblem,
+}
+
+/// What is wrong with a target (or start) file.
+#[derive(Debug, Error)]
+pub enum TargetProblem {
+    /// The file could not be read.
+    #[error("cannot read file: {0}")]
+    Io(#[from] std::io::Error),
+    /// The file is a directory.
+    #[error("is a directory, expected a JSON file")]
+    Directory,
+    /// The file is empty.
+    #[error("file is empty")]
+    Empty,
+    /// Malformed JSON, or fields of the wrong type, missing or unknown.
+    #[error("{0}")]
+    Json(#[from] serde_json::Error),
+    /// The model or formation is impossible.
+    #[error("{0}")]
+    Model(#[from] ModelError),
+    /// Any other violated rule of the schema (docs/targets.md).
+    #[error("{0}")]
+    Invalid(String),
+}

@@ -1,0 +1,4 @@
+//! Output: files written atomically ([`export`]) and SVG charts ([`plot`]).
+
+pub mod export;
+pub mod plot;
