@@ -22,7 +22,7 @@ use crate::design::optimizer::{
     DesignError, DesignReport, DesignSettings, Designer, SUCCESS_TOLERANCE,
 };
 use crate::design::realizability::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
-use crate::model::error::SettingError;
+use crate::model::error::{SettingError, one_line};
 use crate::model::network::{Formation, Metric, uniform_in_box};
 use crate::model::target::{Spec, Target, Workspace};
 
@@ -482,23 +482,7 @@ pub fn run_with_progress(
     progress: &dyn Fn(f64),
 ) -> Result<PipelineRun, PipelineError> {
     let spectrum = TargetSpectrum::of(target);
-    let s = settings.moments.unwrap_or(target.flow_moments());
-    if s < 1 || s > target.n {
-        return Err(FlowError::Moments {
-            asked: s,
-            available: target.n,
-            n: target.n,
-        }
-        .into());
-    }
-    let flow_settings = FlowSettings::default()
-        .with_horizon(settings.horizon)?
-        .with_moments(s)?
-        .with_integrator(settings.integrator)
-        .with_samples(settings.samples)?;
-    let design_settings = DesignSettings::default()
-        .with_starts(settings.starts)?
-        .with_seed(settings.seed);
+    let (s, flow_settings, design_settings) = stage_settings(target, settings)?;
     let start = match start {
         Some(f) => f.clone(),
         None => random_safe_start(
@@ -507,8 +491,7 @@ pub fn run_with_progress(
             settings.seed,
             settings.safety.as_ref().map(|f| f.radius),
             target.constraints.workspace.as_ref(),
-        )
-        .map_err(PipelineError::Start)?,
+        )?,
     };
     // Refuse a bad start before any work: its shape, its coordinates, and the safety
     // radius and workspace when the filter is on.
@@ -548,7 +531,7 @@ pub fn run_with_progress(
     let design = match Designer::new(target, &spectrum, design_settings) {
         Ok(designer) => designer.run(&run.report.check),
         Err(e) => {
-            stages.push(StageStatus::failed("design", &e.to_string()));
+            stages.push(StageStatus::failed("design", &one_line(&e)));
             let why = "there is no designed formation to drive to";
             for stage in ["flow", "direct", "comparison"] {
                 stages.push(StageStatus::skipped(stage, why));
@@ -559,17 +542,7 @@ pub fn run_with_progress(
     };
     stages.push(StageStatus::ran("design", None));
     let designed_x: Vec<f64> = design.formation.concat();
-    let designed_formation =
-        Formation::new(target.model.dim, designed_x.clone()).expect("the design keeps the shape");
-    let designed = Target {
-        name: Some(format!("{} — designed formation", target.display_name())),
-        model: target.model,
-        n: target.n,
-        spec: Spec::Formation(designed_formation),
-        moments_to_match: Some(s),
-        constraints: target.constraints.clone(),
-        precision: crate::model::target::Precision::EXACT,
-    };
+    let designed = designed_target(target, &designed_x, s);
     let designed_spectrum = TargetSpectrum::of(&designed);
     let flow = Controller::new(&designed, &designed_spectrum, flow_settings)
         .and_then(|c| match &settings.safety {
@@ -579,7 +552,7 @@ pub fn run_with_progress(
         .and_then(|c| c.flow_with_progress(&start, progress));
     match &flow {
         Ok(_) => stages.push(StageStatus::ran("flow", None)),
-        Err(e) => stages.push(StageStatus::failed("flow", &e.to_string())),
+        Err(e) => stages.push(StageStatus::failed("flow", &one_line(e))),
     }
     let direct = drive(
         &target.model,
@@ -617,6 +590,48 @@ pub fn run_with_progress(
     run.direct = Some(direct);
     run.designed = Some(designed);
     Ok(run)
+}
+
+/// The moments the flow matches, and the flow's and the designer's settings, from the
+/// pipeline's.
+fn stage_settings(
+    target: &Target,
+    settings: &PipelineSettings,
+) -> Result<(usize, FlowSettings, DesignSettings), PipelineError> {
+    let s = settings.moments.unwrap_or(target.flow_moments());
+    if s < 1 || s > target.n {
+        return Err(FlowError::Moments {
+            asked: s,
+            available: target.n,
+            n: target.n,
+        }
+        .into());
+    }
+    let flow = FlowSettings::default()
+        .with_horizon(settings.horizon)?
+        .with_moments(s)?
+        .with_integrator(settings.integrator)
+        .with_samples(settings.samples)?;
+    let design = DesignSettings::default()
+        .with_starts(settings.starts)?
+        .with_seed(settings.seed);
+    Ok((s, flow, design))
+}
+
+/// The designed formation as a target of its own: what both motions drive to, matching
+/// `s` moments.
+fn designed_target(target: &Target, designed_x: &[f64], s: usize) -> Target {
+    let formation =
+        Formation::new(target.model.dim, designed_x.to_vec()).expect("the design keeps the shape");
+    Target {
+        name: Some(format!("{} — designed formation", target.display_name())),
+        model: target.model,
+        n: target.n,
+        spec: Spec::Formation(formation),
+        moments_to_match: Some(s),
+        constraints: target.constraints.clone(),
+        precision: crate::model::target::Precision::EXACT,
+    }
 }
 
 /// The failed conditions of a check, named with their details, for a sentence.

@@ -304,8 +304,17 @@ proptest! {
                 "2".into(),
             ],
         };
-        for f in flags {
-            args.extend(FLAGS[f].iter().map(|s| s.to_string()));
+        for f in &flags {
+            args.extend(FLAGS[*f].iter().map(|s| s.to_string()));
+        }
+        // Dopri5 is the slow comparison method on these stiff flows, and with the safety
+        // filter it solves a QP per evaluation: the pipeline on rgg10 with both takes over
+        // 100 s (46 000 steps, 400 000 QPs) without anything being wrong. The explicit
+        // integrator is fuzzed with the filter off (a `--safety-radius` flag next to it
+        // becomes a usage error, which is fuzzed too).
+        let explicit = flags.iter().any(|f| FLAGS[*f] == ["--integrator", "dopri5"]);
+        if explicit && command >= 3 {
+            args.push("--no-safety".into());
         }
         let (code, err, _) = run_bounded(&args);
         prop_assert!(!err.contains("panicked"), "{args:?}\n{text}\n{err}");

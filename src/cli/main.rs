@@ -16,6 +16,7 @@ use spectral_design::control::{
 use spectral_design::design::{
     self, CheckReport, DesignError, DesignSettings, Designer, SearchCost, TargetSpectrum,
 };
+use spectral_design::model::error::one_line;
 use spectral_design::model::target::load_formation;
 use spectral_design::output::export;
 use spectral_design::pipeline::{self, PipelineError, PipelineSettings};
@@ -265,7 +266,7 @@ impl std::fmt::Display for BadInput {
 impl std::error::Error for BadInput {}
 
 fn load(path: &std::path::Path) -> Result<Target> {
-    Target::load(path).map_err(|e| BadInput(e.to_string()).into())
+    Target::load(path).map_err(|e| BadInput(one_line(&e)).into())
 }
 
 fn run_check(path: &std::path::Path, out: Output) -> Result<()> {
@@ -282,27 +283,22 @@ fn run_check(path: &std::path::Path, out: Output) -> Result<()> {
 /// Bad input about `path`: the error and its causes on one line.
 fn bad(path: &std::path::Path, e: impl Into<Box<dyn std::error::Error>>) -> anyhow::Error {
     let e = e.into();
-    let mut text = format!("{}: {e}", path.display());
-    let mut cause = e.source();
-    while let Some(c) = cause {
-        text.push_str(&format!(": {c}"));
-        cause = c.source();
-    }
-    BadInput(text).into()
+    BadInput(format!("{}: {}", path.display(), one_line(e.as_ref()))).into()
 }
 
 /// Fail before any work when the output directory cannot be written.
 fn prepare_output(dir: Option<&std::path::Path>) -> Result<()> {
     if let Some(dir) = dir {
-        export::prepare_dir(dir).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+        export::prepare_dir(dir)
+            .map_err(|e| BadInput(format!("cannot write output: {}", one_line(&e))))?;
     }
     Ok(())
 }
 
 /// Write a command's output files together, listing them on stderr.
 fn write_output(dir: &std::path::Path, files: &[(String, Vec<u8>)]) -> Result<()> {
-    let written =
-        export::write_all(dir, files).map_err(|e| BadInput(format!("cannot write output: {e}")))?;
+    let written = export::write_all(dir, files)
+        .map_err(|e| BadInput(format!("cannot write output: {}", one_line(&e))))?;
     for p in written {
         eprintln!("wrote {}", p.display());
     }
@@ -343,7 +339,7 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     let controller = Controller::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
     let start = match &args.from {
         Some(p) => {
-            let f = load_formation(p).map_err(|e| BadInput(e.to_string()))?;
+            let f = load_formation(p).map_err(|e| BadInput(one_line(&e)))?;
             controller.check_start(&f).map_err(|e| bad(p, e))?;
             f
         }
@@ -474,7 +470,7 @@ fn run_pipeline(
     let target = load(path)?;
     let settings = pipeline_settings(path, &target, args)?.with_seed(run.seed);
     let start = match &run.from {
-        Some(p) => Some(load_formation(p).map_err(|e| BadInput(e.to_string()))?),
+        Some(p) => Some(load_formation(p).map_err(|e| BadInput(one_line(&e)))?),
         None => None,
     };
     prepare_output(run.out.as_deref())?;
@@ -689,7 +685,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             let bad = e.downcast_ref::<BadInput>().is_some();
-            eprintln!("error: {}", one_line(&e));
+            eprintln!("error: {}", one_line(e.as_ref()));
             if bad {
                 ExitCode::from(2)
             } else {
@@ -726,13 +722,4 @@ fn usage_error(e: clap::Error) -> ExitCode {
     };
     eprintln!("{first} (see spectral-design --help)");
     ExitCode::from(2)
-}
-
-/// The error and its causes on one line.
-fn one_line(e: &anyhow::Error) -> String {
-    e.chain()
-        .map(ToString::to_string)
-        .collect::<Vec<_>>()
-        .join(": ")
-        .replace('\n', " ")
 }

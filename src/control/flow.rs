@@ -514,15 +514,10 @@ impl Controller {
             Option<Barrier>,
         ) = match settings.cost {
             CostKind::Eigen | CostKind::Custom => {
-                let l = spectrum.eigenvalues.clone().ok_or_else(|| {
-                    FlowError::NoSpectrum(match &spectrum.failure {
-                        Some(why) => why.clone(),
-                        None => SpectrumError::Truncated {
-                            s: spectrum.moments.len(),
-                            n: target.n,
-                        },
-                    })
-                })?;
+                let l = spectrum
+                    .eigenvalues_or_why()
+                    .map_err(FlowError::NoSpectrum)?
+                    .to_vec();
                 (
                     Box::new(EigenvalueCost::new(l.clone())),
                     Box::new(EigenvalueCost::new(l)),

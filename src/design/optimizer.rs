@@ -23,7 +23,7 @@ use thiserror::Error;
 
 use crate::control::costs::{EigenvalueCost, MomentCost, SpectralCost, evaluate};
 use crate::design::realizability::{TargetSpectrum, packing_condition};
-use crate::model::error::SettingError;
+use crate::model::error::{SettingError, SpectrumError};
 use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
 use crate::model::target::{Constraints, Target};
 use crate::model::{qp, spectrum};
@@ -32,7 +32,7 @@ use crate::model::{qp, spectrum};
 pub const SUCCESS_TOLERANCE: f64 = 1e-8;
 
 /// Spectral error below which the Gauss–Newton polish takes over from L-BFGS.
-pub const POLISH_FROM: f64 = 3e-2;
+pub(crate) const POLISH_FROM: f64 = 3e-2;
 
 /// Constraint violation at or below which a formation counts as feasible.
 pub const FEASIBILITY_TOLERANCE: f64 = 1e-9;
@@ -55,11 +55,9 @@ pub enum DesignError {
     /// A setting is out of range.
     #[error(transparent)]
     Setting(#[from] SettingError),
-    /// The eigenvalue cost on a target that gives only truncated moments.
-    #[error(
-        "the eigenvalue cost needs the full target spectrum, but the target gives only truncated moments"
-    )]
-    NeedsSpectrum,
+    /// The eigenvalue cost on a target without real eigenvalues.
+    #[error("the eigenvalue cost needs the full target spectrum")]
+    NeedsSpectrum(#[source] SpectrumError),
 }
 
 /// Which cost the spectral search minimises.
@@ -410,9 +408,9 @@ impl<'a> Designer<'a> {
         let cost: Box<dyn SpectralCost> = match kind {
             SearchCost::Eigen => Box::new(EigenvalueCost::new(
                 spectrum
-                    .eigenvalues
-                    .clone()
-                    .ok_or(DesignError::NeedsSpectrum)?,
+                    .eigenvalues_or_why()
+                    .map_err(DesignError::NeedsSpectrum)?
+                    .to_vec(),
             )),
             SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
             SearchCost::Weighted => Box::new(MomentCost::relative(moments).with_scale(sigma)?),

@@ -21,6 +21,8 @@ pub use crate::model::target::{NUMERICAL, Precision};
 /// in.
 #[derive(Debug, Clone, Serialize)]
 pub struct TargetSpectrum {
+    /// Robots.
+    pub n: usize,
     /// Eigenvalues, ascending; `None` for a truncated-moment target.
     pub eigenvalues: Option<Vec<f64>>,
     /// Moments `m_1..m_n` (or `m_1..m_s` for a truncated-moment target).
@@ -70,6 +72,7 @@ impl TargetSpectrum {
                     .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
                     .collect();
                 let mut out = TargetSpectrum {
+                    n,
                     eigenvalues: None,
                     moments: m.clone(),
                     precision,
@@ -113,6 +116,19 @@ impl TargetSpectrum {
         }
     }
 
+    /// The eigenvalues, or why the target does not determine real ones: its moments have
+    /// no real spectrum ([`TargetSpectrum::failure`]), or they are truncated.
+    pub fn eigenvalues_or_why(&self) -> Result<&[f64], SpectrumError> {
+        match (&self.eigenvalues, &self.failure) {
+            (Some(l), _) => Ok(l),
+            (None, Some(why)) => Err(why.clone()),
+            (None, None) => Err(SpectrumError::Truncated {
+                s: self.moments.len(),
+                n: self.n,
+            }),
+        }
+    }
+
     fn from_eigenvalues(
         mut l: Vec<f64>,
         precision: Precision,
@@ -130,6 +146,7 @@ impl TargetSpectrum {
             })
             .collect();
         TargetSpectrum {
+            n,
             eigenvalues_tolerance: vec![precision.delta; n],
             eigenvalues: Some(l),
             moments: m,

@@ -5,6 +5,30 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
+/// An error and its causes on one line, `error: cause: cause`, for reports and
+/// command lines (each error here prints only its own part, never its source's).
+///
+/// ```
+/// use spectral_design::control::FlowError;
+/// use spectral_design::model::error::{SpectrumError, one_line};
+/// let e = FlowError::NoSpectrum(SpectrumError::Truncated { s: 4, n: 7 });
+/// assert_eq!(
+///     one_line(&e),
+///     "the eigenvalue cost needs the full target spectrum: the target gives only 4 of its \
+///      n = 7 moments, which do not determine the eigenvalues"
+/// );
+/// ```
+pub fn one_line(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text.push_str(": ");
+        text.push_str(&c.to_string());
+        cause = c.source();
+    }
+    text.replace('\n', " ")
+}
+
 /// A network model or formation that cannot exist.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ModelError {
@@ -234,21 +258,24 @@ pub enum SpectrumError {
     },
 }
 
-/// A target file that cannot be used, with the file it came from.
+/// A target file that cannot be used, with the file it came from. Its message is the
+/// path; the problem is its source ([`one_line`] prints both).
 #[derive(Debug, Error)]
-#[error("{}: {problem}", path.display())]
+#[error("{}", path.display())]
 pub struct TargetError {
     /// The file.
     pub path: PathBuf,
     /// What is wrong with it.
+    #[source]
     pub problem: TargetProblem,
 }
 
 /// What is wrong with a target (or start) file.
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum TargetProblem {
     /// The file could not be read.
-    #[error("cannot read file: {0}")]
+    #[error("cannot read file")]
     Io(#[from] std::io::Error),
     /// The file is a directory.
     #[error("is a directory, expected a JSON file")]
@@ -257,12 +284,102 @@ pub enum TargetProblem {
     #[error("file is empty")]
     Empty,
     /// Malformed JSON, or fields of the wrong type, missing or unknown.
-    #[error("{0}")]
+    #[error(transparent)]
     Json(#[from] serde_json::Error),
     /// The model or formation is impossible.
-    #[error("{0}")]
+    #[error(transparent)]
     Model(#[from] ModelError),
-    /// Any other violated rule of the schema (docs/targets.md).
-    #[error("{0}")]
-    Invalid(String),
+    /// A start file that is neither an array of rows nor an object with `formation`.
+    #[error("expected an array of rows or an object with a `formation` field")]
+    NotAFormation,
+    /// A `formation` that is not rows of numbers.
+    #[error("`formation`")]
+    FormationRows(#[source] serde_json::Error),
+    /// Not exactly one of `formation`, `eigenvalues` and `moments`.
+    #[error("give exactly one of `formation`, `eigenvalues` or `moments`")]
+    DataChoice,
+    /// `n` given and different from the robots the data describes.
+    #[error("`n` = {given} disagrees with the {n} robots the data describes")]
+    RobotCount {
+        /// The `n` written.
+        given: usize,
+        /// The robots the data describes.
+        n: usize,
+    },
+    /// `moments_to_match` outside `1..=available`.
+    #[error("`moments_to_match` = {s} is outside 1..={available}")]
+    MomentsToMatch {
+        /// The value written.
+        s: usize,
+        /// The moments the target determines.
+        available: usize,
+    },
+    /// A `tolerance` on a formation target.
+    #[error("`tolerance` applies to `eigenvalues` or `moments`; a formation is exact")]
+    ToleranceOnFormation,
+    /// A `tolerance` that is negative or not finite.
+    #[error("`tolerance` must be a finite number ≥ 0, got {0}")]
+    Tolerance(f64),
+    /// More robots than [`crate::model::target::MAX_ROBOTS`].
+    #[error(
+        "n = {n} robots is more than this tool holds: the n × n matrices would take {:.1} GB \
+         each; at most {} robots are supported",
+        8.0 * (*n as f64).powi(2) / 1e9,
+        crate::model::target::MAX_ROBOTS
+    )]
+    TooManyRobots {
+        /// The robots asked for.
+        n: usize,
+    },
+    /// Two robots of a formation target at the same position.
+    #[error("robots {i} and {j} are at the same position")]
+    Coincident {
+        /// First robot (0-based).
+        i: usize,
+        /// Second robot (0-based).
+        j: usize,
+    },
+    /// Fewer than two eigenvalues.
+    #[error("`eigenvalues` needs at least 2 values (n ≥ 2), got {0}")]
+    TooFewEigenvalues(usize),
+    /// A moments target without `n`.
+    #[error("a `moments` target needs `n`")]
+    MomentsWithoutN,
+    /// An empty `moments` list.
+    #[error("`moments` is empty")]
+    NoMoments,
+    /// More moments than robots.
+    #[error("{given} moments given but n = {n}: at most n moments determine the spectrum")]
+    TooManyMoments {
+        /// Moments given.
+        given: usize,
+        /// Robots.
+        n: usize,
+    },
+    /// A negative spacing.
+    #[error("`spacing` must be ≥ 0, got {0}")]
+    Spacing(f64),
+    /// Workspace corners with the wrong number of coordinates.
+    #[error("workspace min/max have {min}/{max} coordinates, expected dim = {dim}")]
+    WorkspaceDimension {
+        /// Coordinates of `min`.
+        min: usize,
+        /// Coordinates of `max`.
+        max: usize,
+        /// The target's dimension.
+        dim: usize,
+    },
+    /// A length beyond ±1e100/c.
+    #[error(
+        "{what} is {value:e}, beyond ±1e100/c = ±{limit:e}: lengths that far out leave the \
+         range of a double"
+    )]
+    LengthOutOfRange {
+        /// Which length.
+        what: &'static str,
+        /// Its value.
+        value: f64,
+        /// 1e100/c.
+        limit: f64,
+    },
 }

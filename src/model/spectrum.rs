@@ -319,7 +319,7 @@ fn characteristic_roots(m: &[f64]) -> Result<Vec<(f64, f64)>, SpectrumError> {
 
 /// Largest relative mismatch between the moments of `values` and `m`, each moment scaled
 /// by `1 + (1/n)Σ|λ_i|^k` so that large high-order moments are compared relatively.
-pub fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
+pub(crate) fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
     let got = moments(values, m.len());
     let abs: Vec<f64> = values.iter().map(|v| v.abs()).collect();
     let scale = moments(&abs, m.len());

@@ -373,19 +373,15 @@ struct TargetFile {
 /// Lengths in a target live on the scale 1/c, and the code works with c·x and with
 /// squared distances: a length beyond 1e100/c (with c ≤ 1e100, beyond 1e100 times the
 /// scale) would leave the range of a double there, so it is refused.
-fn within_length_range(what: &str, v: f64, c: f64) -> Result<(), TargetProblem> {
+fn within_length_range(what: &'static str, v: f64, c: f64) -> Result<(), TargetProblem> {
     if (v * c).abs() > 1e100 {
-        return Err(invalid(format!(
-            "{what} is {v:e}, beyond ±1e100/c = ±{:e}: lengths that far out leave the range \
-             of a double",
-            1e100 / c
-        )));
+        return Err(TargetProblem::LengthOutOfRange {
+            what,
+            value: v,
+            limit: 1e100 / c,
+        });
     }
     Ok(())
-}
-
-fn invalid(why: impl Into<String>) -> TargetProblem {
-    TargetProblem::Invalid(why.into())
 }
 
 /// Read a JSON file into a string, with the errors a user can act on.
@@ -428,17 +424,13 @@ impl Target {
             file.moments.is_some(),
         ];
         if given.iter().filter(|g| **g).count() != 1 {
-            return Err(invalid(
-                "give exactly one of `formation`, `eigenvalues` or `moments`",
-            ));
+            return Err(TargetProblem::DataChoice);
         }
         let (spec, n, decimals) = Self::spec_of(&file)?;
         if let Some(given_n) = file.n
             && given_n != n
         {
-            return Err(invalid(format!(
-                "`n` = {given_n} disagrees with the {n} robots the data describes"
-            )));
+            return Err(TargetProblem::RobotCount { given: given_n, n });
         }
         let available = match &spec {
             Spec::Moments(m) => m.len(),
@@ -447,20 +439,14 @@ impl Target {
         if let Some(s) = file.moments_to_match
             && !(1..=available).contains(&s)
         {
-            return Err(invalid(format!(
-                "`moments_to_match` = {s} is outside 1..={available}"
-            )));
+            return Err(TargetProblem::MomentsToMatch { s, available });
         }
         let precision = match (file.tolerance, &spec) {
             (Some(_), Spec::Formation(_)) => {
-                return Err(invalid(
-                    "`tolerance` applies to `eigenvalues` or `moments`; a formation is exact",
-                ));
+                return Err(TargetProblem::ToleranceOnFormation);
             }
             (Some(t), _) if !(t.is_finite() && t >= 0.0) => {
-                return Err(invalid(format!(
-                    "`tolerance` must be a finite number ≥ 0, got {t}"
-                )));
+                return Err(TargetProblem::Tolerance(t));
             }
             (Some(t), _) => Precision::from_tolerance(t),
             (None, Spec::Formation(_)) => Precision::EXACT,
@@ -480,13 +466,7 @@ impl Target {
     /// What the file asks for, the number of robots it describes, and the decimals each
     /// given eigenvalue or moment is written to.
     fn spec_of(file: &TargetFile) -> Result<(Spec, usize, Vec<u32>), TargetProblem> {
-        let too_many = |n: usize| {
-            invalid(format!(
-                "n = {n} robots is more than this tool holds: the n × n matrices would take \
-                 {:.1} GB each; at most {MAX_ROBOTS} robots are supported",
-                8.0 * (n as f64).powi(2) / 1e9
-            ))
-        };
+        let too_many = |n: usize| TargetProblem::TooManyRobots { n };
         let split = |w: &[Written]| -> (Vec<f64>, Vec<u32>) {
             (
                 w.iter().map(|v| v.value).collect(),
@@ -510,18 +490,13 @@ impl Target {
                 within_length_range("a formation coordinate", *v, file.c)?;
             }
             if let Some((i, j)) = f.coincident_pair() {
-                return Err(invalid(format!(
-                    "robots {i} and {j} are at the same position"
-                )));
+                return Err(TargetProblem::Coincident { i, j });
             }
             let n = f.n();
             (Spec::Formation(f), n, Vec::new())
         } else if let Some(written) = &file.eigenvalues {
             if written.len() < 2 {
-                return Err(invalid(format!(
-                    "`eigenvalues` needs at least 2 values (n ≥ 2), got {}",
-                    written.len()
-                )));
+                return Err(TargetProblem::TooFewEigenvalues(written.len()));
             }
             if written.len() > MAX_ROBOTS {
                 return Err(too_many(written.len()));
@@ -532,20 +507,18 @@ impl Target {
             (Spec::Eigenvalues(l), n, decimals)
         } else {
             let written = file.moments.as_deref().unwrap_or_default();
-            let n = file
-                .n
-                .ok_or_else(|| invalid("a `moments` target needs `n`"))?;
+            let n = file.n.ok_or(TargetProblem::MomentsWithoutN)?;
             if n > MAX_ROBOTS {
                 return Err(too_many(n));
             }
             if written.is_empty() {
-                return Err(invalid("`moments` is empty"));
+                return Err(TargetProblem::NoMoments);
             }
             if written.len() > n {
-                return Err(invalid(format!(
-                    "{} moments given but n = {n}: at most n moments determine the spectrum",
-                    written.len()
-                )));
+                return Err(TargetProblem::TooManyMoments {
+                    given: written.len(),
+                    n,
+                });
             }
             let (m, decimals) = split(written);
             (Spec::Moments(m), n, decimals)
@@ -560,19 +533,18 @@ impl Target {
     fn constraints_of(file: &TargetFile, c: f64) -> Result<Constraints, TargetProblem> {
         let spacing = file.spacing.unwrap_or(0.0);
         if spacing < 0.0 {
-            return Err(invalid(format!("`spacing` must be ≥ 0, got {spacing}")));
+            return Err(TargetProblem::Spacing(spacing));
         }
         within_length_range("`spacing`", spacing, c)?;
         let workspace = match &file.workspace {
             None => None,
             Some(w) => {
                 if w.min.len() != file.dim || w.max.len() != file.dim {
-                    return Err(invalid(format!(
-                        "workspace min/max have {}/{} coordinates, expected dim = {}",
-                        w.min.len(),
-                        w.max.len(),
-                        file.dim
-                    )));
+                    return Err(TargetProblem::WorkspaceDimension {
+                        min: w.min.len(),
+                        max: w.max.len(),
+                        dim: file.dim,
+                    });
                 }
                 for v in w.min.iter().chain(&w.max) {
                     within_length_range("a `workspace` bound", *v, c)?;
@@ -655,18 +627,12 @@ pub fn load_formation(path: &Path) -> Result<Formation, TargetError> {
         serde_json::Value::Object(map) => map.get("formation").cloned(),
         _ => None,
     }
-    .ok_or_else(|| {
-        wrap(TargetProblem::Invalid(
-            "expected an array of rows or an object with a `formation` field".into(),
-        ))
-    })?;
-    let rows: Vec<Vec<f64>> = serde_json::from_value(rows)
-        .map_err(|e| wrap(TargetProblem::Invalid(format!("`formation`: {e}"))))?;
+    .ok_or_else(|| wrap(TargetProblem::NotAFormation))?;
+    let rows: Vec<Vec<f64>> =
+        serde_json::from_value(rows).map_err(|e| wrap(TargetProblem::FormationRows(e)))?;
     let f = Formation::from_rows(&rows).map_err(|e| wrap(TargetProblem::Model(e)))?;
     if let Some((i, j)) = f.coincident_pair() {
-        return Err(wrap(TargetProblem::Invalid(format!(
-            "robots {i} and {j} are at the same position"
-        ))));
+        return Err(wrap(TargetProblem::Coincident { i, j }));
     }
     Ok(f)
 }

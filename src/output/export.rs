@@ -8,7 +8,7 @@ use thiserror::Error;
 
 /// An output file or directory that could not be written.
 #[derive(Debug, Error)]
-#[error("{}: {source}", path.display())]
+#[error("{}", path.display())]
 pub struct ExportError {
     /// The file or directory.
     pub path: PathBuf,

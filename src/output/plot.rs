@@ -12,7 +12,7 @@ const MARGIN_T: f64 = 40.0;
 const MARGIN_B: f64 = 55.0;
 
 /// Colours for successive series.
-pub const PALETTE: [&str; 9] = [
+pub(crate) const PALETTE: [&str; 9] = [
     "#1f77b4", "#2ca02c", "#d62728", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
     "#333333",
 ];
@@ -64,7 +64,7 @@ pub struct Series {
     pub markers: bool,
     /// Dashed line (used for targets).
     pub dashed: bool,
-    /// Colour index into [`PALETTE`].
+    /// Colour index into the palette (nine colours, repeating).
     pub colour: usize,
 }
 
@@ -122,17 +122,42 @@ impl Chart {
 
     /// Render.
     pub fn to_svg(&self) -> String {
-        let ty = |y: f64| if self.log_y { y.log10() } else { y };
-        let tx = |x: f64| if self.log_x { x.log10() } else { x };
-        let keep = |x: f64, y: f64| {
-            x.is_finite() && y.is_finite() && (!self.log_y || y > 0.0) && (!self.log_x || x > 0.0)
-        };
+        let frame = self.frame();
+        let mut s = String::new();
+        let _ = write!(
+            s,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">"#
+        );
+        let _ = write!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        self.draw_axes(&mut s, &frame);
+        self.draw_series(&mut s, &frame);
+        s.push_str("</svg>\n");
+        s
+    }
+
+    /// The axis transform (log or linear) of an x value.
+    fn tx(&self, x: f64) -> f64 {
+        if self.log_x { x.log10() } else { x }
+    }
+
+    /// The axis transform (log or linear) of a y value.
+    fn ty(&self, y: f64) -> f64 {
+        if self.log_y { y.log10() } else { y }
+    }
+
+    /// Whether a point can be drawn: finite, and positive on a log axis.
+    fn keep(&self, x: f64, y: f64) -> bool {
+        x.is_finite() && y.is_finite() && (!self.log_y || y > 0.0) && (!self.log_x || x > 0.0)
+    }
+
+    /// The data range in axis coordinates, padded, with degenerate ranges widened.
+    fn frame(&self) -> Frame {
         let pts: Vec<(f64, f64)> = self
             .series
             .iter()
             .flat_map(|s| s.points.iter().copied())
-            .filter(|(x, y)| keep(*x, *y))
-            .map(|(x, y)| (tx(x), ty(y)))
+            .filter(|(x, y)| self.keep(*x, *y))
+            .map(|(x, y)| (self.tx(x), self.ty(y)))
             .collect();
         let (mut x0, mut x1, mut y0, mut y1) = pts.iter().fold(
             (
@@ -157,16 +182,12 @@ impl Chart {
             y0 -= pad;
             y1 += pad;
         }
-        let pw = WIDTH - MARGIN_L - MARGIN_R;
-        let ph = HEIGHT - MARGIN_T - MARGIN_B;
-        let sx = |x: f64| MARGIN_L + (x - x0) / (x1 - x0) * pw;
-        let sy = |y: f64| MARGIN_T + (1.0 - (y - y0) / (y1 - y0)) * ph;
-        let mut s = String::new();
-        let _ = write!(
-            s,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">"#
-        );
-        let _ = write!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        Frame { x0, x1, y0, y1 }
+    }
+
+    /// Title, plot box, grid lines with tick labels, axis labels.
+    fn draw_axes(&self, s: &mut String, f: &Frame) {
+        let (pw, ph) = (Frame::PW, Frame::PH);
         let _ = write!(
             s,
             r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
@@ -177,42 +198,33 @@ impl Chart {
             s,
             r##"<rect x="{MARGIN_L}" y="{MARGIN_T}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##
         );
-        let xt = if self.log_x {
-            (x0.ceil() as i32..=x1.floor() as i32)
-                .map(f64::from)
-                .collect()
+        let decade = |t: f64| format!("1e{t}");
+        let (xt, x_text): (Vec<f64>, &dyn Fn(f64) -> String) = if self.log_x {
+            let decades = (f.x0.ceil() as i32..=f.x1.floor() as i32).map(f64::from);
+            (decades.collect(), &decade)
         } else {
-            ticks(x0, x1, 6)
+            (ticks(f.x0, f.x1, 6), &label)
         };
         for t in xt {
-            let x = sx(t);
+            let x = f.sx(t);
             let _ = write!(
                 s,
                 r##"<line x1="{x:.1}" y1="{}" x2="{x:.1}" y2="{}" stroke="#ddd"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##,
                 MARGIN_T,
                 MARGIN_T + ph,
                 MARGIN_T + ph + 16.0,
-                if self.log_x {
-                    format!("1e{t}")
-                } else {
-                    label(t)
-                }
+                x_text(t)
             );
         }
-        let yt = if self.log_y {
-            (y0.ceil() as i32..=y1.floor() as i32)
-                .map(f64::from)
-                .collect()
+        let (yt, y_text): (Vec<f64>, &dyn Fn(f64) -> String) = if self.log_y {
+            let decades = (f.y0.ceil() as i32..=f.y1.floor() as i32).map(f64::from);
+            (decades.collect(), &decade)
         } else {
-            ticks(y0, y1, 6)
+            (ticks(f.y0, f.y1, 6), &label)
         };
         for t in yt {
-            let y = sy(t);
-            let text = if self.log_y {
-                format!("1e{t}")
-            } else {
-                label(t)
-            };
+            let y = f.sy(t);
+            let text = y_text(t);
             let _ = write!(
                 s,
                 r##"<line x1="{MARGIN_L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{text}</text>"##,
@@ -234,15 +246,19 @@ impl Chart {
             MARGIN_T + ph / 2.0,
             escape(&self.y_label)
         );
-        // Series without a name get no legend entry.
+    }
+
+    /// Every series (markers or a polyline) and the legend. Series without a name get no
+    /// legend entry.
+    fn draw_series(&self, s: &mut String, f: &Frame) {
         let mut legend_row = 0;
         for series in &self.series {
             let colour = PALETTE[series.colour % PALETTE.len()];
             let visible: Vec<(f64, f64)> = series
                 .points
                 .iter()
-                .filter(|(x, y)| keep(*x, *y))
-                .map(|(x, y)| (sx(tx(*x)), sy(ty(*y))))
+                .filter(|(x, y)| self.keep(*x, *y))
+                .map(|(x, y)| (f.sx(self.tx(*x)), f.sy(self.ty(*y))))
                 .collect();
             if series.markers {
                 for (x, y) in &visible {
@@ -272,7 +288,7 @@ impl Chart {
             }
             let ly = MARGIN_T + 14.0 + 18.0 * legend_row as f64;
             legend_row += 1;
-            let lx = MARGIN_L + pw + 12.0;
+            let lx = MARGIN_L + Frame::PW + 12.0;
             let dash = if series.dashed {
                 r#" stroke-dasharray="4 3""#
             } else {
@@ -287,8 +303,29 @@ impl Chart {
                 escape(&series.name)
             );
         }
-        s.push_str("</svg>\n");
-        s
+    }
+}
+
+/// The plotted range, in axis coordinates (decades on a log axis), and its map to pixels.
+struct Frame {
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+}
+
+impl Frame {
+    /// Width of the plot box.
+    const PW: f64 = WIDTH - MARGIN_L - MARGIN_R;
+    /// Height of the plot box.
+    const PH: f64 = HEIGHT - MARGIN_T - MARGIN_B;
+
+    fn sx(&self, x: f64) -> f64 {
+        MARGIN_L + (x - self.x0) / (self.x1 - self.x0) * Self::PW
+    }
+
+    fn sy(&self, y: f64) -> f64 {
+        MARGIN_T + (1.0 - (y - self.y0) / (self.y1 - self.y0)) * Self::PH
     }
 }
 
