@@ -9,7 +9,7 @@ use spectral_design::design::{TargetSpectrum, check};
 fn bench(c: &mut Criterion) {
     let hex =
         Target::load(concat!(env!("CARGO_MANIFEST_DIR"), "/targets/hex.json").as_ref()).unwrap();
-    let ts = TargetSpectrum::of(&hex);
+    let ts = TargetSpectrum::of(&hex).unwrap();
     let designer = Designer::new(&hex, &ts, DesignSettings::default()).unwrap();
     let mut k = 0;
     c.bench_function("design/hex one start", |b| {

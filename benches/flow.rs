@@ -58,7 +58,7 @@ fn random_target(n: usize, dir: &Path) -> (Target, PathBuf) {
 fn start_in_f(case: &Case) -> Formation {
     let t = &case.target;
     let start = random_start(t.n, t.model.dim, case.seed);
-    let ts = TargetSpectrum::of(t);
+    let ts = TargetSpectrum::of(t).unwrap();
     let settings = FlowSettings::default()
         .with_moments(case.moments)
         .unwrap()
@@ -83,7 +83,7 @@ struct Ours {
 }
 
 fn ours(case: &Case, start: &Formation, integrator: Integrator, repeats: usize) -> Ours {
-    let ts = TargetSpectrum::of(&case.target);
+    let ts = TargetSpectrum::of(&case.target).unwrap();
     let settings = FlowSettings::default()
         .with_moments(case.moments)
         .unwrap()

@@ -39,7 +39,7 @@ impl SpectralCost for SmallEigenvaluesFirst {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let target = Target::load("targets/hex.json".as_ref())?;
-    let spectrum = TargetSpectrum::of(&target);
+    let spectrum = TargetSpectrum::of(&target)?;
     let wanted = spectrum
         .eigenvalues
         .clone()

@@ -13,7 +13,7 @@ use spectral_design::{DesignSettings, Designer, Target, TargetSpectrum, check};
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut target = Target::load("targets/hex.json".as_ref())?;
     target.constraints.spacing = 0.6;
-    let spectrum = TargetSpectrum::of(&target);
+    let spectrum = TargetSpectrum::of(&target)?;
     let settings = DesignSettings::default().with_starts(16)?.with_seed(3);
     let designer = Designer::new(&target, &spectrum, settings)?;
     let report = designer.run(&check(&target));

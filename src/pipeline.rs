@@ -481,7 +481,7 @@ pub fn run_with_progress(
     settings: &PipelineSettings,
     progress: &dyn Fn(f64),
 ) -> Result<PipelineRun, PipelineError> {
-    let spectrum = TargetSpectrum::of(target);
+    let spectrum = TargetSpectrum::resolve(target);
     let (s, flow_settings, design_settings) = stage_settings(target, settings)?;
     let start = match start {
         Some(f) => f.clone(),
@@ -543,7 +543,7 @@ pub fn run_with_progress(
     stages.push(StageStatus::ran("design", None));
     let designed_x: Vec<f64> = design.formation.concat();
     let designed = designed_target(target, &designed_x, s);
-    let designed_spectrum = TargetSpectrum::of(&designed);
+    let designed_spectrum = TargetSpectrum::resolve(&designed);
     let flow = Controller::new(&designed, &designed_spectrum, flow_settings)
         .and_then(|c| match &settings.safety {
             Some(f) => c.with_safety(f.clone()),

@@ -284,7 +284,7 @@ fn moments_of_a_real_formation_are_never_unrealizable_when_eigenvalues_are_clust
         moments(&l, 12)
     );
     let t = Target::from_json(&json).unwrap();
-    let ts = TargetSpectrum::of(&t);
+    let ts = TargetSpectrum::resolve(&t);
     let recovered = ts.eigenvalues.as_ref().unwrap();
     let tolerance = &ts.eigenvalues_tolerance;
     // λ_max is simple and well separated, so it stays sharply determined; every

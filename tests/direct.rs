@@ -126,7 +126,7 @@ fn a_moved_copy_of_the_design_is_reached_without_travel() {
 fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
     let t = Target::load(target("grid9-spaced.json").as_ref()).unwrap();
     let w: &Workspace = t.constraints.workspace.as_ref().unwrap();
-    let spectrum = spectral_design::design::TargetSpectrum::of(&t);
+    let spectrum = spectral_design::design::TargetSpectrum::of(&t).unwrap();
     let designer = spectral_design::design::Designer::new(
         &t,
         &spectrum,

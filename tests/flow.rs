@@ -11,7 +11,7 @@ use spectral_design::{Formation, Target};
 
 fn hex() -> (Target, TargetSpectrum) {
     let t = Target::load(target("hex.json").as_ref()).unwrap();
-    let s = TargetSpectrum::of(&t);
+    let s = TargetSpectrum::of(&t).unwrap();
     (t, s)
 }
 

@@ -10,7 +10,7 @@ use spectral_design::model::spectrum::eigenvalues;
 use spectral_design::{Formation, Metric, Target};
 
 fn design(t: &Target, starts: usize, seed: u64) -> spectral_design::design::DesignReport {
-    let ts = TargetSpectrum::of(t);
+    let ts = TargetSpectrum::resolve(t);
     let settings = DesignSettings::default()
         .with_starts(starts)
         .unwrap()
@@ -95,7 +95,7 @@ fn the_hexagon_spectrum_is_recovered() {
     let r = design(&t, 16, 7);
     assert!(r.max_error <= 1e-8, "{}", r.max_error);
     assert!(r.successes >= 1);
-    let want = TargetSpectrum::of(&t).eigenvalues.unwrap();
+    let want = TargetSpectrum::of(&t).unwrap().eigenvalues.unwrap();
     for (a, b) in r.eigenvalues.iter().zip(&want) {
         assert!((a - b).abs() <= 1e-8);
     }

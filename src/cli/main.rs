@@ -307,7 +307,7 @@ fn write_output(dir: &std::path::Path, files: &[(String, Vec<u8>)]) -> Result<()
 
 fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> {
     let target = load(path)?;
-    let spectrum = TargetSpectrum::of(&target);
+    let spectrum = TargetSpectrum::resolve(&target);
     if let Some(why) = &spectrum.failure {
         // The moment costs need only the moments; the eigenvalue cost refuses below.
         eprintln!(
@@ -364,7 +364,7 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
 
 fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Result<()> {
     let target = load(path)?;
-    let spectrum = TargetSpectrum::of(&target);
+    let spectrum = TargetSpectrum::resolve(&target);
     let mut settings = DesignSettings::default()
         .with_starts(args.starts)
         .and_then(|s| s.with_keep(args.keep))
@@ -610,7 +610,7 @@ fn run_sweep(
     }
     let settings = pipeline_settings(path, &target, args)?;
     // Fail on bad settings once, before the sweep.
-    let spectrum = TargetSpectrum::of(&target);
+    let spectrum = TargetSpectrum::resolve(&target);
     match Designer::new(&target, &spectrum, DesignSettings::default()) {
         Ok(_) | Err(DesignError::Infeasible { .. }) => {}
         Err(e) => return Err(bad(path, e)),

@@ -480,7 +480,7 @@ impl Controller {
     /// use spectral_design::{Controller, FlowSettings, Target, TargetSpectrum};
     /// use spectral_design::control::flow::random_start;
     /// let t = Target::load("targets/hex.json".as_ref()).unwrap();
-    /// let spectrum = TargetSpectrum::of(&t);
+    /// let spectrum = TargetSpectrum::of(&t).unwrap();
     /// let settings = FlowSettings::default().with_moments(4).unwrap();
     /// let controller = Controller::new(&t, &spectrum, settings).unwrap();
     /// // The paper's random start: 7 robots uniform in the unit square.
@@ -584,7 +584,7 @@ impl Controller {
     ///
     /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
     ///     "formation": [[0, 0], [1, 0], [0, 1], [1, 1]]}"#).unwrap();
-    /// let spectrum = TargetSpectrum::of(&t);
+    /// let spectrum = TargetSpectrum::of(&t).unwrap();
     /// let settings = FlowSettings::default().with_horizon(200.0).unwrap();
     /// let controller = Controller::new(&t, &spectrum, settings)
     ///     .unwrap()

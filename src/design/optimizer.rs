@@ -371,7 +371,7 @@ impl<'a> Designer<'a> {
     /// // Four robots whose network has the spectrum of a unit square's.
     /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
     ///     "formation": [[0, 0], [1, 0], [0, 1], [1, 1]], "spacing": 0.5}"#).unwrap();
-    /// let spectrum = TargetSpectrum::of(&t);
+    /// let spectrum = TargetSpectrum::of(&t).unwrap();
     /// let settings = DesignSettings::default().with_starts(4).unwrap().with_seed(7);
     /// let report = Designer::new(&t, &spectrum, settings).unwrap().run(&check(&t));
     /// assert_eq!(report.verdict, Verdict::Realizable);

@@ -44,20 +44,38 @@ pub struct TargetSpectrum {
 }
 
 impl TargetSpectrum {
-    /// Resolve a target. For a formation, the spectrum of its adjacency matrix; for
-    /// eigenvalues, the values themselves; for the full moments, the inverse map (Newton's
-    /// identities and the characteristic roots), falling back to the nearest real
-    /// spectrum within the rounding tolerance.
+    /// The spectrum a target asks for. For a formation, the spectrum of its adjacency
+    /// matrix; for eigenvalues, the values themselves; for the full moments, the inverse
+    /// map (Newton's identities and the characteristic roots), falling back to the nearest
+    /// real spectrum within the rounding tolerance; for truncated moments, the moments
+    /// alone. Fails when full moments have no real spectrum within their rounding:
+    /// [`TargetSpectrum::resolve`] then still gives the moments, which the check and the
+    /// moment costs work from.
     ///
     /// ```
-    /// use spectral_design::{design::realizability::TargetSpectrum, Target};
+    /// use spectral_design::{SpectrumError, Target, TargetSpectrum};
     /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
     ///     "moments": [0, 0.25], "n": 2}"#).unwrap();
-    /// let s = TargetSpectrum::of(&t);
-    /// let l = s.eigenvalues.unwrap();
+    /// let l = TargetSpectrum::of(&t).unwrap().eigenvalues.unwrap();
     /// assert!((l[0] + 0.5).abs() < 1e-9 && (l[1] - 0.5).abs() < 1e-9);
+    /// // m_2 = 0.5 with m_4 = 0.1 < m_2²: no real eigenvalues have these moments.
+    /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "n": 4,
+    ///     "moments": [0.000000, 0.500000, 0.000000, 0.100000]}"#).unwrap();
+    /// let e = TargetSpectrum::of(&t).unwrap_err();
+    /// assert!(matches!(e, SpectrumError::NoNearbyRealSpectrum { .. }));
+    /// assert_eq!(TargetSpectrum::resolve(&t).moments[1], 0.5);
     /// ```
-    pub fn of(target: &Target) -> TargetSpectrum {
+    pub fn of(target: &Target) -> Result<TargetSpectrum, SpectrumError> {
+        let resolved = Self::resolve(target);
+        match resolved.failure {
+            Some(e) => Err(e),
+            None => Ok(resolved),
+        }
+    }
+
+    /// [`TargetSpectrum::of`] as far as it goes: the moments always, the eigenvalues when
+    /// they exist, and in [`TargetSpectrum::failure`] why they do not.
+    pub fn resolve(target: &Target) -> TargetSpectrum {
         let n = target.n;
         match &target.spec {
             Spec::Formation(f) => {
@@ -364,7 +382,7 @@ fn complete_graph_moment(n: usize, k: usize) -> f64 {
 /// assert!(r.checks.iter().any(|c| c.name == "I + A positive definite" && !c.passed));
 /// ```
 pub fn check(target: &Target) -> CheckReport {
-    let resolved = TargetSpectrum::of(target);
+    let resolved = TargetSpectrum::resolve(target);
     check_spectrum(target, &resolved)
 }
 
@@ -377,13 +395,13 @@ pub fn check(target: &Target) -> CheckReport {
 /// // The first three moments of a star's spectrum: m_2 = 2·(n − 1)w²/n needs w ≤ 1.
 /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "n": 4,
 ///     "moments": [0, 0.5, 0.0]}"#).unwrap();
-/// let spectrum = TargetSpectrum::of(&t);
+/// let spectrum = TargetSpectrum::of(&t).unwrap();
 /// let report = check_spectrum(&t, &spectrum);
 /// assert_ne!(report.verdict, Verdict::Unrealizable);
 /// // Too much weight for four robots: every a_ij < 1 bounds m_2 by n − 1.
 /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2", "n": 4,
 ///     "moments": [0, 3.5]}"#).unwrap();
-/// let report = check_spectrum(&t, &TargetSpectrum::of(&t));
+/// let report = check_spectrum(&t, &TargetSpectrum::resolve(&t));
 /// assert_eq!(report.verdict, Verdict::Unrealizable);
 /// ```
 pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
@@ -831,7 +849,7 @@ impl TargetSpectrum {
     /// use spectral_design::{design::realizability::TargetSpectrum, Target};
     /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
     ///     "eigenvalues": [-0.5, 0.5]}"#).unwrap();
-    /// assert!((TargetSpectrum::of(&t).error(&[-0.4, 0.4]) - 0.1).abs() < 1e-15);
+    /// assert!((TargetSpectrum::of(&t).unwrap().error(&[-0.4, 0.4]) - 0.1).abs() < 1e-15);
     /// ```
     pub fn error(&self, got: &[f64]) -> f64 {
         match &self.eigenvalues {
@@ -856,7 +874,7 @@ impl TargetSpectrum {
 /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l1",
 ///     "formation": [[0], [1], [3]]}"#).unwrap();
 /// let Spec::Formation(f) = &t.spec else { unreachable!() };
-/// let (err, violation) = certify(&t, &spectral_design::design::TargetSpectrum::of(&t), f);
+/// let (err, violation) = certify(&t, &spectral_design::design::TargetSpectrum::of(&t).unwrap(), f);
 /// assert!(err < 1e-12 && violation == 0.0);
 /// ```
 pub fn certify(target: &Target, ts: &TargetSpectrum, f: &Formation) -> (f64, f64) {
