@@ -267,13 +267,7 @@ fn optimize_bad_input_exits_2() {
     .unwrap();
     // Robots that cannot all fit: a target that cannot be met, reported with exit 0.
     let out = run(&["optimize", &crowded.to_string_lossy(), "--json"]);
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v = json(&out);
+    let v = json_ok(&out);
     assert_eq!(v["verdict"], "unrealizable");
     assert!(
         v["unrealizable_because"]

@@ -269,13 +269,7 @@ fn an_infeasible_design_is_reported_not_a_panic() {
         "20",
         "--json",
     ]);
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v = json(&out);
+    let v = json_ok(&out);
     assert_eq!(v["check"]["verdict"], "unknown");
     assert_eq!(v["comparison"]["requested_met"], false);
     assert_eq!(v["direct"]["alignment"]["fits_workspace"], false);
@@ -300,13 +294,7 @@ fn an_unrealizable_target_stops_after_the_check_and_says_why() {
     .unwrap();
     let t = t.to_str().unwrap();
     let out = run(&[t, "--no-safety", "--horizon", "20", "--json"]);
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v = json(&out);
+    let v = json_ok(&out);
     assert_eq!(v["check"]["verdict"], "unrealizable");
     for key in ["design", "flow", "direct", "comparison"] {
         assert!(v[key].is_null(), "{key} should not have run: {}", v[key]);
@@ -345,13 +333,7 @@ fn the_hexagon_with_an_impossible_spacing_stops_after_the_check() {
     )
     .unwrap();
     let out = run(&[t.to_str().unwrap(), "--json"]);
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v = json(&out);
+    let v = json_ok(&out);
     assert_eq!(v["check"]["verdict"], "unrealizable");
     assert!(v["flow"].is_null() && v["direct"].is_null());
 }

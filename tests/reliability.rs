@@ -100,13 +100,7 @@ fn optimize_gives_a_verdict_for_moments_with_no_real_spectrum() {
         r#"{"dim": 2, "c": 1, "metric": "l2", "n": 3, "moments": [0, -0.5, 0.1]}"#,
     );
     let out = run(&["optimize", &f, "--json", "--starts", "2"]);
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v = json(&out);
+    let v = json_ok(&out);
     assert_eq!(v["verdict"], "unrealizable");
     let why = v["unrealizable_because"].to_string();
     assert!(why.contains("real spectrum"), "{why}");

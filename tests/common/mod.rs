@@ -36,6 +36,17 @@ pub fn target(name: &str) -> String {
         .into_owned()
 }
 
+/// Assert a run that exited 0 (stderr shown if not), and parse its stdout as JSON.
+pub fn json_ok(out: &Output) -> serde_json::Value {
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    json(out)
+}
+
 /// Parse stdout as JSON.
 pub fn json(out: &Output) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
@@ -47,8 +58,6 @@ pub fn json(out: &Output) -> serde_json::Value {
     })
 }
 
-/// Assert a bad-input failure: exit 2, one line on stderr naming `file` and containing
-/// `needle`, no panic.
 /// A command line with a bad flag value: exit 2, one line that names the flag and says
 /// what it must be.
 pub fn assert_flag_error(out: &Output, flag: &str, needle: &str) {
@@ -67,6 +76,8 @@ pub fn assert_flag_error(out: &Output, flag: &str, needle: &str) {
     assert!(!err.contains("panicked"), "{err}");
 }
 
+/// Assert a bad-input failure: exit 2, one line on stderr naming `file` and containing
+/// `needle`, no panic.
 pub fn assert_bad_input(out: &Output, file: &str, needle: &str) {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(
