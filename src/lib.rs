@@ -20,7 +20,7 @@
 //!
 //! | module | holds |
 //! |---|---|
-//! | [`model`] | robots and their network, spectra and moments, target files, their errors |
+//! | [`model`] | robots and their network, spectra and moments (and the parallelism of their linear algebra, [`Parallelism`]), nearby pairs, target files, their errors |
 //! | [`design`] | realizability check ([`design::check`]) and the offline designer ([`design::Designer`]) |
 //! | [`control`] | spectral costs, the paper's controller ([`control::Controller`]), design-then-go, the safety filter, the integration loop |
 //! | [`pipeline`] | the whole job on one target ([`pipeline::run`]) and sweeps over seeds |
@@ -49,6 +49,6 @@ pub use design::{
 };
 pub use model::error::{ModelError, SpectrumError, TargetError, TargetProblem};
 pub use model::network::{Formation, Metric, NetworkModel};
-pub use model::spectrum::Spectrum;
+pub use model::spectrum::{Parallelism, Spectrum};
 pub use model::target::{Constraints, Target, Workspace};
 pub use pipeline::{PipelineReport, PipelineSettings};

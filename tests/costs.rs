@@ -424,3 +424,50 @@ proptest! {
         hessians_match(&model, &x, &other)?;
     }
 }
+
+#[test]
+fn the_gauss_newton_matrix_is_the_hessian_where_the_eigenvalue_cost_vanishes() {
+    // At a formation with exactly the target spectrum f' = 0, so the left-out term
+    // Σ (f'_i − f'_j)/(λ_i − λ_j)(…)² and the weights' curvature term both vanish and
+    // the Gauss–Newton matrix must equal the Hessian, here by central differences of
+    // the analytic gradient. Away from it the two differ by the residual-weighted terms.
+    use spectral_design::control::costs::gauss_newton_hessian;
+    for d in 1..=3 {
+        for metric in [Metric::L1, Metric::L2] {
+            let model = NetworkModel::new(d, 0.8, metric).unwrap();
+            let x: Vec<f64> = (0..6 * d)
+                .map(|k| ((k * 37 + 11) % 17) as f64 / 7.0 + 0.01 * k as f64)
+                .collect();
+            let l = spectral_design::model::spectrum::eigenvalues(&model.adjacency(&x));
+            let cost = EigenvalueCost::new(l);
+            let h = gauss_newton_hessian(&model, &x, &cost).unwrap();
+            let step = 1e-6;
+            for j in 0..x.len() {
+                let (mut p, mut m) = (x.clone(), x.clone());
+                p[j] += step;
+                m[j] -= step;
+                let (gp, gm) = (
+                    evaluate(&model, &p, &cost).gradient,
+                    evaluate(&model, &m, &cost).gradient,
+                );
+                for i in 0..x.len() {
+                    let fd = (gp[i] - gm[i]) / (2.0 * step);
+                    assert!(
+                        (h[(i, j)] - fd).abs() <= 1e-6 * (1.0 + fd.abs()),
+                        "d = {d}, {metric:?}: H[{i}, {j}] = {} against {fd}",
+                        h[(i, j)]
+                    );
+                }
+            }
+            // Off the target the residual-weighted curvature is left out; the matrix
+            // stays symmetric.
+            let shifted: Vec<f64> = x
+                .iter()
+                .enumerate()
+                .map(|(k, v)| v + 0.05 * (k % 3) as f64)
+                .collect();
+            let h2 = gauss_newton_hessian(&model, &shifted, &cost).unwrap();
+            assert!((&h2 - h2.transpose()).amax() < 1e-10);
+        }
+    }
+}

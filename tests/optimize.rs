@@ -379,3 +379,97 @@ fn designs_at_extreme_decay_constants_are_the_rescaled_designs() {
         assert!((rf.min_distance * unit - rn.min_distance).abs() <= 1e-9);
     }
 }
+
+/// A target of `n` robots uniform in a `(n/10)^{1/d}` cube (about the paper's density),
+/// given by its eigenvalues.
+fn large_target(n: usize, d: usize, metric: Metric, c: f64, seed: u64) -> Target {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let side = (n as f64 / 10.0).powf(1.0 / d as f64) / c;
+    let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>() * side).collect();
+    let model = spectral_design::NetworkModel::new(d, c, metric).unwrap();
+    let l = eigenvalues(&model.adjacency(&x));
+    Target::from_json(&format!(
+        r#"{{"dim": {d}, "c": {c}, "metric": "{}", "eigenvalues": {l:?}}}"#,
+        metric.name()
+    ))
+    .unwrap()
+}
+
+#[test]
+fn large_targets_are_designed_to_the_tolerance_by_levenberg_marquardt() {
+    // Every dimension from 2 on, both metrics, decay constants inside and outside the
+    // search range, from the size where Levenberg–Marquardt takes over.
+    let n0 = spectral_design::design::optimizer::LEVENBERG_FROM;
+    let mut k = 0;
+    for d in 2..=3 {
+        for metric in [Metric::L2, Metric::L1] {
+            for (n, c) in [(n0, 1.0), (n0 + 29, 0.3), (120, 4.0)] {
+                k += 1;
+                let t = large_target(n, d, metric, c, 100 + k);
+                let r = design(&t, 16, k);
+                assert!(
+                    r.max_error <= 1e-8,
+                    "n = {n}, d = {d}, {metric:?}, c = {c}: error {:e}",
+                    r.max_error
+                );
+                let got = eigenvalues(
+                    &t.model
+                        .adjacency(Formation::from_rows(&r.formation).unwrap().coords()),
+                );
+                let want = TargetSpectrum::resolve(&t).eigenvalues.unwrap();
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                assert!(worst <= 1e-8, "re-checked error {worst:e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn two_hundred_robots_are_designed_and_the_run_stops_after_a_success() {
+    let t = large_target(200, 2, Metric::L2, 1.0, 7);
+    let r = design(&t, 16, 1);
+    assert!(r.max_error <= 1e-8, "error {:e}", r.max_error);
+    assert_eq!(r.verdict, Verdict::Realizable);
+    // The starts run in waves of as many as there are threads, and stop after the wave
+    // with the first success.
+    let wave = rayon::current_num_threads();
+    assert!(
+        r.starts == 16 || (r.starts < 16 && r.starts.is_multiple_of(wave)),
+        "{} starts ran",
+        r.starts
+    );
+    if wave < 8 {
+        assert!(r.starts < 16, "no early stop: {} starts ran", r.starts);
+    }
+    assert!(r.successes >= 1);
+}
+
+#[test]
+fn the_shipped_scale_targets_are_designed_from_the_command_line() {
+    // One thread: one start per wave, so the run stops after the first success.
+    let out = run(&[
+        "optimize",
+        &target("scale/rgg200.json"),
+        "--threads",
+        "1",
+        "--json",
+    ]);
+    let v = json_ok(&out);
+    assert!(v["max_error"].as_f64().unwrap() <= 1e-8, "{v}");
+    assert_eq!(v["verdict"], "realizable");
+    assert!(v["starts"].as_u64().unwrap() < 16 && v["stopped_early"] == true);
+    // 1000 robots with the default settings (about 20–30 s on 2 cores).
+    let out = run(&["optimize", &target("scale/rgg1000.json"), "--json"]);
+    let v = json_ok(&out);
+    assert!(v["max_error"].as_f64().unwrap() <= 1e-8, "{v}");
+    assert_eq!(v["formation"].as_array().unwrap().len(), 1000);
+    assert_flag_error(
+        &run(&["optimize", &target("scale/rgg200.json"), "--threads", "0"]),
+        "--threads",
+        "at least 1",
+    );
+}

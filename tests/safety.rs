@@ -2,6 +2,8 @@
 //! either controller, over many seeds; the filter changes velocities only when needed.
 
 mod common;
+#[path = "../benches/common/crowd.rs"]
+mod crowd;
 
 use common::*;
 use spectral_design::Target;
@@ -228,4 +230,38 @@ fn a_failed_qp_stops_the_robots_and_says_so() {
         .map(|r| format!("{} {} {}", r.0, r.1, r.2))
         .collect::<String>();
     assert!(text.contains("safety stop"), "{text}");
+}
+
+#[test]
+fn at_scale_the_nearby_pairs_give_a_velocity_safe_for_every_pair() {
+    // 400 robots: the R-tree path. Every one of the 79 800 pair constraints is checked
+    // on the returned velocity, not only the nearby ones the QP held.
+    let (x, u_hat) = crowd::crowd(20, 20, 1);
+    let filter = SafetyFilter::new(0.25, 2).unwrap();
+    let (u, solved) = filter.filter_counted(&x, &u_hat).unwrap();
+    assert!(solved);
+    let n = 400;
+    let (r2, gain) = (0.25f64 * 0.25, filter.gain);
+    let mut binding = 0;
+    for i in 0..n {
+        let ui = &u[2 * i..2 * i + 2];
+        assert!(ui[0].hypot(ui[1]) <= filter.max_speed * (1.0 + 1e-6));
+        for j in (i + 1)..n {
+            let xij = [x[2 * i] - x[2 * j], x[2 * i + 1] - x[2 * j + 1]];
+            let h = xij[0] * xij[0] + xij[1] * xij[1] - r2;
+            let rate =
+                2.0 * (xij[0] * (u[2 * i] - u[2 * j]) + xij[1] * (u[2 * i + 1] - u[2 * j + 1]));
+            assert!(
+                rate >= -gain * h * h * h - 1e-6,
+                "pair ({i}, {j}): rate {rate}"
+            );
+            if rate <= -gain * h * h * h + 1e-4 {
+                binding += 1;
+            }
+        }
+    }
+    assert!(binding > 100, "only {binding} constraints bind");
+    // Farther than the binding distance no pair can ever bind.
+    let far = filter.binding_distance();
+    assert!(far > 0.25 && far < 1.0, "binding distance {far}");
 }

@@ -131,6 +131,11 @@ struct Output {
     /// Print machine-readable JSON on stdout instead of a table.
     #[arg(long, global = true)]
     json: bool,
+    /// Threads for parallel starts, seeds and large matrix decompositions (default: one
+    /// per core). Results do not depend on it, except how many design starts run before
+    /// an early stop on large targets.
+    #[arg(long, global = true, value_name = "N", value_parser = count)]
+    threads: Option<usize>,
 }
 
 #[derive(Args, Clone)]
@@ -657,6 +662,17 @@ fn main() -> ExitCode {
         Ok(cli) => cli,
         Err(e) => return usage_error(e),
     };
+    if let Some(threads) = cli.output.threads {
+        // The one pool every parallel part uses: rayon's starts and seeds, and faer's
+        // decompositions through `Parallelism::Auto`.
+        if let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build_global()
+        {
+            eprintln!("error: cannot start {threads} threads: {e}");
+            return ExitCode::FAILURE;
+        }
+    }
     let result = match (&cli.command, &cli.target) {
         (Some(Command::Check { target }), _) => run_check(target, cli.output),
         (Some(Command::Flow { target, args }), _) => run_flow(target, args, cli.output),

@@ -209,8 +209,15 @@ pub fn design_table(
     );
     let _ = writeln!(
         s,
-        "cost: {:?}, {} starts, {} reached error ≤ 1e-8 with every constraint met",
-        r.cost, r.starts, r.successes
+        "cost: {:?}, {} starts{}, {} reached error ≤ 1e-8 with every constraint met",
+        r.cost,
+        r.starts,
+        if r.stopped_early {
+            " (stopped after the first wave with a success)"
+        } else {
+            ""
+        },
+        r.successes
     );
     let _ = writeln!(s);
     formation_rows(&mut s, "best formation:", &r.formation);

@@ -57,6 +57,14 @@ pub trait SpectralCost: Send + Sync {
         let _ = (moments, second);
         false
     }
+
+    /// `∂²F/∂λ_i²` at ascending `eigenvalues` into `second`, when the cost is a sum of
+    /// terms in one eigenvalue each, `F = Σ f_i(λ_i)` (the eigenvalue cost is); `false`
+    /// (the default) otherwise, and [`gauss_newton_hessian`] is then unavailable for it.
+    fn eigenvalue_second_derivative(&self, eigenvalues: &[f64], second: &mut [f64]) -> bool {
+        let _ = (eigenvalues, second);
+        false
+    }
 }
 
 /// The moments `m_1..m_s` of a spectrum scaled by `1/σ`: `m̃_k = m_k / σ^k`, computed
@@ -392,6 +400,11 @@ impl SpectralCost for EigenvalueCost {
         }
         f
     }
+
+    fn eigenvalue_second_derivative(&self, _eigenvalues: &[f64], second: &mut [f64]) -> bool {
+        second.fill(1.0);
+        true
+    }
 }
 
 /// The sum of several costs, such as the paper's `f_s + b_s`.
@@ -572,9 +585,9 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     for k in 1..=s {
         g += &powers[k - 1] * c[k - 1];
     }
-    // w[(i, j)][r] = ∂a_ij/∂x_ir = −c a_ij u_ij,r, with u_ij = ∂‖x_i − x_j‖/∂x_i.
-    let mut w = vec![[0.0; 3]; n * n];
+    // W_r[i, j] = ∂a_ij/∂x_ir = −c a_ij u_ij,r, with u_ij = ∂‖x_i − x_j‖/∂x_i.
     let mut dir = [0.0; 3];
+    let mut w: Vec<DMatrix<f64>> = (0..d).map(|_| DMatrix::zeros(n, n)).collect();
     for i in 0..n {
         for j in 0..n {
             if i != j {
@@ -583,24 +596,12 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
                     &x[j * d..(j + 1) * d],
                     &mut dir[..d],
                 );
-                for r in 0..d {
-                    w[i * n + j][r] = -model.c * a[(i, j)] * dir[r];
+                for (r, wr) in w.iter_mut().enumerate() {
+                    wr[(i, j)] = -model.c * a[(i, j)] * dir[r];
                 }
             }
         }
     }
-    // (W z)_l,r = Σ_j w_lj,r z_j.
-    let apply_w = |z: &[f64], out: &mut [f64]| {
-        out.iter_mut().for_each(|v| *v = 0.0);
-        for l in 0..n {
-            for j in 0..n {
-                let wl = &w[l * n + j];
-                for r in 0..d {
-                    out[l * d + r] += wl[r] * z[j];
-                }
-            }
-        }
-    };
     let nd = n * d;
     let mut h = DMatrix::zeros(nd, nd);
     // Σ_k φ_kk g_k g_kᵀ, g_k = P((k/n) A^{k−1}).
@@ -612,37 +613,31 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
         let gk = nalgebra::DVector::from_vec(gk);
         h += &gk * gk.transpose() * second[k - 1];
     }
-    // The middle term, one direction (i, r) at a time, into column i·d + r. With
-    // α_p = A^p e_i and β_p = A^p ω, P(D)_l = 2 Σ_{p+q=k−2} c_k [α_p,l (W β_q)_l +
-    // β_p,l (W α_q)_l].
+    // The middle term. Moving robot i along coordinate r perturbs A by a rank-two E, and
+    // with α_p = A^p e_i, β_p = A^p ω (ω = row i of W_r) its pull-back is
+    // P(D)_(l,ρ) = 2 Σ_k c_k Σ_{p+q=k−2} [α_p,l (W_ρ β_q)_l + β_p,l (W_ρ α_q)_l].
+    // Over every i at once these vectors are columns of matrix products: α_p of A^p,
+    // β_p of B_{p,r} = A^p W_rᵀ, W_ρ α_q of E_{q,ρ} = W_ρ A^q and W_ρ β_q of
+    // C_{q,ρ,r} = W_ρ B_{q,r}. So the whole term is O(s d²) matrix products and
+    // Hadamard sums, where direction by direction it was O(s d n²) scalar work per
+    // direction (ten times slower at n = 200).
     let orders = s.saturating_sub(1);
-    let mut alpha_w = vec![vec![0.0; nd]; orders];
-    let mut beta_w = vec![vec![0.0; nd]; orders];
-    let mut betas = vec![vec![0.0; n]; orders];
-    for i in 0..n {
-        // α_q = A^q e_i is column i of A^q (contiguous: column-major), and W α_q does not
-        // depend on the coordinate r.
-        for q in 0..orders {
-            apply_w(&powers[q].as_slice()[i * n..(i + 1) * n], &mut alpha_w[q]);
-        }
-        for r in 0..d {
-            for (j, b) in betas[0].iter_mut().enumerate() {
-                *b = w[i * n + j][r];
-            }
-            // β_q = A β_{q−1}; A is symmetric, so row l is column l.
-            for q in 1..orders {
-                let (done, rest) = betas.split_at_mut(q);
-                let prev = &done[q - 1];
-                for (l, b) in rest[0].iter_mut().enumerate() {
-                    let column = &a.as_slice()[l * n..(l + 1) * n];
-                    *b = column.iter().zip(prev).map(|(p, q)| p * q).sum();
-                }
-            }
-            for q in 0..orders {
-                apply_w(&betas[q], &mut beta_w[q]);
-            }
-            let col = i * d + r;
-            let column = &mut h.as_mut_slice()[col * nd..(col + 1) * nd];
+    let product = crate::model::spectrum::product;
+    let product_t = crate::model::spectrum::product_transposed;
+    // b[r][p] = A^p W_rᵀ, e[ρ][q] = W_ρ A^q.
+    let b: Vec<Vec<DMatrix<f64>>> = w
+        .iter()
+        .map(|wr| (0..orders).map(|p| product_t(&powers[p], wr)).collect())
+        .collect();
+    let e: Vec<Vec<DMatrix<f64>>> = w
+        .iter()
+        .map(|wr| (0..orders).map(|q| product(wr, &powers[q])).collect())
+        .collect();
+    for (r, b_r) in b.iter().enumerate() {
+        for (rho, w_rho) in w.iter().enumerate() {
+            let c_q: Vec<DMatrix<f64>> = b_r.iter().map(|bq| product(w_rho, bq)).collect();
+            // S[l, i] = Σ_k 2c_k Σ_{p+q=k−2} (A^p ∘ C_q + B_p ∘ E_q)[l, i].
+            let mut sum = DMatrix::<f64>::zeros(n, n);
             for k in 2..=s {
                 let ck = 2.0 * c[k - 1];
                 if ck == 0.0 {
@@ -650,20 +645,41 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
                 }
                 for p in 0..=(k - 2) {
                     let q = k - 2 - p;
-                    let alpha = &powers[p].as_slice()[i * n..(i + 1) * n];
-                    let (bw, aw, beta) = (&beta_w[q], &alpha_w[q], &betas[p]);
-                    for l in 0..n {
-                        let (al, bl) = (ck * alpha[l], ck * beta[l]);
-                        for rr in 0..d {
-                            let at = l * d + rr;
-                            column[at] += al * bw[at] + bl * aw[at];
-                        }
+                    let (ap, cq, bp, eq) = (
+                        powers[p].as_slice(),
+                        c_q[q].as_slice(),
+                        b_r[p].as_slice(),
+                        e[rho][q].as_slice(),
+                    );
+                    for (t, out) in sum.as_mut_slice().iter_mut().enumerate() {
+                        *out += ck * (ap[t] * cq[t] + bp[t] * eq[t]);
                     }
+                }
+            }
+            for i in 0..n {
+                for l in 0..n {
+                    h[(l * d + rho, i * d + r)] += sum[(l, i)];
                 }
             }
         }
     }
-    // Σ_{i<j} 2G_ij ∇²a_ij: blocks [[M, −M], [−M, M]] with
+    add_weight_curvature(model, x, &a, &g, &mut h);
+    h.iter().all(|v| v.is_finite()).then_some(h)
+}
+
+/// Adds `Σ_{i<j} 2G_ij ∇²a_ij` to `h`: the part of `∇²F` that comes from the curvature of
+/// the weights `a_ij(x)` themselves, for any cost with `G = ∂F/∂A`.
+fn add_weight_curvature(
+    model: &NetworkModel,
+    x: &[f64],
+    a: &DMatrix<f64>,
+    g: &DMatrix<f64>,
+    h: &mut DMatrix<f64>,
+) {
+    let d = model.dim;
+    let n = a.nrows();
+    let mut dir = [0.0; 3];
+    // Blocks [[M, −M], [−M, M]] with
     // M = c² a uuᵀ − c a ∂u/∂x_i, ∂u/∂x_i = (I − uuᵀ)/‖x_i − x_j‖ for ℓ2, 0 for ℓ1.
     for i in 0..n {
         for j in (i + 1)..n {
@@ -688,6 +704,64 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
             }
         }
     }
+}
+
+/// A Newton matrix for costs that are sums over single eigenvalues, `F = Σ f_i(λ_i)`
+/// (the eigenvalue cost), where [`hessian`] has no closed form: the Gauss–Newton part
+/// `Jᵀ diag(f'') J` with `J = ∂λ/∂x` (rows from the eigenvectors,
+/// [`NetworkModel::eigenvalue_jacobian`]) plus the weights' own curvature
+/// `Σ_{i<j} 2G_ij ∇²a_ij`. Left out is the eigenvalues' curvature,
+/// `Σ_{i≠j} (f'_i − f'_j)/(λ_i − λ_j) (v_iᵀ E v_j)²` per direction, which costs `O(n⁴d²)`
+/// and vanishes where the flow ends (`f' = 0` there). An implicit integrator only needs
+/// its Newton matrix to be close: with this one a 200-robot eigenvalue flow needs no
+/// finite-difference Jacobian, which cost `nd` gradients each. `None` for other costs
+/// and outside the cost's domain.
+///
+/// ```
+/// use spectral_design::control::costs::{gauss_newton_hessian, EigenvalueCost};
+/// use spectral_design::{Metric, NetworkModel};
+/// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+/// let x = [0.0, 0.0, 1.0, 0.2, 0.3, 0.9];
+/// let l = spectral_design::model::spectrum::eigenvalues(&model.adjacency(&x));
+/// // At the target the left-out term is zero: the matrix is the exact Hessian, JᵀJ.
+/// let h = gauss_newton_hessian(&model, &x, &EigenvalueCost::new(l)).unwrap();
+/// assert!((&h - h.transpose()).amax() < 1e-12 && h[(0, 0)] > 0.0);
+/// ```
+pub fn gauss_newton_hessian(
+    model: &NetworkModel,
+    x: &[f64],
+    cost: &dyn SpectralCost,
+) -> Option<DMatrix<f64>> {
+    let a = model.adjacency(x);
+    let n = a.nrows();
+    let d = model.dim;
+    let spectrum = Spectrum::of(&a);
+    let l = spectrum.values.as_slice();
+    let (mut first, mut second) = (vec![0.0; n], vec![0.0; n]);
+    let value = cost.value_and_derivative(l, &mut first);
+    if !value.is_finite() || !cost.eigenvalue_second_derivative(l, &mut second) {
+        return None;
+    }
+    let g = weighted_outer(&spectrum.vectors, &first);
+    // J[k, (q, r)] = −2c N_r[q, k], so (JᵀDJ)[(q, r), (q', r')] = 4c² (N_r D N_r'ᵀ)[q, q'].
+    let blocks = model.eigenvalue_jacobian(x, &a, &spectrum.vectors);
+    let scale = 4.0 * model.c * model.c;
+    let mut h = DMatrix::zeros(n * d, n * d);
+    for (r, nr) in blocks.iter().enumerate() {
+        let mut weighted = nr.clone();
+        for (k, fk) in second.iter().enumerate() {
+            weighted.column_mut(k).scale_mut(scale * fk);
+        }
+        for (rr, nrr) in blocks.iter().enumerate() {
+            let part = crate::model::spectrum::product_transposed(&weighted, nrr);
+            for q2 in 0..n {
+                for q in 0..n {
+                    h[(q * d + r, q2 * d + rr)] = part[(q, q2)];
+                }
+            }
+        }
+    }
+    add_weight_curvature(model, x, &a, &g, &mut h);
     h.iter().all(|v| v.is_finite()).then_some(h)
 }
 
@@ -734,5 +808,5 @@ fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
     for (j, hj) in h.iter().enumerate() {
         vh.column_mut(j).scale_mut(*hj);
     }
-    crate::model::spectrum::product_transposed(&vh, v)
+    crate::model::spectrum::symmetric_product(&vh, v)
 }

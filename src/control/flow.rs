@@ -415,7 +415,12 @@ impl VelocityField for GradientField<'_> {
     /// `∂u/∂x = −∇²(f_s + b_s)`, in closed form for the moment costs
     /// ([`crate::control::costs::hessian`]); the eigenvalue cost falls back to finite differences.
     fn jacobian(&self, x: &[f64], out: &mut DMatrix<f64>) -> bool {
-        match crate::control::costs::hessian(&self.controller.model, x, self.cost) {
+        let model = &self.controller.model;
+        // The closed form for moment costs, else the Gauss–Newton matrix for eigenvalue
+        // costs; with neither, the caller falls back to finite differences.
+        let h = crate::control::costs::hessian(model, x, self.cost)
+            .or_else(|| crate::control::costs::gauss_newton_hessian(model, x, self.cost));
+        match h {
             Some(h) => {
                 *out = -h;
                 true
@@ -428,7 +433,7 @@ impl VelocityField for GradientField<'_> {
 /// The contraction that brings a start into the barrier's set: every robot heads for the
 /// start's centroid, `u_i = −(x_i − c)`, which scales the formation by `e^{−t}` (through
 /// the safety filter when it is on), until every moment is at least `margin` above its
-/// target.
+/// target, relative to its size ([`Controller::relative_margin`]).
 struct Contraction<'a> {
     controller: &'a Controller,
     centroid: Vec<f64>,
@@ -457,7 +462,7 @@ impl VelocityField for Contraction<'_> {
     }
 
     fn arrived(&self, x: &[f64]) -> bool {
-        self.controller.feasible_margin(x) >= self.margin
+        self.controller.relative_margin(x) >= self.margin
     }
 
     fn jacobian(&self, _x: &[f64], out: &mut DMatrix<f64>) -> bool {
@@ -633,6 +638,23 @@ impl Controller {
             .fold(f64::INFINITY, f64::min)
     }
 
+    /// `min_{k=2..s} (m_k(x) − m*_k)/max(1, |m*_k|)`: how far `x` is inside `F`, relative
+    /// to the size of the moments.
+    ///
+    /// The contraction into `F` stops at a relative margin: the moments grow with `n`
+    /// (`m_4` is about 8700 for 200 robots at the paper's density), and an absolute margin
+    /// of `ε^{1/4} = 10⁻³` on them is `10⁻⁷` relative, so close to the wall that the first
+    /// implicit step's Newton iterates crossed it and the flow stopped at t = 0.011.
+    fn relative_margin(&self, x: &[f64]) -> f64 {
+        let a = self.model.adjacency(x);
+        let m = crate::model::spectrum::moments_of_matrix(&a, self.s);
+        (2..=self.s)
+            .map(|k| {
+                (m[k - 1] - self.target_moments[k - 1]) / self.target_moments[k - 1].abs().max(1.0)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Whether `start` can be flowed: see [`check_start`].
     pub fn check_start(&self, start: &Formation) -> Result<(), FlowError> {
         check_start_shape(self.model, self.n, self.safety.as_ref(), start)
@@ -732,8 +754,9 @@ impl Controller {
     /// robots make that contraction as a motion, `u_i = −(x_i − c)` (a straight line
     /// towards the centroid each, through the safety filter when it is on, so that they
     /// slide past each other rather than closer than the radius), recorded in the
-    /// trajectory, until every moment is `ε^{1/4}` above its target: the distance at which
-    /// the barrier's push balances the cost's pull, so that the flow does not start
+    /// trajectory, until every moment is `ε^{1/4}·max(1, |m*_k|)` above its target: the
+    /// distance at which the barrier's push balances the cost's pull, relative to the size
+    /// of the moments ([`Controller::relative_margin`]), so that the flow does not start
     /// against the wall.
     fn enter_feasible_set(&self, start: &Formation) -> (Option<Motion>, StartReport) {
         let x0 = start.coords();
@@ -783,7 +806,8 @@ impl Controller {
                 remedy: Some(format!(
                     "the start is outside F = {{m_k > m*_k, k = 2..{s}}}; the robots first \
                      contract towards their centroid over t ∈ [0, {t:.4}]{}, until every \
-                     moment is ε^(1/4) = {margin:.1e} above its target",
+                     moment m_k is ε^(1/4)·max(1, |m*_k|) above its target (ε^(1/4) = \
+                     {margin:.1e})",
                     if self.safety.is_some() {
                         " through the safety filter"
                     } else {

@@ -711,8 +711,19 @@ pub fn integrate(
         }
         loop_.jacobian_at(x);
         let cache = loop_.jacobian.borrow();
-        for (i, yi) in y.iter_mut().enumerate() {
-            *yi = (0..nd).map(|j| cache.1[(i, j)] * v[j]).sum();
+        // y = J v as a sum of columns (contiguous in column-major storage), skipping the
+        // zeros of v: diffsol assembles its Newton matrix by calling this with the unit
+        // vectors, and row-by-row dot products made that O((nd)³) per Jacobian, a third
+        // of a 200-robot flow's time.
+        y.fill(0.0);
+        for (j, &vj) in v.iter().enumerate() {
+            if vj == 0.0 {
+                continue;
+            }
+            let column = &cache.1.as_slice()[j * nd..(j + 1) * nd];
+            for (yi, cij) in y.iter_mut().zip(column) {
+                *yi += cij * vj;
+            }
         }
     };
     let rhs = &rhs;
@@ -789,9 +800,10 @@ struct Run<'a, 'b> {
 }
 
 /// A BDF run counts as stalled when over its last `STALL_WINDOW` accepted steps the time
-/// advanced by less than `1e-4` of the horizon while Newton failed at least once every
-/// four steps.
-const STALL_WINDOW: usize = 200;
+/// advanced by less than `1e-4` of the horizon and by less than 1% of the time already
+/// elapsed, while Newton failed at least once every four steps. 1000 steps, not fewer: a
+/// 200-robot flow slows down for a few hundred steps near t = 0.005 and recovers.
+const STALL_WINDOW: usize = 1000;
 
 impl<'a, 'b> Run<'a, 'b> {
     fn new(
@@ -1102,7 +1114,13 @@ impl<'a, 'b> Run<'a, 'b> {
                 history.push_back((t_new, fails));
                 if history.len() > STALL_WINDOW {
                     let (t_old, fails_old) = history.pop_front().expect("a full window");
+                    // A stiff transient makes short steps too, with Newton failures as
+                    // the step grows, but each window of them adds a good part of the
+                    // elapsed time; a stall adds almost nothing to it (cube-l1: 2e-5 of
+                    // it). Without that test 200-robot flows switched at t = 3e-4 or
+                    // 5e-3 and crawled from there, where BDF alone reaches the horizon.
                     if t_new - t_old < 1e-4 * self.settings.horizon
+                        && t_new - t_old < 0.01 * (t_old - self.t_start)
                         && fails - fails_old >= STALL_WINDOW / 4
                     {
                         return true;

@@ -225,6 +225,32 @@ impl SafetyFilter {
         Ok((self.solve(&rows, x.len(), u_hat)?, true))
     }
 
+    /// The distance `D` beyond which a pair's constraint cannot bind: the root beyond `r`
+    /// of `γ(D² − r²)³ = 4 v D`. Both robots move at most `v`, so `|ḣ| ≤ 4 v D`, and a pair
+    /// whose allowed rate `γh³` exceeds that is never the one that stops a velocity.
+    /// Only pairs closer than `D` are looked up ([`for_each_pair_within`]).
+    ///
+    /// [`for_each_pair_within`]: crate::model::neighbours::for_each_pair_within
+    pub fn binding_distance(&self) -> f64 {
+        let (r, g, v) = (self.radius, self.gain, self.max_speed);
+        let f = |dd: f64| g * (dd * dd - r * r).powi(3) - 4.0 * v * dd;
+        // f(r) < 0, f decreases and then increases without bound: one root beyond r.
+        let mut hi = 2.0 * r;
+        while f(hi) < 0.0 {
+            hi *= 2.0;
+            if !hi.is_finite() {
+                return f64::INFINITY;
+            }
+        }
+        let mut lo = r;
+        for _ in 0..100 {
+            let mid = 0.5 * (lo + hi);
+            if f(mid) < 0.0 { lo = mid } else { hi = mid }
+        }
+        // A little beyond the root, so rounding never drops a pair at the limit.
+        hi * (1.0 + 1e-9)
+    }
+
     /// The constraint rows at `x` that can bind, and whether `u_hat` satisfies them all.
     fn rows(&self, x: &[f64], u_hat: &[f64]) -> Result<Rows, SafetyError> {
         let d = self.dim;
@@ -234,40 +260,39 @@ impl SafetyFilter {
         // Rows of the pair constraints −2 x_ijᵀ(u_i − u_j) ≤ γ h³. With ‖u_i‖ ≤ v a pair
         // can bind only if γh³ < 4v‖x_ij‖ (Cauchy–Schwarz), so the others are dropped:
         // the filtered velocity is the same, and the QP stays small for spread formations.
-        // The same pass finds the closest pair, for the safety check.
+        // The same pass finds the closest pair, for the safety check: a pair closer than
+        // the radius is always within the binding distance, so it is always visited.
         let mut pairs: Vec<PairRow> = Vec::new();
         let mut closest = (f64::INFINITY, 0, 1);
         let mut satisfied = u_hat
             .chunks(d)
             .all(|ui| ui.iter().map(|c| c * c).sum::<f64>().sqrt() <= v);
-        for i in 0..n {
-            for j in (i + 1)..n {
-                let mut xij = [0.0; 3];
-                for k in 0..d {
-                    xij[k] = x[i * d + k] - x[j * d + k];
-                }
-                let dist2: f64 = xij.iter().map(|c| c * c).sum();
-                if dist2 < closest.0 {
-                    closest = (dist2, i, j);
-                }
-                let h = dist2 - r2;
-                let bound = self.gain * h * h * h;
-                if bound >= 4.0 * v * dist2.sqrt() {
-                    continue;
-                }
-                let lhs: f64 = (0..d)
-                    .map(|k| -2.0 * xij[k] * (u_hat[i * d + k] - u_hat[j * d + k]))
-                    .sum();
-                satisfied &= lhs <= bound;
-                pairs.push(PairRow {
-                    i,
-                    j,
-                    xij,
-                    h,
-                    bound,
-                });
+        crate::model::neighbours::for_each_pair_within(x, d, self.binding_distance(), |i, j| {
+            let mut xij = [0.0; 3];
+            for k in 0..d {
+                xij[k] = x[i * d + k] - x[j * d + k];
             }
-        }
+            let dist2: f64 = xij.iter().map(|c| c * c).sum();
+            if dist2 < closest.0 {
+                closest = (dist2, i, j);
+            }
+            let h = dist2 - r2;
+            let bound = self.gain * h * h * h;
+            if bound >= 4.0 * v * dist2.sqrt() {
+                return;
+            }
+            let lhs: f64 = (0..d)
+                .map(|k| -2.0 * xij[k] * (u_hat[i * d + k] - u_hat[j * d + k]))
+                .sum();
+            satisfied &= lhs <= bound;
+            pairs.push(PairRow {
+                i,
+                j,
+                xij,
+                h,
+                bound,
+            });
+        });
         if closest.0 < r2 {
             return Err(SafetyError::Unsafe {
                 i: closest.1,
@@ -569,7 +594,7 @@ struct Rows {
 /// The smallest Euclidean distance between two robots of stacked positions `x`, with the
 /// pair.
 pub fn min_euclidean_distance(x: &[f64], dim: usize) -> (f64, usize, usize) {
-    crate::model::network::min_pair_distance(x, dim, crate::model::network::Metric::L2)
+    crate::model::neighbours::closest_pair(x, dim)
 }
 
 /// What the filter did during one motion.

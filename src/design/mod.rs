@@ -5,6 +5,7 @@
 //! - [`optimizer`]: the multi-start search ([`Designer`]) for formations with the
 //!   spectrum, with Clarabel keeping spacing and workspace.
 
+mod levenberg;
 pub mod optimizer;
 pub mod realizability;
 

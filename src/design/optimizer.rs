@@ -22,11 +22,22 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::control::costs::{EigenvalueCost, MomentCost, SpectralCost, evaluate};
+use crate::design::levenberg;
 use crate::design::realizability::{TargetSpectrum, packing_condition};
 use crate::model::error::{SettingError, SpectrumError};
 use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
+use crate::model::spectrum::Parallelism;
 use crate::model::target::{Constraints, Target};
 use crate::model::{qp, spectrum};
+
+/// From this many robots on, targets with a known spectrum and no constraints are
+/// designed by Levenberg–Marquardt on the eigenvalue residuals (docs/optimizer.md). Measured
+/// on random formations (n robots uniform in a √(n/10) square, 3 targets per size, 16
+/// starts): both methods solve every start at n = 20, Levenberg–Marquardt 3× faster; at
+/// n = 32 it is 20× faster, and at n = 100 it solves 16 of 16 starts where L-BFGS solves
+/// 8–12. Below 32, on the symmetric shipped targets (the hexagon's repeated eigenvalues,
+/// the ℓ1 cube) L-BFGS solves more starts (docs/optimizer.md).
+pub const LEVENBERG_FROM: usize = 32;
 
 /// Spectral error at or below which a formation counts as matching the target.
 pub const SUCCESS_TOLERANCE: f64 = 1e-8;
@@ -88,6 +99,7 @@ pub struct DesignSettings {
     cost: Option<SearchCost>,
     max_iters: u64,
     outer_rounds: usize,
+    parallelism: Parallelism,
 }
 
 impl Default for DesignSettings {
@@ -99,6 +111,7 @@ impl Default for DesignSettings {
             cost: None,
             max_iters: 400,
             outer_rounds: 6,
+            parallelism: Parallelism::Auto,
         }
     }
 }
@@ -125,6 +138,13 @@ impl DesignSettings {
     /// The search cost (default: eigenvalues when known, else moments).
     pub fn with_cost(mut self, cost: SearchCost) -> Self {
         self.cost = Some(cost);
+        self
+    }
+
+    /// How many threads one evaluation's linear algebra may use (default
+    /// [`Parallelism::Auto`]).
+    pub fn with_parallelism(mut self, parallelism: Parallelism) -> Self {
+        self.parallelism = parallelism;
         self
     }
 
@@ -330,8 +350,11 @@ pub struct DesignReport {
     pub min_distance: f64,
     /// Worst constraint violation.
     pub violation: f64,
-    /// Number of starts.
+    /// Number of starts that ran.
     pub starts: usize,
+    /// Whether the run stopped before every requested start ran, after enough successes
+    /// (the Levenberg–Marquardt path, [`Designer::run`]).
+    pub stopped_early: bool,
     /// Starts that reached the tolerance with every constraint met.
     pub successes: usize,
     /// Cost searched.
@@ -516,6 +539,11 @@ impl<'a> Designer<'a> {
         let clock = Instant::now();
         let cs = self.constraint_set();
         let constrained = cs.count() > 0;
+        if let Some(target) = self.spectrum.eigenvalues.as_deref()
+            && self.uses_levenberg()
+        {
+            return self.levenberg_start(index, target, clock);
+        }
         let mut x = self.random_start(index);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed ^ 0x5eed);
         rng.set_stream(index as u64);
@@ -588,6 +616,81 @@ impl<'a> Designer<'a> {
             line_search_failures,
             time_s: clock.elapsed().as_secs_f64(),
         }
+    }
+
+    /// Whether the starts run Levenberg–Marquardt ([`LEVENBERG_FROM`]).
+    fn uses_levenberg(&self) -> bool {
+        self.spectrum.eigenvalues.is_some()
+            && self.constraint_set().count() == 0
+            && self.kind == SearchCost::Eigen
+            && self.target.n >= LEVENBERG_FROM
+    }
+
+    /// A start by Levenberg–Marquardt on the eigenvalue residuals ([`levenberg`]), from a
+    /// uniform random start scaled so that its `m_2` matches the target's.
+    fn levenberg_start(&self, index: usize, target: &[f64], clock: Instant) -> StartResult {
+        let x0 = self.moment_matched_start(index);
+        let problem = levenberg::EigenvalueResiduals {
+            model: self.target.model,
+            target,
+        };
+        let outcome = problem.solve(
+            x0.clone(),
+            1e-2 * SUCCESS_TOLERANCE,
+            200,
+            self.settings.parallelism,
+        );
+        let (x, error, evaluations) = match outcome {
+            Some(o) => (o.x, o.error, o.evaluations),
+            None => (x0, f64::NAN, 1),
+        };
+        StartResult {
+            start: index,
+            success: error <= SUCCESS_TOLERANCE,
+            x,
+            error,
+            violation: 0.0,
+            evaluations,
+            line_search_failures: 0,
+            time_s: clock.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// A uniform random start in `[0, L]^d`, `L` found by bisection so that the start's
+    /// second moment `m_2 = (1/n) Σ_{i≠j} a_ij²` equals the target's: the start then has
+    /// the target's overall density of strong links, and only their arrangement is left
+    /// to the search.
+    fn moment_matched_start(&self, index: usize) -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed);
+        rng.set_stream(index as u64);
+        let (n, d) = (self.target.n, self.target.model.dim);
+        let unit = uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![1.0; d]);
+        let model = self.target.model;
+        let m2_at = |side: f64| -> f64 {
+            let mut sum = 0.0;
+            for i in 0..n {
+                for j in (i + 1)..n {
+                    let dist = model
+                        .metric
+                        .distance(&unit[i * d..(i + 1) * d], &unit[j * d..(j + 1) * d]);
+                    sum += (-2.0 * model.c * side * dist).exp();
+                }
+            }
+            2.0 * sum / n as f64
+        };
+        let want = self.spectrum.moments.get(1).copied().unwrap_or(0.0);
+        // m_2 falls from n − 1 (side 0) to 0 (side ∞); bisect log(side).
+        let (mut lo, mut hi) = (-12.0f64, 12.0f64);
+        for _ in 0..48 {
+            let mid = 0.5 * (lo + hi);
+            if m2_at(mid.exp() / model.c) > want {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let side = (0.5 * (lo + hi)).exp() / model.c;
+        unit.into_iter().map(|v| v * side).collect()
     }
 
     /// One L-BFGS run of `cost` (plus the augmented-Lagrangian term) from `x`: the best
@@ -694,13 +797,33 @@ impl<'a> Designer<'a> {
         (x, used)
     }
 
-    /// Run every start (in parallel) and collect the report.
+    /// Run the starts (in parallel) and collect the report.
+    ///
+    /// Every start runs, except on the Levenberg–Marquardt path ([`LEVENBERG_FROM`]),
+    /// where a start at n = 1000 takes 10–25 s: there the starts run in waves of as many
+    /// as the rayon pool has threads, and the run stops after the first wave that brings
+    /// the successes to the number of solutions to keep. The report's `starts` says how
+    /// many ran.
     pub fn run(&self, check: &crate::design::realizability::CheckReport) -> DesignReport {
         let clock = Instant::now();
-        let mut runs: Vec<StartResult> = (0..self.settings.starts)
-            .into_par_iter()
-            .map(|i| self.search_start(i))
-            .collect();
+        let total = self.settings.starts;
+        let wave = if self.uses_levenberg() {
+            rayon::current_num_threads().max(1)
+        } else {
+            total
+        };
+        let mut runs: Vec<StartResult> = Vec::new();
+        let mut next = 0;
+        while next < total && runs.iter().filter(|r| r.success).count() < self.settings.keep {
+            let end = (next + wave).min(total);
+            runs.extend(
+                (next..end)
+                    .into_par_iter()
+                    .map(|i| self.search_start(i))
+                    .collect::<Vec<_>>(),
+            );
+            next = end;
+        }
         runs.sort_by_key(|r| r.start);
         let mut order: Vec<usize> = (0..runs.len()).collect();
         order.sort_by(|&a, &b| {
@@ -751,6 +874,7 @@ impl<'a> Designer<'a> {
             min_distance: formation.min_distance(model.metric).0,
             violation: best_violation,
             starts: runs.len(),
+            stopped_early: runs.len() < total,
             successes,
             cost: self.kind,
             solutions: solutions

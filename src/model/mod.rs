@@ -4,6 +4,7 @@
 //! stage.
 
 pub mod error;
+pub mod neighbours;
 pub mod network;
 pub(crate) mod qp;
 pub mod spectrum;

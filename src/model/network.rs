@@ -206,6 +206,56 @@ impl NetworkModel {
     }
 }
 
+impl NetworkModel {
+    /// The eigenvalue Jacobian in blocks, one per coordinate `r`:
+    /// `N_r = V ∘ (B_r V)` with `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`, so that
+    /// `∂λ_k/∂x_pr = −2c N_r[p, k]` for the eigenvector columns `V` of `A(x)`
+    /// (from `∂λ_k/∂A = v_k v_kᵀ` and the chain rule). Also returned: the products
+    /// `B_r V`, which give the rows of off-diagonal entries `v_iᵀ A v_j`. `d` matrix
+    /// products, `O(d n³)`. Each `B_r` is antisymmetric (`D_qp = −D_pq`).
+    pub(crate) fn eigenvector_products(
+        &self,
+        x: &[f64],
+        a: &DMatrix<f64>,
+        v: &DMatrix<f64>,
+        parallelism: crate::model::spectrum::Parallelism,
+    ) -> Vec<DMatrix<f64>> {
+        let d = self.dim;
+        let n = a.nrows();
+        let mut b: Vec<DMatrix<f64>> = (0..d).map(|_| DMatrix::zeros(n, n)).collect();
+        let mut dir = [0.0; 3];
+        for j in 0..n {
+            for i in (j + 1)..n {
+                let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+                self.metric.distance_gradient(xi, xj, &mut dir[..d]);
+                let w = a[(i, j)];
+                for (r, br) in b.iter_mut().enumerate() {
+                    br[(i, j)] = w * dir[r];
+                    br[(j, i)] = -w * dir[r];
+                }
+            }
+        }
+        b.iter()
+            .map(|br| crate::model::spectrum::product_with(br, v, parallelism))
+            .collect()
+    }
+
+    /// The blocks `N_r = V ∘ (B_r V)`, `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`, for the
+    /// eigenvector columns `V` of `A(x)`:
+    /// `∂λ_k/∂x_pr = −2c N_r[p, k]`.
+    pub fn eigenvalue_jacobian(
+        &self,
+        x: &[f64],
+        a: &DMatrix<f64>,
+        v: &DMatrix<f64>,
+    ) -> Vec<DMatrix<f64>> {
+        self.eigenvector_products(x, a, v, crate::model::spectrum::Parallelism::Auto)
+            .into_iter()
+            .map(|bv| bv.component_mul(v))
+            .collect()
+    }
+}
+
 /// A formation: `n` robot positions in `R^d`, stored stacked as in the paper,
 /// `x = [x_1ᵀ … x_nᵀ]ᵀ`.
 ///

@@ -82,49 +82,205 @@ impl Spectrum {
     /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
     /// writes the eigenvectors straight into a nalgebra matrix; its eigenvalues come
     /// sorted ascending. Without eigenvectors (`with_vectors = false`, `vectors` then
-    /// empty) it is about twice as fast.
+    /// empty) it is about twice as fast. One-off calls allocate their scratch here;
+    /// repeated ones go through an [`EigenWorkspace`], which keeps it.
     fn of_faer(a: &DMatrix<f64>, with_vectors: bool) -> Self {
-        use faer::dyn_stack::{MemBuffer, MemStack};
-        use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd, self_adjoint_evd_scratch};
-        use faer::{MatMut, MatRef, Par, diag::DiagMut};
+        thread_local! {
+            // The last workspace of each kind this thread used: repeated decompositions
+            // of one size (a flow, a design start) reuse its scratch.
+            static WORKSPACES: std::cell::RefCell<[Option<EigenWorkspace>; 2]> =
+                const { std::cell::RefCell::new([None, None]) };
+        }
         let n = a.nrows();
-        let m = if with_vectors { n } else { 0 };
-        let mut w = vec![0.0; n];
-        let mut v = DMatrix::<f64>::zeros(m, m);
-        let par = Par::Seq;
-        let compute = if with_vectors {
-            ComputeEigenvectors::Yes
-        } else {
-            ComputeEigenvectors::No
-        };
-        let mut mem = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
-            n,
-            compute,
-            par,
-            Default::default(),
-        ));
-        let converged = self_adjoint_evd(
-            MatRef::from_column_major_slice(a.as_slice(), n, n),
-            DiagMut::from_slice_mut(&mut w),
-            with_vectors.then(|| MatMut::from_column_major_slice_mut(v.as_mut_slice(), n, n)),
-            par,
-            MemStack::new(&mut mem),
-            Default::default(),
-        );
-        if converged.is_err() {
-            // Never seen on these matrices; nalgebra's QR is the fallback, not a panic.
-            let eig = a.clone().symmetric_eigen();
-            return Self::sorted(eig.eigenvalues, eig.eigenvectors);
-        }
-        Spectrum {
-            values: DVector::from_vec(w),
-            vectors: v,
-        }
+        WORKSPACES.with(|cell| {
+            let mut cache = cell.borrow_mut();
+            let slot = &mut cache[usize::from(with_vectors)];
+            let par = EigenWorkspace::par_for(n, Parallelism::Auto, with_vectors);
+            if !matches!(slot, Some(ws) if ws.n == n && ws.par == par) {
+                *slot = Some(EigenWorkspace::with_vectors(
+                    n,
+                    Parallelism::Auto,
+                    with_vectors,
+                ));
+            }
+            slot.as_mut().expect("just filled").faer(a)
+        })
     }
 
     /// The first `s` spectral moments.
     pub fn moments(&self, s: usize) -> Vec<f64> {
         moments(self.values.as_slice(), s)
+    }
+}
+
+/// From this size on, [`Parallelism::Auto`] lets faer use every thread of the current
+/// rayon pool for decompositions with eigenvectors and for matrix products. Measured on
+/// 2 cores (docs/performance.md): two threads break even with one at n = 500 and are
+/// 10% faster at 700, 17% at 1000. Eigenvalues alone stay sequential at every size (two
+/// threads were slower).
+pub const PARALLEL_FROM: usize = 600;
+
+/// How many threads the linear algebra of one evaluation (an eigendecomposition, a
+/// matrix product) may use. The design runs its starts in parallel as well, so the two
+/// kinds of parallelism share one rayon pool; the CLI's `--threads N` sizes that pool.
+///
+/// ```
+/// use spectral_design::model::spectrum::Parallelism;
+/// assert_eq!(Parallelism::Sequential.threads(5000), 1);
+/// assert_eq!(Parallelism::threads_up_to(2).unwrap().threads(10), 1);
+/// assert_eq!(Parallelism::threads_up_to(2).unwrap().threads(5000), 2);
+/// assert!(Parallelism::threads_up_to(0).is_err());
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Parallelism {
+    /// One thread below [`PARALLEL_FROM`], every thread of the current rayon pool from
+    /// there on.
+    #[default]
+    Auto,
+    /// Always one thread.
+    Sequential,
+    /// Up to this many threads, from [`PARALLEL_FROM`] on.
+    Threads(std::num::NonZeroUsize),
+}
+
+impl Parallelism {
+    /// Up to `threads` threads (≥ 1).
+    pub fn threads_up_to(threads: usize) -> Result<Self, crate::model::error::SettingError> {
+        let k = crate::model::error::SettingError::at_least("the number of threads", threads, 1)?;
+        Ok(Parallelism::Threads(
+            std::num::NonZeroUsize::new(k).expect("at least one"),
+        ))
+    }
+
+    /// The threads an `n × n` problem gets.
+    pub fn threads(self, n: usize) -> usize {
+        match self {
+            Parallelism::Sequential => 1,
+            _ if n < PARALLEL_FROM => 1,
+            Parallelism::Auto => rayon::current_num_threads(),
+            Parallelism::Threads(k) => k.get().min(rayon::current_num_threads().max(1)),
+        }
+    }
+
+    /// faer's setting for an `n × n` problem.
+    pub(crate) fn par(self, n: usize) -> faer::Par {
+        match self.threads(n) {
+            1 => faer::Par::Seq,
+            k => faer::Par::rayon(k),
+        }
+    }
+}
+
+/// faer's decomposition settings: its defaults, except that the reduction to tridiagonal
+/// form always runs on one thread. That reduction works a column at a time and is bound
+/// by memory; its parallel path was slower than the sequential one on 2 cores (at
+/// n = 1000: 136–140 ms for the whole decomposition on two threads this way, 157–165 ms
+/// with faer's defaults, 166–170 ms on one).
+fn evd_params() -> faer::Spec<faer::linalg::evd::SelfAdjointEvdParams, f64> {
+    use faer::Auto;
+    use faer::linalg::evd::{SelfAdjointEvdParams, tridiag::TridiagParams};
+    let mut params = <SelfAdjointEvdParams as Auto<f64>>::auto();
+    let mut tridiag = <TridiagParams as Auto<f64>>::auto();
+    tridiag.par_threshold = usize::MAX;
+    params.tridiag = tridiag;
+    faer::Spec::new(params)
+}
+
+/// Scratch memory and parallelism for repeated eigendecompositions of one size: the
+/// scratch is allocated once, not on every call (at n = 1000 it is tens of megabytes).
+///
+/// ```
+/// use nalgebra::DMatrix;
+/// use spectral_design::model::spectrum::{EigenWorkspace, Parallelism, Spectrum};
+/// let a = DMatrix::from_fn(40, 40, |i, j| if i == j { 0.0 } else { 1.0 / (1.0 + (i + j) as f64) });
+/// let mut ws = EigenWorkspace::new(40, Parallelism::Sequential);
+/// let (s, t) = (ws.decompose(&a), Spectrum::of(&a));
+/// assert!((&s.values - &t.values).amax() < 1e-12);
+/// ```
+pub struct EigenWorkspace {
+    n: usize,
+    par: faer::Par,
+    with_vectors: bool,
+    mem: faer::dyn_stack::MemBuffer,
+}
+
+impl EigenWorkspace {
+    /// A workspace for `n × n` decompositions with eigenvectors.
+    pub fn new(n: usize, parallelism: Parallelism) -> Self {
+        Self::with_vectors(n, parallelism, true)
+    }
+
+    fn with_vectors(n: usize, parallelism: Parallelism, with_vectors: bool) -> Self {
+        use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd_scratch};
+        let par = Self::par_for(n, parallelism, with_vectors);
+        let compute = if with_vectors {
+            ComputeEigenvectors::Yes
+        } else {
+            ComputeEigenvectors::No
+        };
+        let mem = faer::dyn_stack::MemBuffer::new(self_adjoint_evd_scratch::<f64>(
+            n,
+            compute,
+            par,
+            evd_params(),
+        ));
+        EigenWorkspace {
+            n,
+            par,
+            with_vectors,
+            mem,
+        }
+    }
+
+    fn par_for(n: usize, parallelism: Parallelism, with_vectors: bool) -> faer::Par {
+        if with_vectors {
+            parallelism.par(n)
+        } else {
+            faer::Par::Seq
+        }
+    }
+
+    /// [`Spectrum::of`] with this workspace's scratch and threads. Panics on a matrix of
+    /// another size.
+    pub fn decompose(&mut self, a: &DMatrix<f64>) -> Spectrum {
+        assert_eq!(a.nrows(), self.n, "workspace of another size");
+        if let Some(p) = rescaling(a) {
+            let mut s = self.decompose(&(a / p));
+            s.values *= p;
+            return s;
+        }
+        if self.n < FAER_FROM {
+            return Spectrum::of(a);
+        }
+        self.faer(a)
+    }
+
+    fn faer(&mut self, a: &DMatrix<f64>) -> Spectrum {
+        use faer::dyn_stack::MemStack;
+        use faer::linalg::evd::self_adjoint_evd;
+        use faer::{MatMut, MatRef, diag::DiagMut};
+        let n = a.nrows();
+        let m = if self.with_vectors { n } else { 0 };
+        let mut w = vec![0.0; n];
+        let mut v = DMatrix::<f64>::zeros(m, m);
+        let converged = self_adjoint_evd(
+            MatRef::from_column_major_slice(a.as_slice(), n, n),
+            DiagMut::from_slice_mut(&mut w),
+            self.with_vectors
+                .then(|| MatMut::from_column_major_slice_mut(v.as_mut_slice(), n, n)),
+            self.par,
+            MemStack::new(&mut self.mem),
+            evd_params(),
+        );
+        if converged.is_err() {
+            // Never seen on these matrices; nalgebra's QR is the fallback, not a panic.
+            let eig = a.clone().symmetric_eigen();
+            return Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
+        }
+        Spectrum {
+            values: DVector::from_vec(w),
+            vectors: v,
+        }
     }
 }
 
@@ -531,19 +687,63 @@ mod tests {
 
 /// `p · q` for square matrices, through faer from [`FAER_FROM`] on.
 pub(crate) fn product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
-    product_impl(p, q, false)
+    product_impl(p, q, false, Parallelism::Auto)
+}
+
+/// [`product`] with the given parallelism.
+pub(crate) fn product_with(
+    p: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    parallelism: Parallelism,
+) -> DMatrix<f64> {
+    product_impl(p, q, false, parallelism)
 }
 
 /// `p · qᵀ` without forming the transpose.
 pub(crate) fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
-    product_impl(p, q, true)
+    product_impl(p, q, true, Parallelism::Auto)
+}
+
+/// `p · qᵀ` when the product is known to be symmetric (`V diag(h) Vᵀ`): from
+/// [`FAER_FROM`] on only the lower triangle is computed, which halves the work, and it is
+/// mirrored; from [`PARALLEL_FROM`] on with the threads of [`Parallelism::Auto`].
+pub(crate) fn symmetric_product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
+    let n = p.nrows();
+    if n < FAER_FROM {
+        return product_transposed(p, q);
+    }
+    use faer::linalg::matmul::triangular::{BlockStructure, matmul};
+    use faer::{Accum, MatMut, MatRef};
+    let mut out = DMatrix::<f64>::zeros(n, n);
+    matmul(
+        MatMut::from_column_major_slice_mut(out.as_mut_slice(), n, n),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        MatRef::from_column_major_slice(p.as_slice(), n, p.ncols()),
+        BlockStructure::Rectangular,
+        MatRef::from_column_major_slice(q.as_slice(), n, q.ncols()).transpose(),
+        BlockStructure::Rectangular,
+        1.0,
+        Parallelism::Auto.par(n),
+    );
+    for j in 0..n {
+        for i in (j + 1)..n {
+            out[(j, i)] = out[(i, j)];
+        }
+    }
+    out
 }
 
 /// Below this size a plain triple loop beats nalgebra's product, which allocates packing
 /// buffers on every call (a quarter of a hexagon flow's time went to the allocator).
 const NAIVE_UP_TO: usize = 12;
 
-fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatrix<f64> {
+fn product_impl(
+    p: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    transpose_q: bool,
+    parallelism: Parallelism,
+) -> DMatrix<f64> {
     let n = p.nrows();
     if n <= NAIVE_UP_TO && p.ncols() == n && q.nrows() == n && q.ncols() == n {
         let (ps, qs) = (p.as_slice(), q.as_slice());
@@ -576,7 +776,7 @@ fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatri
         };
     }
     use faer::linalg::matmul::matmul;
-    use faer::{Accum, MatMut, MatRef, Par};
+    use faer::{Accum, MatMut, MatRef};
     let qf = MatRef::from_column_major_slice(q.as_slice(), q.nrows(), q.ncols());
     let qf = if transpose_q { qf.transpose() } else { qf };
     let mut out = DMatrix::<f64>::zeros(n, qf.ncols());
@@ -586,7 +786,7 @@ fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatri
         MatRef::from_column_major_slice(p.as_slice(), n, p.ncols()),
         qf,
         1.0,
-        Par::Seq,
+        parallelism.par(n),
     );
     out
 }
@@ -594,6 +794,15 @@ fn product_impl(p: &DMatrix<f64>, q: &DMatrix<f64>, transpose_q: bool) -> DMatri
 #[cfg(test)]
 mod faer_tests {
     use super::*;
+
+    #[test]
+    fn the_symmetric_product_is_the_full_one() {
+        let n = FAER_FROM + 5;
+        let v = DMatrix::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 11) as f64 - 5.0);
+        let vh = DMatrix::from_fn(n, n, |i, j| v[(i, j)] * (j as f64 - 3.0));
+        let full = &vh * v.transpose();
+        assert!((symmetric_product(&vh, &v) - full).amax() < 1e-9);
+    }
 
     #[test]
     fn faer_and_nalgebra_agree_above_the_threshold() {
