@@ -586,22 +586,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
         g += &powers[k - 1] * c[k - 1];
     }
     // W_r[i, j] = ∂a_ij/∂x_ir = −c a_ij u_ij,r, with u_ij = ∂‖x_i − x_j‖/∂x_i.
-    let mut dir = [0.0; 3];
-    let mut w: Vec<DMatrix<f64>> = (0..d).map(|_| DMatrix::zeros(n, n)).collect();
-    for i in 0..n {
-        for j in 0..n {
-            if i != j {
-                model.metric.distance_gradient(
-                    &x[i * d..(i + 1) * d],
-                    &x[j * d..(j + 1) * d],
-                    &mut dir[..d],
-                );
-                for (r, wr) in w.iter_mut().enumerate() {
-                    wr[(i, j)] = -model.c * a[(i, j)] * dir[r];
-                }
-            }
-        }
-    }
+    let w = model.weight_directions(x, &a, -model.c);
     let nd = n * d;
     let mut h = DMatrix::zeros(nd, nd);
     // Σ_k φ_kk g_k g_kᵀ, g_k = P((k/n) A^{k−1}).

@@ -631,10 +631,15 @@ impl Controller {
 
     /// `min_{k=2..s} (m_k(x) − m*_k)`: how far `x` is inside `F` (`+∞` for `s = 1`).
     fn feasible_margin(&self, x: &[f64]) -> f64 {
+        self.margin_by(x, |_| 1.0)
+    }
+
+    /// `min_{k=2..s} (m_k(x) − m*_k)/size(m*_k)`.
+    fn margin_by(&self, x: &[f64], size: impl Fn(f64) -> f64) -> f64 {
         let a = self.model.adjacency(x);
         let m = crate::model::spectrum::moments_of_matrix(&a, self.s);
         (2..=self.s)
-            .map(|k| m[k - 1] - self.target_moments[k - 1])
+            .map(|k| (m[k - 1] - self.target_moments[k - 1]) / size(self.target_moments[k - 1]))
             .fold(f64::INFINITY, f64::min)
     }
 
@@ -646,13 +651,7 @@ impl Controller {
     /// of `ε^{1/4} = 10⁻³` on them is `10⁻⁷` relative, so close to the wall that the first
     /// implicit step's Newton iterates crossed it and the flow stopped at t = 0.011.
     fn relative_margin(&self, x: &[f64]) -> f64 {
-        let a = self.model.adjacency(x);
-        let m = crate::model::spectrum::moments_of_matrix(&a, self.s);
-        (2..=self.s)
-            .map(|k| {
-                (m[k - 1] - self.target_moments[k - 1]) / self.target_moments[k - 1].abs().max(1.0)
-            })
-            .fold(f64::INFINITY, f64::min)
+        self.margin_by(x, |m| m.abs().max(1.0))
     }
 
     /// Whether `start` can be flowed: see [`check_start`].

@@ -25,8 +25,8 @@ use nalgebra::DMatrix;
 use crate::model::network::NetworkModel;
 use crate::model::spectrum::{EigenWorkspace, Parallelism, Spectrum};
 
-/// A pair of adjacent eigenvalues is close when its gap is less than this many times
-/// the distance its eigenvalues still have to travel.
+/// A pair of eigenvalues is close when its gap, current or target, is less than this
+/// many times the largest residual ([`EigenvalueResiduals::close_pairs`]).
 const CLOSE_RATIO: f64 = 1e4;
 
 /// Pairs `(i, j)` up to this far apart in the ordering are candidates.
@@ -38,7 +38,8 @@ const STALL_STEPS: usize = 30;
 /// How a Levenberg–Marquardt run ended.
 #[derive(Debug, Clone)]
 pub(crate) struct Outcome {
-    /// The best point found (stacked positions).
+    /// The last accepted point, the one with the smallest residual norm (stacked
+    /// positions).
     pub x: Vec<f64>,
     /// Its max eigenvalue error `max_k |λ_k − λ*_k|`.
     pub error: f64,
@@ -88,11 +89,11 @@ impl EigenvalueResiduals<'_> {
             .then_some(Point { x, r, spectrum, a })
     }
 
-    /// Pairs `(i, j)` of eigenvalues in clusters: runs of adjacent eigenvalues whose gaps
-    /// are small compared with how far they still have to travel. Their rows get the
-    /// block treatment of [`Self::blocks`]. Clusters are taken closest first until they
-    /// hold `n/2` pairs, so that the system stays underdetermined; none in one
-    /// dimension, where `n` equations already meet `n − 1` unknowns.
+    /// Pairs `(i, j)`, at most [`PAIR_REACH`] apart in the ordering, whose gap is small
+    /// compared with the largest residual ([`CLOSE_RATIO`]). Their rows get the block
+    /// treatment of [`Self::blocks`]. The closest are taken, up to `n/2` pairs, so that
+    /// the system stays underdetermined; none in one dimension, where `n` equations
+    /// already meet `n − 1` unknowns.
     fn close_pairs(&self, p: &Point) -> Vec<(usize, usize)> {
         let n = self.target.len();
         if self.model.dim == 1 {
@@ -122,8 +123,7 @@ impl EigenvalueResiduals<'_> {
         }
         candidates.sort_by(|a, b| a.0.total_cmp(&b.0));
         candidates.truncate(n / 2);
-        let pairs: Vec<(usize, usize)> = candidates.into_iter().map(|(_, i, j)| (i, j)).collect();
-        pairs
+        candidates.into_iter().map(|(_, i, j)| (i, j)).collect()
     }
 
     /// The Jacobian in blocks, one per coordinate `r`: `E_r = [N_r | O_r]` with

@@ -666,16 +666,22 @@ impl<'a> Designer<'a> {
         let (n, d) = (self.target.n, self.target.model.dim);
         let unit = uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![1.0; d]);
         let model = self.target.model;
-        let m2_at = |side: f64| -> f64 {
-            let mut sum = 0.0;
-            for i in 0..n {
-                for j in (i + 1)..n {
-                    let dist = model
+        // The pair distances of the unit start, once: only the scale changes below.
+        let mut distances = Vec::with_capacity(n * (n - 1) / 2);
+        for i in 0..n {
+            for j in (i + 1)..n {
+                distances.push(
+                    model
                         .metric
-                        .distance(&unit[i * d..(i + 1) * d], &unit[j * d..(j + 1) * d]);
-                    sum += (-2.0 * model.c * side * dist).exp();
-                }
+                        .distance(&unit[i * d..(i + 1) * d], &unit[j * d..(j + 1) * d]),
+                );
             }
+        }
+        let m2_at = |side: f64| -> f64 {
+            let sum: f64 = distances
+                .iter()
+                .map(|dist| (-2.0 * model.c * side * dist).exp())
+                .sum();
             2.0 * sum / n as f64
         };
         let want = self.spectrum.moments.get(1).copied().unwrap_or(0.0);

@@ -220,6 +220,22 @@ impl NetworkModel {
         v: &DMatrix<f64>,
         parallelism: crate::model::spectrum::Parallelism,
     ) -> Vec<DMatrix<f64>> {
+        self.weight_directions(x, a, 1.0)
+            .iter()
+            .map(|br| crate::model::spectrum::product_with(br, v, parallelism))
+            .collect()
+    }
+
+    /// `scale · a_pq ∂‖x_p − x_q‖/∂x_pr` as one `n × n` matrix per coordinate `r`: with
+    /// `scale = 1` the `B_r` of the eigenvalue Jacobian, with `scale = −c` the weight
+    /// derivatives `∂a_pq/∂x_pr` of the moment Hessian. Each is antisymmetric
+    /// (`∂‖x_q − x_p‖/∂x_q = −∂‖x_p − x_q‖/∂x_p`), so every pair is visited once.
+    pub(crate) fn weight_directions(
+        &self,
+        x: &[f64],
+        a: &DMatrix<f64>,
+        scale: f64,
+    ) -> Vec<DMatrix<f64>> {
         let d = self.dim;
         let n = a.nrows();
         let mut b: Vec<DMatrix<f64>> = (0..d).map(|_| DMatrix::zeros(n, n)).collect();
@@ -228,16 +244,14 @@ impl NetworkModel {
             for i in (j + 1)..n {
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
-                let w = a[(i, j)];
+                let w = scale * a[(i, j)];
                 for (r, br) in b.iter_mut().enumerate() {
                     br[(i, j)] = w * dir[r];
-                    br[(j, i)] = -w * dir[r];
+                    br[(j, i)] = -(w * dir[r]);
                 }
             }
         }
-        b.iter()
-            .map(|br| crate::model::spectrum::product_with(br, v, parallelism))
-            .collect()
+        b
     }
 
     /// The blocks `N_r = V ∘ (B_r V)`, `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`, for the

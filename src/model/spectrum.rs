@@ -52,16 +52,7 @@ fn rescaling(a: &DMatrix<f64>) -> Option<f64> {
 impl Spectrum {
     /// Decompose a symmetric matrix.
     pub fn of(a: &DMatrix<f64>) -> Self {
-        if let Some(p) = rescaling(a) {
-            let mut s = Self::of(&(a / p));
-            s.values *= p;
-            return s;
-        }
-        if a.nrows() >= FAER_FROM {
-            return Self::of_faer(a, true);
-        }
-        let eig = a.clone().symmetric_eigen();
-        Self::sorted(eig.eigenvalues, eig.eigenvectors)
+        EigenWorkspace::with_thread_workspace(a.nrows(), true, |ws| ws.decompose(a))
     }
 
     fn sorted(values: DVector<f64>, vectors: DMatrix<f64>) -> Self {
@@ -77,34 +68,6 @@ impl Spectrum {
             values: sorted_values,
             vectors: sorted_vectors,
         }
-    }
-
-    /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
-    /// writes the eigenvectors straight into a nalgebra matrix; its eigenvalues come
-    /// sorted ascending. Without eigenvectors (`with_vectors = false`, `vectors` then
-    /// empty) it is about twice as fast. One-off calls allocate their scratch here;
-    /// repeated ones go through an [`EigenWorkspace`], which keeps it.
-    fn of_faer(a: &DMatrix<f64>, with_vectors: bool) -> Self {
-        thread_local! {
-            // The last workspace of each kind this thread used: repeated decompositions
-            // of one size (a flow, a design start) reuse its scratch.
-            static WORKSPACES: std::cell::RefCell<[Option<EigenWorkspace>; 2]> =
-                const { std::cell::RefCell::new([None, None]) };
-        }
-        let n = a.nrows();
-        WORKSPACES.with(|cell| {
-            let mut cache = cell.borrow_mut();
-            let slot = &mut cache[usize::from(with_vectors)];
-            let par = EigenWorkspace::par_for(n, Parallelism::Auto, with_vectors);
-            if !matches!(slot, Some(ws) if ws.n == n && ws.par == par) {
-                *slot = Some(EigenWorkspace::with_vectors(
-                    n,
-                    Parallelism::Auto,
-                    with_vectors,
-                ));
-            }
-            slot.as_mut().expect("just filled").faer(a)
-        })
     }
 
     /// The first `s` spectral moments.
@@ -218,12 +181,13 @@ impl EigenWorkspace {
         } else {
             ComputeEigenvectors::No
         };
-        let mem = faer::dyn_stack::MemBuffer::new(self_adjoint_evd_scratch::<f64>(
-            n,
-            compute,
-            par,
-            evd_params(),
-        ));
+        // Below FAER_FROM nalgebra decomposes and faer's scratch is never used.
+        let need = if n >= FAER_FROM {
+            self_adjoint_evd_scratch::<f64>(n, compute, par, evd_params())
+        } else {
+            faer::dyn_stack::StackReq::EMPTY
+        };
+        let mem = faer::dyn_stack::MemBuffer::new(need);
         EigenWorkspace {
             n,
             par,
@@ -240,8 +204,30 @@ impl EigenWorkspace {
         }
     }
 
-    /// [`Spectrum::of`] with this workspace's scratch and threads. Panics on a matrix of
-    /// another size.
+    /// Runs `f` on this thread's workspace for `n × n` decompositions (with or without
+    /// eigenvectors, [`Parallelism::Auto`]), made anew only when the size or the thread
+    /// count changed: the repeated decompositions of a flow or a design start reuse its
+    /// scratch. [`Spectrum::of`] and [`eigenvalues`] go through it.
+    fn with_thread_workspace<T>(n: usize, with_vectors: bool, f: impl FnOnce(&mut Self) -> T) -> T {
+        thread_local! {
+            static WORKSPACES: std::cell::RefCell<[Option<EigenWorkspace>; 2]> =
+                const { std::cell::RefCell::new([None, None]) };
+        }
+        WORKSPACES.with(|cell| {
+            let mut cache = cell.borrow_mut();
+            let slot = &mut cache[usize::from(with_vectors)];
+            let par = Self::par_for(n, Parallelism::Auto, with_vectors);
+            if !matches!(slot, Some(ws) if ws.n == n && ws.par == par) {
+                *slot = Some(Self::with_vectors(n, Parallelism::Auto, with_vectors));
+            }
+            f(slot.as_mut().expect("just filled"))
+        })
+    }
+
+    /// The decomposition, eigenvalues ascending, with this workspace's scratch and
+    /// threads: nalgebra below 32 robots, faer from there on, on `a / 2^k` for a matrix
+    /// far from unit scale (the QR iterations underflow otherwise). Without eigenvectors `vectors` is
+    /// empty. Panics on a matrix of another size.
     pub fn decompose(&mut self, a: &DMatrix<f64>) -> Spectrum {
         assert_eq!(a.nrows(), self.n, "workspace of another size");
         if let Some(p) = rescaling(a) {
@@ -249,12 +235,24 @@ impl EigenWorkspace {
             s.values *= p;
             return s;
         }
-        if self.n < FAER_FROM {
-            return Spectrum::of(a);
+        if self.n >= FAER_FROM {
+            return self.faer(a);
         }
-        self.faer(a)
+        if self.with_vectors {
+            let eig = a.clone().symmetric_eigen();
+            return Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
+        }
+        let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        Spectrum {
+            values: DVector::from_vec(v),
+            vectors: DMatrix::zeros(0, 0),
+        }
     }
 
+    /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
+    /// writes the eigenvectors straight into a nalgebra matrix; its eigenvalues come
+    /// sorted ascending. Without eigenvectors it is about twice as fast.
     fn faer(&mut self, a: &DMatrix<f64>) -> Spectrum {
         use faer::dyn_stack::MemStack;
         use faer::linalg::evd::self_adjoint_evd;
@@ -304,15 +302,10 @@ pub(crate) fn worst(errors: impl IntoIterator<Item = f64>) -> f64 {
 /// assert_eq!(spectral_design::model::spectrum::eigenvalues(&a), vec![-2.0, 2.0]);
 /// ```
 pub fn eigenvalues(a: &DMatrix<f64>) -> Vec<f64> {
-    if let Some(p) = rescaling(a) {
-        return eigenvalues(&(a / p)).into_iter().map(|l| l * p).collect();
-    }
-    if a.nrows() >= FAER_FROM {
-        return Spectrum::of_faer(a, false).values.as_slice().to_vec();
-    }
-    let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
-    v.sort_by(f64::total_cmp);
-    v
+    EigenWorkspace::with_thread_workspace(a.nrows(), false, |ws| ws.decompose(a))
+        .values
+        .as_slice()
+        .to_vec()
 }
 
 /// The moments `m_1..m_s` of a spectrum, `m_k = (1/n) Σ λ_i^k`.
