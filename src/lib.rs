@@ -48,7 +48,7 @@ pub use design::{
     CheckReport, DesignReport, DesignSettings, Designer, TargetSpectrum, Verdict, check,
 };
 pub use model::error::{ModelError, SpectrumError, TargetError, TargetProblem};
-pub use model::network::{Formation, Metric, NetworkModel};
+pub use model::network::{Formation, Metric, NetworkMatrix, NetworkModel};
 pub use model::spectrum::{Parallelism, Spectrum};
 pub use model::target::{Constraints, Target, Workspace};
 pub use pipeline::{PipelineReport, PipelineSettings};

@@ -1,10 +1,13 @@
 //! Spectral costs and their analytic gradients with respect to robot positions.
 //!
-//! Every cost here is a function `F(λ)` of the sorted adjacency eigenvalues. That one fact
-//! gives one gradient routine for all of them ([`evaluate`]):
+//! Every cost here is a function `F(λ)` of the sorted eigenvalues of the network's
+//! spectral matrix `M`: the adjacency matrix `A` (the paper's) or the Laplacian `L = D − A`
+//! ([`crate::NetworkMatrix`]). That one fact gives one gradient routine for all of them
+//! ([`evaluate`]):
 //!
-//! 1. `∂F/∂A = V diag(∂F/∂λ_i) Vᵀ` (for simple eigenvalues `∂λ_i/∂A = v_i v_iᵀ`);
-//! 2. the chain rule through `a_ij(x)` ([`NetworkModel::pull_back`]).
+//! 1. `∂F/∂M = V diag(∂F/∂λ_i) Vᵀ` (for simple eigenvalues `∂λ_i/∂M = v_i v_iᵀ`);
+//! 2. the chain rule through `a_ij(x)` ([`NetworkModel::pull_back`]): `∂F/∂a_ij` is
+//!    `2G_ij` for `A` and `G_ii + G_jj − 2G_ij` for `L`, with `G = ∂F/∂M`.
 //!
 //! For the paper's moment cost this is exactly its Lemma 3,
 //! `∂f/∂a_ij = (1/n) Σ_k (m_k − m*_k)[A^{k−1}]_ij`, because
@@ -15,10 +18,11 @@
 use crate::model::error::SettingError;
 use nalgebra::DMatrix;
 
-use crate::model::network::NetworkModel;
+use crate::model::network::{NetworkMatrix, NetworkModel};
 use crate::model::spectrum::Spectrum;
 
-/// A cost that depends on a formation only through its sorted adjacency eigenvalues.
+/// A cost that depends on a formation only through the sorted eigenvalues of its spectral
+/// matrix (adjacency or Laplacian).
 ///
 /// Implementors give the value and the derivative with respect to each eigenvalue;
 /// [`evaluate`] turns that into the gradient with respect to positions.
@@ -109,7 +113,19 @@ fn add_moment_derivative(eigenvalues: &[f64], c: &[f64], sigma: f64, derivative:
 /// assert_eq!(moment_scale(1000, 1000), 999.0);
 /// ```
 pub fn moment_scale(n: usize, s: usize) -> f64 {
-    let bound = (n.max(2) - 1) as f64;
+    moment_scale_for(NetworkMatrix::Adjacency, n, s)
+}
+
+/// [`moment_scale`] for the moments of either spectral matrix: the bound is
+/// [`NetworkMatrix::spectral_bound`] (`n − 1` for `A`, `n` for `L`).
+///
+/// ```
+/// use spectral_design::control::costs::moment_scale_for;
+/// use spectral_design::NetworkMatrix;
+/// assert_eq!(moment_scale_for(NetworkMatrix::Laplacian, 1000, 1000), 1000.0);
+/// ```
+pub fn moment_scale_for(matrix: NetworkMatrix, n: usize, s: usize) -> f64 {
+    let bound = matrix.spectral_bound(n);
     if s as f64 * bound.log10() <= 100.0 {
         1.0
     } else {
@@ -168,6 +184,18 @@ impl MomentCost {
             weights,
             sigma: 1.0,
         }
+    }
+
+    /// [`MomentCost::relative`] for the moments of `matrix`: for the Laplacian the trace
+    /// `m_1 = (2/n) Σ_{i<j} a_ij` varies with the formation, so it is matched too, with
+    /// `w_1 = 1/(4 m*_1²)`.
+    pub fn relative_for(matrix: NetworkMatrix, target: Vec<f64>) -> MomentCost {
+        let m1 = target.first().copied().unwrap_or(0.0);
+        let mut cost = MomentCost::relative(target);
+        if matrix == NetworkMatrix::Laplacian && m1 != 0.0 {
+            cost.weights[0] = 1.0 / (4.0 * m1 * m1);
+        }
+        cost
     }
 
     /// Replace the weights; one finite, non-negative weight per target moment.
@@ -512,7 +540,7 @@ pub const POWERS_UP_TO: usize = 8;
 /// assert!(e.gradient[0] < 0.0 && e.gradient[1] > 0.0);
 /// ```
 pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Evaluation {
-    let a = model.adjacency(x);
+    let a = model.spectral_matrix(x);
     let (value, g) = match cost.moment_order() {
         Some(s) if s <= POWERS_UP_TO => by_powers(&a, s, cost),
         _ => by_eigendecomposition(&a, cost),
@@ -525,8 +553,9 @@ pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Eva
 
 /// The Hessian `∇²_x F` of a moment cost at stacked positions `x`, in closed form, or
 /// `None` when the cost has no moment form with a known second derivative (the
-/// eigenvalue cost), its order exceeds [`POWERS_UP_TO`], or `x` is outside its domain
-/// (the barrier's `F`). The implicit integrator uses it as its Newton matrix; its
+/// eigenvalue cost), its order exceeds [`POWERS_UP_TO`], the model's matrix is the
+/// Laplacian (the closed form below is the adjacency matrix's), or `x` is outside its
+/// domain (the barrier's `F`). The implicit integrator uses it as its Newton matrix; its
 /// derivation is in docs/controller.md. With `G = ∂F/∂A = Σ_k φ_k (k/n) A^{k−1}` and
 /// `g_k = ∇_x m_k`,
 ///
@@ -559,11 +588,13 @@ pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Eva
 #[allow(clippy::needless_range_loop)]
 pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Option<DMatrix<f64>> {
     let s = cost.moment_order()?;
-    if s > POWERS_UP_TO {
+    // The rank-two structure of a robot's move below is the adjacency matrix's; a move
+    // changes the Laplacian's diagonal too. Laplacian flows get finite differences.
+    if s > POWERS_UP_TO || model.matrix != crate::model::network::NetworkMatrix::Adjacency {
         return None;
     }
     let d = model.dim;
-    let a = model.adjacency(x);
+    let a = model.spectral_matrix(x);
     let n = a.nrows();
     let nf = n as f64;
     // powers[r] = A^r, r = 0..s−1.
@@ -652,8 +683,10 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     h.iter().all(|v| v.is_finite()).then_some(h)
 }
 
-/// Adds `Σ_{i<j} 2G_ij ∇²a_ij` to `h`: the part of `∇²F` that comes from the curvature of
-/// the weights `a_ij(x)` themselves, for any cost with `G = ∂F/∂A`.
+/// Adds `Σ_{i<j} (∂F/∂a_ij) ∇²a_ij` to `h` (`∂F/∂a_ij = 2G_ij` for `A`,
+/// [`NetworkModel::pair_derivative`]): the part of `∇²F` that comes from the curvature of
+/// the weights `a_ij(x)` themselves, for any cost with `G = ∂F/∂M`; `a` is the spectral
+/// matrix.
 fn add_weight_curvature(
     model: &NetworkModel,
     x: &[f64],
@@ -670,8 +703,8 @@ fn add_weight_curvature(
         for j in (i + 1)..n {
             let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
             model.metric.distance_gradient(xi, xj, &mut dir[..d]);
-            let aij = a[(i, j)];
-            let weight = g[(i, j)] + g[(j, i)];
+            let aij = model.weight_in(a, i, j);
+            let weight = model.pair_derivative(g, i, j);
             let dist = model.metric.distance(xi, xj);
             for p in 0..d {
                 for q in 0..d {
@@ -717,7 +750,7 @@ pub fn gauss_newton_hessian(
     x: &[f64],
     cost: &dyn SpectralCost,
 ) -> Option<DMatrix<f64>> {
-    let a = model.adjacency(x);
+    let a = model.spectral_matrix(x);
     let n = a.nrows();
     let d = model.dim;
     let spectrum = Spectrum::of(&a);
@@ -750,7 +783,7 @@ pub fn gauss_newton_hessian(
     h.iter().all(|v| v.is_finite()).then_some(h)
 }
 
-/// `(F, ∂F/∂A)` through one symmetric eigendecomposition.
+/// `(F, ∂F/∂M)` through one symmetric eigendecomposition of the spectral matrix `M`.
 #[doc(hidden)] // Public for the route-agreement property test only.
 pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
     let spectrum = Spectrum::of(a);
@@ -759,7 +792,8 @@ pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64,
     (value, weighted_outer(&spectrum.vectors, &h))
 }
 
-/// `(F, ∂F/∂A)` for a moment cost through the powers `A^0..A^{s−1}`.
+/// `(F, ∂F/∂M)` for a moment cost through the powers `M^0..M^{s−1}` of the spectral
+/// matrix `M` (`A` or `L`).
 #[doc(hidden)] // Public for the route-agreement property test only.
 pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
     let n = a.nrows();
@@ -773,7 +807,8 @@ pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, D
     let mut m = vec![0.0; s];
     for (k, mk) in m.iter_mut().enumerate() {
         *mk = match k {
-            0 => 0.0,
+            // tr(A) = 0; tr(L) = Σ degrees.
+            0 => a.trace() / nf,
             _ => powers[k - 1].dot(a) / nf,
         };
     }

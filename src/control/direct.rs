@@ -428,7 +428,7 @@ pub fn drive(
     let mut settings = Integration::new(horizon, 1e-8, 1e-12 * scale);
     settings.integrator = integrator;
     let motion = integrate(&field, safety, model, workspace, 0.0, x0, settings, &|_| {});
-    let target_eigenvalues = crate::model::spectrum::eigenvalues(&model.adjacency(designed));
+    let target_eigenvalues = crate::model::spectrum::eigenvalues(&model.spectral_matrix(designed));
     let report = DirectReport {
         gain: 1.0,
         final_formation: motion

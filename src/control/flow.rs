@@ -13,7 +13,7 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::control::costs::{
-    Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale,
+    Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale_for,
 };
 use crate::control::motion::{
     DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport, Velocity,
@@ -512,7 +512,7 @@ impl Controller {
             });
         }
         let target_moments: Vec<f64> = spectrum.moments[..s].to_vec();
-        let sigma = moment_scale(n, s);
+        let sigma = moment_scale_for(target.model.matrix, n, s);
         let (cost, unbarred, barrier): (
             Box<dyn SpectralCost>,
             Box<dyn SpectralCost>,
@@ -531,7 +531,9 @@ impl Controller {
             }
             kind => {
                 let base = match kind {
-                    CostKind::Weighted => MomentCost::relative(target_moments.clone()),
+                    CostKind::Weighted => {
+                        MomentCost::relative_for(target.model.matrix, target_moments.clone())
+                    }
                     _ => MomentCost::paper(target_moments.clone()),
                 }
                 .with_scale(sigma)
@@ -636,7 +638,7 @@ impl Controller {
 
     /// `min_{k=2..s} (m_k(x) − m*_k)/size(m*_k)`.
     fn margin_by(&self, x: &[f64], size: impl Fn(f64) -> f64) -> f64 {
-        let a = self.model.adjacency(x);
+        let a = self.model.spectral_matrix(x);
         let m = crate::model::spectrum::moments_of_matrix(&a, self.s);
         (2..=self.s)
             .map(|k| (m[k - 1] - self.target_moments[k - 1]) / size(self.target_moments[k - 1]))
@@ -716,7 +718,7 @@ impl Controller {
             cost: self.settings.cost,
             moments_matched: self.s,
             barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
-            moment_scale: moment_scale(self.n, self.s),
+            moment_scale: moment_scale_for(self.model.matrix, self.n, self.s),
             start: start_report,
             final_formation: x_final
                 .chunks(self.model.dim)

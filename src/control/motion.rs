@@ -1443,7 +1443,7 @@ impl SpectralOutcome {
         target_eigenvalues: Option<&[f64]>,
         target_moments: &[f64],
     ) -> SpectralOutcome {
-        let l = crate::model::spectrum::eigenvalues(&model.adjacency(x));
+        let l = crate::model::spectrum::eigenvalues(&model.spectral_matrix(x));
         let m = crate::model::spectrum::moments(&l, l.len());
         SpectralOutcome {
             max_eigenvalue_error: target_eigenvalues.map(|t| {

@@ -53,7 +53,7 @@ pub(crate) struct EigenvalueResiduals<'a> {
     pub target: &'a [f64],
 }
 
-/// One evaluated point: residuals, eigenvectors, adjacency matrix.
+/// One evaluated point: residuals, eigenvectors, spectral matrix (`A` or `L`).
 struct Point {
     x: Vec<f64>,
     r: Vec<f64>,
@@ -76,7 +76,7 @@ impl EigenvalueResiduals<'_> {
         if !x.iter().all(|v| v.is_finite()) {
             return None;
         }
-        let a = self.model.adjacency(&x);
+        let a = self.model.spectral_matrix(&x);
         let spectrum = ws.decompose(&a);
         let r: Vec<f64> = spectrum
             .values
@@ -126,32 +126,21 @@ impl EigenvalueResiduals<'_> {
         candidates.into_iter().map(|(_, i, j)| (i, j)).collect()
     }
 
-    /// The Jacobian in blocks, one per coordinate `r`: `E_r = [N_r | O_r]` with
-    /// `N_r = V ∘ (B_r V)` (the eigenvalue rows) and, for each close pair `(i, j)`, the
-    /// column `O_r[:, (i, j)] = ½ (v_i ∘ B_r v_j + v_j ∘ B_r v_i)`, the row of the
-    /// off-diagonal entry `v_iᵀ A v_j` (zero at the current point), so that
-    /// `J = −2c [E_1ᵀ … E_dᵀ]` still.
+    /// The Jacobian in blocks, one per coordinate `r`: `E_r = [N_r | O_r]` with `N_r` the
+    /// eigenvalue rows and, for each close pair `(i, j)`, the column of the off-diagonal
+    /// entry `v_iᵀ M v_j` (zero at the current point), so that `J = −2c [E_1ᵀ … E_dᵀ]`
+    /// still ([`NetworkModel::bilinear_jacobian`]; for `A`,
+    /// `O_r[:, (i, j)] = ½ (v_i ∘ B_r v_j + v_j ∘ B_r v_i)`).
     fn blocks(
         &self,
         p: &Point,
         pairs: &[(usize, usize)],
         parallelism: Parallelism,
     ) -> Vec<Mat<f64>> {
-        let n = p.a.nrows();
-        let v = &p.spectrum.vectors;
         self.model
-            .eigenvector_products(&p.x, &p.a, v, parallelism)
+            .bilinear_jacobian(&p.x, &p.a, &p.spectrum.vectors, pairs, parallelism)
             .into_iter()
-            .map(|bv| {
-                Mat::from_fn(n, n + pairs.len(), |q, col| {
-                    if col < n {
-                        v[(q, col)] * bv[(q, col)]
-                    } else {
-                        let (i, j) = pairs[col - n];
-                        0.5 * (v[(q, i)] * bv[(q, j)] + v[(q, j)] * bv[(q, i)])
-                    }
-                })
-            })
+            .map(|e| Mat::from_fn(e.nrows(), e.ncols(), |q, col| e[(q, col)]))
             .collect()
     }
 

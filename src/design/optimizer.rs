@@ -25,7 +25,7 @@ use crate::control::costs::{EigenvalueCost, MomentCost, SpectralCost, evaluate};
 use crate::design::levenberg;
 use crate::design::realizability::{TargetSpectrum, packing_condition};
 use crate::model::error::{SettingError, SpectrumError};
-use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
+use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel, uniform_in_box};
 use crate::model::spectrum::Parallelism;
 use crate::model::target::{Constraints, Target};
 use crate::model::{qp, spectrum};
@@ -427,7 +427,7 @@ impl<'a> Designer<'a> {
             .unwrap_or(target.moments_available())
             .min(spectrum.moments.len());
         let moments = spectrum.moments[..s].to_vec();
-        let sigma = crate::control::costs::moment_scale(target.n, s);
+        let sigma = crate::control::costs::moment_scale_for(target.model.matrix, target.n, s);
         let cost: Box<dyn SpectralCost> = match kind {
             SearchCost::Eigen => Box::new(EigenvalueCost::new(
                 spectrum
@@ -436,7 +436,9 @@ impl<'a> Designer<'a> {
                     .to_vec(),
             )),
             SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
-            SearchCost::Weighted => Box::new(MomentCost::relative(moments).with_scale(sigma)?),
+            SearchCost::Weighted => Box::new(
+                MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?,
+            ),
         };
         // The spectrum depends on positions only through c·x, so a target can be searched
         // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and
@@ -488,7 +490,7 @@ impl<'a> Designer<'a> {
     /// [`Designer::error`] of positions in search units.
     fn search_error(&self, x: &[f64]) -> f64 {
         self.spectrum
-            .error(&spectrum::eigenvalues(&self.target.model.adjacency(x)))
+            .error(&spectrum::eigenvalues(&self.target.model.spectral_matrix(x)))
     }
 
     /// Search units back to the target's.
@@ -500,11 +502,18 @@ impl<'a> Designer<'a> {
     }
 
     /// The side of the box random starts are drawn from: the typical distance at which
-    /// the weight matches the target's root-mean-square weight `√(m_2/(n−1))`, times 1.5.
+    /// the weight matches the target's root-mean-square weight `√(m_2/(n−1))` (for the
+    /// Laplacian its mean weight `m_1/(n−1)`, as `m_1 = (2/n) Σ_{i<j} a_ij`), times 1.5.
     fn start_side(&self) -> f64 {
         let n = self.target.n;
-        let m2 = self.spectrum.moments.get(1).copied().unwrap_or(0.5);
-        let rms = (m2 / (n - 1) as f64).sqrt().clamp(1e-6, 0.99);
+        let moments = &self.spectrum.moments;
+        let typical = match self.target.model.matrix {
+            NetworkMatrix::Adjacency => {
+                (moments.get(1).copied().unwrap_or(0.5) / (n - 1) as f64).sqrt()
+            }
+            NetworkMatrix::Laplacian => moments.first().copied().unwrap_or(0.5) / (n - 1) as f64,
+        };
+        let rms = typical.clamp(1e-6, 0.99);
         1.5 * (-rms.ln()).max(0.1) / self.target.model.c
     }
 
@@ -677,15 +686,21 @@ impl<'a> Designer<'a> {
                 );
             }
         }
+        // The matched moment is (2/n) Σ_{i<j} a_ij^p: m_2 of A (p = 2), or the trace
+        // m_1 of L (p = 1), which carries the same information about the weights.
+        let (power, order) = match model.matrix {
+            NetworkMatrix::Adjacency => (2.0, 2),
+            NetworkMatrix::Laplacian => (1.0, 1),
+        };
         let m2_at = |side: f64| -> f64 {
             let sum: f64 = distances
                 .iter()
-                .map(|dist| (-2.0 * model.c * side * dist).exp())
+                .map(|dist| (-power * model.c * side * dist).exp())
                 .sum();
             2.0 * sum / n as f64
         };
-        let want = self.spectrum.moments.get(1).copied().unwrap_or(0.0);
-        // m_2 falls from n − 1 (side 0) to 0 (side ∞); bisect log(side).
+        let want = self.spectrum.moments.get(order - 1).copied().unwrap_or(0.0);
+        // The moment falls from n − 1 (side 0) to 0 (side ∞); bisect log(side).
         let (mut lo, mut hi) = (-12.0f64, 12.0f64);
         for _ in 0..48 {
             let mid = 0.5 * (lo + hi);
@@ -743,7 +758,7 @@ impl<'a> Designer<'a> {
         let model = self.target.model;
         let n = self.target.n;
         let residuals = |x: &[f64]| -> (Vec<f64>, crate::Spectrum, nalgebra::DMatrix<f64>) {
-            let a = model.adjacency(x);
+            let a = model.spectral_matrix(x);
             let s = crate::Spectrum::of(&a);
             let r = s.values.iter().zip(target).map(|(l, t)| l - t).collect();
             (r, s, a)
@@ -842,7 +857,7 @@ impl<'a> Designer<'a> {
         let best = &runs[order[0]];
         let model = self.target.model;
         let d = model.dim;
-        let eigenvalues = spectrum::eigenvalues(&model.adjacency(&best.x));
+        let eigenvalues = spectrum::eigenvalues(&model.spectral_matrix(&best.x));
         let formation = Formation::new(d, self.physical(&best.x)).expect("kept starts are finite");
         let successes = runs.iter().filter(|r| r.success).count();
         let mut verdict = check.verdict;

@@ -79,7 +79,7 @@ impl TargetSpectrum {
         let n = target.n;
         match &target.spec {
             Spec::Formation(f) => {
-                let l = spectrum::eigenvalues(&target.model.adjacency(f.coords()));
+                let l = spectrum::eigenvalues(&target.model.spectral_matrix(f.coords()));
                 Self::from_eigenvalues(l, Precision::EXACT, None)
             }
             Spec::Eigenvalues(l) => Self::from_eigenvalues(l.clone(), target.precision, None),
@@ -878,7 +878,7 @@ impl TargetSpectrum {
 /// assert!(err < 1e-12 && violation == 0.0);
 /// ```
 pub fn certify(target: &Target, ts: &TargetSpectrum, f: &Formation) -> (f64, f64) {
-    let got = spectrum::eigenvalues(&target.model.adjacency(f.coords()));
+    let got = spectrum::eigenvalues(&target.model.spectral_matrix(f.coords()));
     (
         ts.error(&got),
         target.constraints.violation(f, target.model.metric),

@@ -89,7 +89,57 @@ impl Metric {
     }
 }
 
-/// The communication model: dimension `d`, decay constant `c` and metric.
+/// Which matrix of the network the spectrum is taken of.
+///
+/// The paper works with the adjacency matrix `A`; its conclusion names the Laplacian
+/// `L = D − A` (`D = diag(Σ_j a_ij)`) as future work. `L` governs consensus directly: its
+/// second-smallest eigenvalue, the algebraic connectivity, sets how fast consensus runs.
+/// Adjacency eigenvalues are sorted ascending like Laplacian ones, so the Laplacian's
+/// `μ_1 = 0` comes first.
+///
+/// ```
+/// use spectral_design::{Metric, NetworkMatrix, NetworkModel};
+/// let m = NetworkModel::new(1, 1.0, Metric::L2).unwrap().with_matrix(NetworkMatrix::Laplacian);
+/// let l = m.spectral_matrix(&[0.0, 1.0]);
+/// let w = (-1.0f64).exp();
+/// assert!((l[(0, 0)] - w).abs() < 1e-15 && (l[(0, 1)] + w).abs() < 1e-15);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NetworkMatrix {
+    /// The weighted adjacency matrix `A`, zero diagonal (the paper's).
+    #[default]
+    Adjacency,
+    /// The weighted Laplacian `L = D − A`, rows summing to zero.
+    Laplacian,
+}
+
+impl NetworkMatrix {
+    /// The name used in target files, `"adjacency"` or `"laplacian"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            NetworkMatrix::Adjacency => "adjacency",
+            NetworkMatrix::Laplacian => "laplacian",
+        }
+    }
+
+    /// Whether this is the adjacency matrix (the default, left out of written files).
+    pub fn is_adjacency(&self) -> bool {
+        *self == NetworkMatrix::Adjacency
+    }
+
+    /// A bound on every eigenvalue's modulus for `n` robots, from `0 < a_ij < 1`:
+    /// `n − 1` for `A` (the complete graph's `λ_max`), `n` for `L` (`L ⪯ nI − 11ᵀ`).
+    pub fn spectral_bound(self, n: usize) -> f64 {
+        match self {
+            NetworkMatrix::Adjacency => (n.max(2) - 1) as f64,
+            NetworkMatrix::Laplacian => n.max(2) as f64,
+        }
+    }
+}
+
+/// The communication model: dimension `d`, decay constant `c`, metric, and the matrix
+/// whose spectrum is controlled.
 ///
 /// ```
 /// use spectral_design::{Metric, NetworkModel};
@@ -106,6 +156,10 @@ pub struct NetworkModel {
     pub c: f64,
     /// The distance in the edge weights.
     pub metric: Metric,
+    /// The matrix whose spectrum is controlled: adjacency (the paper's, the default) or
+    /// Laplacian.
+    #[serde(default, skip_serializing_if = "NetworkMatrix::is_adjacency")]
+    pub matrix: NetworkMatrix,
 }
 
 impl NetworkModel {
@@ -122,7 +176,18 @@ impl NetworkModel {
         if !Self::C_RANGE.contains(&c) {
             return Err(ModelError::DecayConstant(c));
         }
-        Ok(NetworkModel { dim, c, metric })
+        Ok(NetworkModel {
+            dim,
+            c,
+            metric,
+            matrix: NetworkMatrix::Adjacency,
+        })
+    }
+
+    /// The same model with the spectrum taken of `matrix`.
+    pub fn with_matrix(mut self, matrix: NetworkMatrix) -> Self {
+        self.matrix = matrix;
+        self
     }
 
     /// The edge weight between two robots, `exp(-c‖x_i − x_j‖)`.
@@ -160,15 +225,56 @@ impl NetworkModel {
         a
     }
 
-    /// The chain rule from the adjacency matrix back to positions.
+    /// The matrix whose spectrum is controlled ([`NetworkModel::matrix`]): the adjacency
+    /// matrix, or the Laplacian `L = D − A`.
     ///
-    /// Given `G = ∂F/∂A`, the gradient of a cost `F` with respect to the matrix `A` taken
-    /// as `n²` independent entries (so `G` is symmetric whenever `F` depends on `A` only
-    /// through a symmetric function such as a trace or an eigenvalue), returns `∇_x F`.
+    /// Every routine below that takes a matrix `m` expects this one: it reads the weights
+    /// off it (`a_ij = m_ij`, or `−m_ij` for the Laplacian).
+    pub fn spectral_matrix(&self, x: &[f64]) -> DMatrix<f64> {
+        let mut m = self.adjacency(x);
+        if self.matrix == NetworkMatrix::Laplacian {
+            let n = m.nrows();
+            for i in 0..n {
+                let degree: f64 = m.row(i).sum();
+                m.row_mut(i).neg_mut();
+                m[(i, i)] = degree;
+            }
+        }
+        m
+    }
+
+    /// The weight `a_ij` (`i ≠ j`) of the pair `(i, j)`, read off the spectral matrix `m`.
+    #[inline]
+    pub(crate) fn weight_in(&self, m: &DMatrix<f64>, i: usize, j: usize) -> f64 {
+        match self.matrix {
+            NetworkMatrix::Adjacency => m[(i, j)],
+            NetworkMatrix::Laplacian => -m[(i, j)],
+        }
+    }
+
+    /// `∂F/∂a_ij` for the pair `(i, j)`, one variable shared by both orders, from
+    /// `G = ∂F/∂M` with the `n²` entries of the spectral matrix `M` taken as independent:
+    /// `G_ij + G_ji` for `A` (the weight sits at `(i, j)` and `(j, i)`), and
+    /// `G_ii + G_jj − G_ij − G_ji` for `L`, where `a_ij` also enters both degrees.
+    #[inline]
+    pub(crate) fn pair_derivative(&self, g: &DMatrix<f64>, i: usize, j: usize) -> f64 {
+        match self.matrix {
+            NetworkMatrix::Adjacency => g[(i, j)] + g[(j, i)],
+            NetworkMatrix::Laplacian => g[(i, i)] + g[(j, j)] - g[(i, j)] - g[(j, i)],
+        }
+    }
+
+    /// The chain rule from the spectral matrix back to positions.
+    ///
+    /// Given `G = ∂F/∂M`, the gradient of a cost `F` with respect to the spectral matrix
+    /// `M` (`A` or `L`, [`NetworkModel::spectral_matrix`]) taken as `n²` independent
+    /// entries (so `G` is symmetric whenever `F` depends on `M` only through a symmetric
+    /// function such as a trace or an eigenvalue), returns `∇_x F`.
     ///
     /// Because `a_ij = a_ji` both depend on `x_i`, the `(i, j)` and `(j, i)` entries each
     /// contribute, which is where the paper's factor 2 in Lemma 2 goes:
-    /// `∂F/∂x_i = Σ_j 2 G_ij · (−c a_ij) · ∂‖x_i − x_j‖/∂x_i`.
+    /// `∂F/∂x_i = Σ_j 2 G_ij · (−c a_ij) · ∂‖x_i − x_j‖/∂x_i`. For the Laplacian the
+    /// pair's factor is `G_ii + G_jj − 2G_ij` instead ([`NetworkModel::pair_derivative`]).
     ///
     /// At non-differentiable points the zero subgradient is used (`sgn 0 = 0` for ℓ1, the
     /// zero direction for coincident robots under ℓ2), so the result is never NaN.
@@ -184,16 +290,16 @@ impl NetworkModel {
     /// let e = (-1.0f64).exp();
     /// assert!((grad[0] - 2.0 * e).abs() < 1e-15 && (grad[1] + 2.0 * e).abs() < 1e-15);
     /// ```
-    pub fn pull_back(&self, x: &[f64], a: &DMatrix<f64>, g: &DMatrix<f64>) -> Vec<f64> {
+    pub fn pull_back(&self, x: &[f64], m: &DMatrix<f64>, g: &DMatrix<f64>) -> Vec<f64> {
         let d = self.dim;
-        let n = a.nrows();
+        let n = m.nrows();
         let mut grad = vec![0.0; n * d];
         let mut dir = [0.0; 3];
         for i in 0..n {
             for j in (i + 1)..n {
                 // The pair term is shared by i and j with opposite signs, so it is
                 // computed once per unordered pair.
-                let s = -self.c * a[(i, j)] * (g[(i, j)] + g[(j, i)]);
+                let s = -self.c * self.weight_in(m, i, j) * self.pair_derivative(g, i, j);
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
                 for r in 0..d {
@@ -207,44 +313,87 @@ impl NetworkModel {
 }
 
 impl NetworkModel {
-    /// The eigenvalue Jacobian in blocks, one per coordinate `r`:
-    /// `N_r = V ∘ (B_r V)` with `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`, so that
-    /// `∂λ_k/∂x_pr = −2c N_r[p, k]` for the eigenvector columns `V` of `A(x)`
-    /// (from `∂λ_k/∂A = v_k v_kᵀ` and the chain rule). Also returned: the products
-    /// `B_r V`, which give the rows of off-diagonal entries `v_iᵀ A v_j`. `d` matrix
-    /// products, `O(d n³)`. Each `B_r` is antisymmetric (`D_qp = −D_pq`).
-    pub(crate) fn eigenvector_products(
+    /// The Jacobian of bilinear forms of the spectral matrix `M`, in blocks, one per
+    /// coordinate `r`: column `t` of block `E_r` holds `∂(u_tᵀ M w_t)/∂x_pr = −2c E_r[p, t]`,
+    /// for the eigenvector columns `V` of `M(x)`, with `(u_t, w_t) = (v_t, v_t)` for the
+    /// first `n` columns (so that `∂λ_k/∂x_pr = −2c E_r[p, k]`, from `∂λ_k/∂M = v_k v_kᵀ`)
+    /// and `(v_i, v_j)` for each entry `(i, j)` of `pairs` after them (the rows of the
+    /// off-diagonal entries `v_iᵀ M v_j`).
+    ///
+    /// With `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr` (antisymmetric, as `D_qp = −D_pq`) and
+    /// `∂a_pq/∂x_pr = −c B_r[p, q]`:
+    /// - for `A`, `∂(uᵀAw)/∂x_pr = −c [u_p (B_r w)_p + w_p (B_r u)_p]`, so
+    ///   `E_r[:, t] = ½ (u ∘ B_r w + w ∘ B_r u)` and the eigenvalue columns are
+    ///   `V ∘ (B_r V)`;
+    /// - for `L = Σ_{p<q} a_pq (e_p − e_q)(e_p − e_q)ᵀ`,
+    ///   `∂(uᵀLw)/∂x_pr = −c Σ_q B_r[p, q] (u_p − u_q)(w_p − w_q)`, so
+    ///   `E_r[:, t] = ½ [u ∘ w ∘ (B_r 1) + B_r (u ∘ w)] − ½ (u ∘ B_r w + w ∘ B_r u)`.
+    ///
+    /// `d` products `B_r V` (and for `L` `d` more, `B_r [V ∘ V | v_i ∘ v_j …]`), `O(d n³)`.
+    pub(crate) fn bilinear_jacobian(
         &self,
         x: &[f64],
-        a: &DMatrix<f64>,
+        m: &DMatrix<f64>,
         v: &DMatrix<f64>,
+        pairs: &[(usize, usize)],
         parallelism: crate::model::spectrum::Parallelism,
     ) -> Vec<DMatrix<f64>> {
-        self.weight_directions(x, a, 1.0)
+        let n = m.nrows();
+        let columns = n + pairs.len();
+        let pair_of = |t: usize| if t < n { (t, t) } else { pairs[t - n] };
+        let product_with = crate::model::spectrum::product_with;
+        self.weight_directions(x, m, 1.0)
             .iter()
-            .map(|br| crate::model::spectrum::product_with(br, v, parallelism))
+            .map(|br| {
+                let bv = product_with(br, v, parallelism);
+                let adjacency_part = |p: usize, t: usize| {
+                    let (i, j) = pair_of(t);
+                    if i == j {
+                        v[(p, i)] * bv[(p, i)]
+                    } else {
+                        0.5 * (v[(p, i)] * bv[(p, j)] + v[(p, j)] * bv[(p, i)])
+                    }
+                };
+                match self.matrix {
+                    NetworkMatrix::Adjacency => DMatrix::from_fn(n, columns, adjacency_part),
+                    NetworkMatrix::Laplacian => {
+                        let products =
+                            DMatrix::from_fn(n, columns, |p, t| {
+                                let (i, j) = pair_of(t);
+                                v[(p, i)] * v[(p, j)]
+                            });
+                        let spread = product_with(br, &products, parallelism);
+                        let degree: Vec<f64> = (0..n).map(|p| br.row(p).sum()).collect();
+                        DMatrix::from_fn(n, columns, |p, t| {
+                            0.5 * (products[(p, t)] * degree[p] + spread[(p, t)])
+                                - adjacency_part(p, t)
+                        })
+                    }
+                }
+            })
             .collect()
     }
 
-    /// `scale · a_pq ∂‖x_p − x_q‖/∂x_pr` as one `n × n` matrix per coordinate `r`: with
-    /// `scale = 1` the `B_r` of the eigenvalue Jacobian, with `scale = −c` the weight
-    /// derivatives `∂a_pq/∂x_pr` of the moment Hessian. Each is antisymmetric
+    /// `scale · a_pq ∂‖x_p − x_q‖/∂x_pr` as one `n × n` matrix per coordinate `r`, the
+    /// weights read off the spectral matrix `m`: with `scale = 1` the `B_r` of
+    /// [`NetworkModel::bilinear_jacobian`], with `scale = −c` the weight derivatives
+    /// `∂a_pq/∂x_pr` of the moment Hessian. Each is antisymmetric
     /// (`∂‖x_q − x_p‖/∂x_q = −∂‖x_p − x_q‖/∂x_p`), so every pair is visited once.
     pub(crate) fn weight_directions(
         &self,
         x: &[f64],
-        a: &DMatrix<f64>,
+        m: &DMatrix<f64>,
         scale: f64,
     ) -> Vec<DMatrix<f64>> {
         let d = self.dim;
-        let n = a.nrows();
+        let n = m.nrows();
         let mut b: Vec<DMatrix<f64>> = (0..d).map(|_| DMatrix::zeros(n, n)).collect();
         let mut dir = [0.0; 3];
         for j in 0..n {
             for i in (j + 1)..n {
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
-                let w = scale * a[(i, j)];
+                let w = scale * self.weight_in(m, i, j);
                 for (r, br) in b.iter_mut().enumerate() {
                     br[(i, j)] = w * dir[r];
                     br[(j, i)] = -(w * dir[r]);
@@ -254,19 +403,17 @@ impl NetworkModel {
         b
     }
 
-    /// The blocks `N_r = V ∘ (B_r V)`, `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`, for the
-    /// eigenvector columns `V` of `A(x)`:
-    /// `∂λ_k/∂x_pr = −2c N_r[p, k]`.
+    /// The eigenvalue Jacobian in blocks `N_r`, one per coordinate `r`, for the eigenvector
+    /// columns `V` of the spectral matrix `m = M(x)`: `∂λ_k/∂x_pr = −2c N_r[p, k]`
+    /// ([`NetworkModel::bilinear_jacobian`] without pairs; for `A`, `N_r = V ∘ (B_r V)`
+    /// with `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`).
     pub fn eigenvalue_jacobian(
         &self,
         x: &[f64],
-        a: &DMatrix<f64>,
+        m: &DMatrix<f64>,
         v: &DMatrix<f64>,
     ) -> Vec<DMatrix<f64>> {
-        self.eigenvector_products(x, a, v, crate::model::spectrum::Parallelism::Auto)
-            .into_iter()
-            .map(|bv| bv.component_mul(v))
-            .collect()
+        self.bilinear_jacobian(x, m, v, &[], crate::model::spectrum::Parallelism::Auto)
     }
 }
 

@@ -6,7 +6,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::model::error::{ModelError, TargetError, TargetProblem};
-use crate::model::network::{Formation, Metric, NetworkModel};
+use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel};
 
 /// An axis-aligned box the robots must stay in.
 ///
@@ -352,6 +352,8 @@ struct TargetFile {
     dim: usize,
     c: f64,
     metric: Metric,
+    #[serde(default, skip_serializing_if = "NetworkMatrix::is_adjacency")]
+    matrix: NetworkMatrix,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     n: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -417,7 +419,7 @@ impl Target {
     }
 
     fn validate(file: TargetFile) -> Result<Target, TargetProblem> {
-        let model = NetworkModel::new(file.dim, file.c, file.metric)?;
+        let model = NetworkModel::new(file.dim, file.c, file.metric)?.with_matrix(file.matrix);
         let given = [
             file.formation.is_some(),
             file.eigenvalues.is_some(),
@@ -591,6 +593,7 @@ impl Target {
             dim: self.model.dim,
             c: self.model.c,
             metric: self.model.metric,
+            matrix: self.model.matrix,
             n: Some(formation.n()),
             formation: Some(formation.rows()),
             eigenvalues: None,

@@ -261,7 +261,7 @@ pub fn flow_files(
     let mut per_k: Vec<Vec<(f64, f64)>> = vec![Vec::new(); 3];
     for &k in &picked {
         let m = crate::model::spectrum::moments(
-            &crate::model::spectrum::eigenvalues(&model.adjacency(&flow.states[k])),
+            &crate::model::spectrum::eigenvalues(&model.spectral_matrix(&flow.states[k])),
             4,
         );
         for (j, pts) in per_k.iter_mut().enumerate() {
@@ -492,7 +492,7 @@ fn spectral_error_svg(
     use crate::output::plot::{Chart, Series};
     let error = |x: &[f64]| {
         crate::model::spectrum::worst(
-            crate::model::spectrum::eigenvalues(&model.adjacency(x))
+            crate::model::spectrum::eigenvalues(&model.spectral_matrix(x))
                 .iter()
                 .zip(target)
                 .map(|(a, b)| (a - b).abs()),
@@ -657,7 +657,7 @@ pub fn pipeline_files(run: &crate::pipeline::PipelineRun) -> Vec<(String, Vec<u8
         _ => unreachable!("the designed target is a formation"),
     };
     let designed_eigenvalues =
-        crate::model::spectrum::eigenvalues(&designed.model.adjacency(formation.coords()));
+        crate::model::spectrum::eigenvalues(&designed.model.spectral_matrix(formation.coords()));
     files.push((
         "trajectories.svg".into(),
         trajectories_svg(run, d).into_bytes(),
