@@ -365,12 +365,7 @@ fn failed_as_moments(l: &[f64]) -> Vec<String> {
     let json = format!(r#"{{"dim": 2, "c": 1, "metric": "l2", "n": {n}, "moments": {m:?}}}"#);
     let report = check(&Target::from_json(&json).unwrap());
     assert_eq!(report.verdict, Verdict::Unrealizable, "{:?}", report.checks);
-    report
-        .checks
-        .into_iter()
-        .filter(|c| !c.passed)
-        .map(|c| c.name)
-        .collect()
+    failed_conditions(report)
 }
 
 /// nalgebra's unbounded `complex_eigenvalues` spun forever on the companion matrix of

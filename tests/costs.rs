@@ -7,7 +7,7 @@ use spectral_design::control::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, hessian,
 };
 use spectral_design::model::spectrum::{eigenvalues, moments};
-use spectral_design::{Metric, NetworkModel};
+use spectral_design::{Metric, NetworkMatrix, NetworkModel};
 
 /// Random positions with every coordinate difference at least 1e-3 (so central
 /// differences with h = 1e-5 never straddle an ℓ1 kink).
@@ -19,12 +19,30 @@ fn positions(n: usize, d: usize) -> impl Strategy<Value = Vec<f64>> {
     })
 }
 
+/// A model (either metric, either spectral matrix) and two formations.
 fn case() -> impl Strategy<Value = (NetworkModel, Vec<f64>, Vec<f64>)> {
-    (3usize..=9, 1usize..=3, prop::bool::ANY, 0.5f64..2.0).prop_flat_map(|(n, d, l1, c)| {
-        let metric = if l1 { Metric::L1 } else { Metric::L2 };
-        let model = NetworkModel::new(d, c, metric).unwrap();
-        (Just(model), positions(n, d), positions(n, d))
-    })
+    (
+        3usize..=9,
+        1usize..=3,
+        prop::bool::ANY,
+        0.5f64..2.0,
+        prop::bool::ANY,
+    )
+        .prop_flat_map(|(n, d, l1, c, laplacian)| {
+            let metric = if l1 { Metric::L1 } else { Metric::L2 };
+            let matrix = if laplacian {
+                NetworkMatrix::Laplacian
+            } else {
+                NetworkMatrix::Adjacency
+            };
+            let model = NetworkModel::new(d, c, metric).unwrap().with_matrix(matrix);
+            (Just(model), positions(n, d), positions(n, d))
+        })
+}
+
+/// Both spectral matrices of one model.
+fn both_matrices(model: NetworkModel) -> [NetworkModel; 2] {
+    [NetworkMatrix::Adjacency, NetworkMatrix::Laplacian].map(|m| model.with_matrix(m))
 }
 
 /// Every cost of the crate, built against the spectrum of a second formation. The
@@ -32,10 +50,10 @@ fn case() -> impl Strategy<Value = (NetworkModel, Vec<f64>, Vec<f64>)> {
 /// used inside its set F, and right at its wall (curvature ε/e⁴) finite differences
 /// themselves stop being accurate.
 fn costs(model: &NetworkModel, x: &[f64], other: &[f64]) -> Vec<(String, Box<dyn SpectralCost>)> {
-    let l = eigenvalues(&model.adjacency(other));
+    let l = eigenvalues(&model.spectral_matrix(other));
     let n = l.len();
     let m = moments(&l, n);
-    let inside: Vec<f64> = moments(&eigenvalues(&model.adjacency(x)), n)
+    let inside: Vec<f64> = moments(&eigenvalues(&model.spectral_matrix(x)), n)
         .iter()
         .map(|v| 0.7 * v)
         .collect();
@@ -51,13 +69,13 @@ fn costs(model: &NetworkModel, x: &[f64], other: &[f64]) -> Vec<(String, Box<dyn
         ),
         (
             "weighted moments".into(),
-            Box::new(MomentCost::relative(m.clone())),
+            Box::new(MomentCost::relative_for(model.matrix, m.clone())),
         ),
         (
             "scaled moments".into(),
             Box::new(
                 MomentCost::paper(m.clone())
-                    .with_scale((n - 1) as f64)
+                    .with_scale(model.matrix.spectral_bound(n))
                     .unwrap(),
             ),
         ),
@@ -89,9 +107,9 @@ fn finite_difference(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost, h
         .collect()
 }
 
-/// The smallest distance between two eigenvalues of `A(x)`.
+/// The smallest distance between two eigenvalues of `M(x)`.
 fn eigenvalue_gap(model: &NetworkModel, x: &[f64]) -> f64 {
-    let l = eigenvalues(&model.adjacency(x));
+    let l = eigenvalues(&model.spectral_matrix(x));
     l.windows(2)
         .map(|w| w[1] - w[0])
         .fold(f64::INFINITY, f64::min)
@@ -219,11 +237,18 @@ proptest! {
 fn non_differentiable_points_give_finite_gradients() {
     // ℓ1 ties in a coordinate, and coincident robots under ℓ2.
     for metric in [Metric::L1, Metric::L2] {
-        let model = NetworkModel::new(2, 1.0, metric).unwrap();
+        for model in both_matrices(NetworkModel::new(2, 1.0, metric).unwrap()) {
+            non_differentiable_point(&model, metric);
+        }
+    }
+}
+
+fn non_differentiable_point(model: &NetworkModel, metric: Metric) {
+    {
         let x = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0];
         let other = [0.0, 0.0, 2.0, 0.0, 0.0, 2.0, 2.0, 2.0];
-        for (name, cost) in costs(&model, &x, &other) {
-            let e = evaluate(&model, &x, cost.as_ref());
+        for (name, cost) in costs(model, &x, &other) {
+            let e = evaluate(model, &x, cost.as_ref());
             assert!(e.value.is_finite(), "{name}");
             assert!(
                 e.gradient.iter().all(|g| g.is_finite()),
@@ -315,7 +340,7 @@ fn routes_tolerance(a: &nalgebra::DMatrix<f64>, s: usize, cost: &dyn SpectralCos
 
 fn routes_agree(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), TestCaseError> {
     use spectral_design::control::costs::{POWERS_UP_TO, by_eigendecomposition, by_powers};
-    let a = model.adjacency(x);
+    let a = model.spectral_matrix(x);
     for (name, cost) in costs(model, x, other) {
         let Some(s) = cost.moment_order() else {
             continue;
@@ -384,8 +409,11 @@ fn hessians_match(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), 
     let nd = x.len();
     for (name, cost) in costs(model, x, other) {
         let Some(h) = hessian(model, x, cost.as_ref()) else {
+            // The closed form is the adjacency matrix's (costs::hessian).
             prop_assert!(
-                name == "eigenvalues" || cost.moment_order().is_some_and(|s| s > 8),
+                name == "eigenvalues"
+                    || cost.moment_order().is_some_and(|s| s > 8)
+                    || model.matrix == NetworkMatrix::Laplacian,
                 "{name}: no Hessian"
             );
             continue;
@@ -433,12 +461,24 @@ fn the_gauss_newton_matrix_is_the_hessian_where_the_eigenvalue_cost_vanishes() {
     // the analytic gradient. Away from it the two differ by the residual-weighted terms.
     use spectral_design::control::costs::gauss_newton_hessian;
     for d in 1..=3 {
-        for metric in [Metric::L1, Metric::L2] {
-            let model = NetworkModel::new(d, 0.8, metric).unwrap();
+        for (metric, matrix) in [Metric::L1, Metric::L2].into_iter().flat_map(|metric| {
+            [NetworkMatrix::Adjacency, NetworkMatrix::Laplacian].map(|m| (metric, m))
+        }) {
+            let model = NetworkModel::new(d, 0.8, metric)
+                .unwrap()
+                .with_matrix(matrix);
+            // Every eigenvalue gap of A and L at this formation is at least 0.02 for every
+            // d and metric: near a crossing of gap g the gradient's third derivative grows
+            // like 1/g², and central differences with this step would miss by h²/g².
             let x: Vec<f64> = (0..6 * d)
-                .map(|k| ((k * 37 + 11) % 17) as f64 / 7.0 + 0.01 * k as f64)
+                .map(|k| ((k * 37 + 11) % 17) as f64 / 7.0 + 0.11 * k as f64)
                 .collect();
-            let l = spectral_design::model::spectrum::eigenvalues(&model.adjacency(&x));
+            let l = spectral_design::model::spectrum::eigenvalues(&model.spectral_matrix(&x));
+            let gap = l
+                .windows(2)
+                .map(|w| w[1] - w[0])
+                .fold(f64::INFINITY, f64::min);
+            assert!(gap > 0.02, "d = {d}, {metric:?}, {matrix:?}: gap {gap}");
             let cost = EigenvalueCost::new(l);
             let h = gauss_newton_hessian(&model, &x, &cost).unwrap();
             let step = 1e-6;
@@ -454,7 +494,7 @@ fn the_gauss_newton_matrix_is_the_hessian_where_the_eigenvalue_cost_vanishes() {
                     let fd = (gp[i] - gm[i]) / (2.0 * step);
                     assert!(
                         (h[(i, j)] - fd).abs() <= 1e-6 * (1.0 + fd.abs()),
-                        "d = {d}, {metric:?}: H[{i}, {j}] = {} against {fd}",
+                        "d = {d}, {metric:?}, {matrix:?}: H[{i}, {j}] = {} against {fd}",
                         h[(i, j)]
                     );
                 }

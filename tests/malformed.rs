@@ -271,13 +271,13 @@ proptest! {
 
     #[test]
     fn mutated_targets_and_arguments_exit_0_or_2_without_panicking(
-        base in 0usize..7,
+        base in any::<prop::sample::Index>(),
         mutations in prop::collection::vec(mutation(), 1..3),
         command in 0usize..5,
         flags in prop::collection::vec(0..FLAGS.len(), 0..3),
     ) {
         let bases = bases();
-        let mut text = bases[base % bases.len()].clone();
+        let mut text = bases[base.index(bases.len())].clone();
         for m in &mutations {
             text = apply(&text, m);
         }

@@ -62,12 +62,7 @@ fn constraints_of(model: &NetworkModel, f: &Formation) -> String {
 }
 
 fn failed(t: &Target) -> Vec<String> {
-    check(t)
-        .checks
-        .into_iter()
-        .filter(|c| !c.passed)
-        .map(|c| c.name)
-        .collect()
+    common::failed_conditions(check(t))
 }
 
 proptest! {

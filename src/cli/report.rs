@@ -19,10 +19,18 @@ fn formation_rows(s: &mut String, heading: &str, rows: &[Vec<f64>]) {
     }
 }
 
+/// `n = 7`, or `n = 7, Laplacian L = D − A` when the spectrum is the Laplacian's.
+fn network(n: usize, matrix: spectral_design::NetworkMatrix) -> String {
+    match matrix {
+        spectral_design::NetworkMatrix::Adjacency => format!("n = {n}"),
+        spectral_design::NetworkMatrix::Laplacian => format!("n = {n}, Laplacian L = D − A"),
+    }
+}
+
 /// The realizability report as text.
 pub fn check_table(r: &CheckReport) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "target: {} (n = {})", r.target, r.n);
+    let _ = writeln!(s, "target: {} ({})", r.target, network(r.n, r.matrix));
     match &r.eigenvalues {
         Some(l) => {
             let _ = writeln!(s, "eigenvalues: {}", numbers(l, 4));
@@ -68,9 +76,9 @@ pub fn flow_table(
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "gradient flow: {} (n = {})",
+        "gradient flow: {} ({})",
         target.display_name(),
-        target.n
+        network(target.n, target.model.matrix)
     );
     let barrier = r
         .barrier_epsilon
@@ -203,9 +211,9 @@ pub fn design_table(
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "offline design: {} (n = {})",
+        "offline design: {} ({})",
         target.display_name(),
-        target.n
+        network(target.n, target.model.matrix)
     );
     let _ = writeln!(
         s,
@@ -262,8 +270,10 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "target: {} (n = {}), seed {}",
-        r.target, r.check.n, r.seed
+        "target: {} ({}), seed {}",
+        r.target,
+        network(r.check.n, r.check.matrix),
+        r.seed
     );
     let mut previous_reason: Option<&str> = None;
     for stage in &r.stages {

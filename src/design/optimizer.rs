@@ -436,9 +436,9 @@ impl<'a> Designer<'a> {
                     .to_vec(),
             )),
             SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
-            SearchCost::Weighted => Box::new(
-                MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?,
-            ),
+            SearchCost::Weighted => {
+                Box::new(MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?)
+            }
         };
         // The spectrum depends on positions only through c·x, so a target can be searched
         // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and
@@ -489,8 +489,9 @@ impl<'a> Designer<'a> {
 
     /// [`Designer::error`] of positions in search units.
     fn search_error(&self, x: &[f64]) -> f64 {
-        self.spectrum
-            .error(&spectrum::eigenvalues(&self.target.model.spectral_matrix(x)))
+        self.spectrum.error(&spectrum::eigenvalues(
+            &self.target.model.spectral_matrix(x),
+        ))
     }
 
     /// Search units back to the target's.
@@ -501,9 +502,10 @@ impl<'a> Designer<'a> {
         x.iter().map(|v| v / self.unit).collect()
     }
 
-    /// The side of the box random starts are drawn from: the typical distance at which
-    /// the weight matches the target's root-mean-square weight `√(m_2/(n−1))` (for the
-    /// Laplacian its mean weight `m_1/(n−1)`, as `m_1 = (2/n) Σ_{i<j} a_ij`), times 1.5.
+    /// The side of the box random starts are drawn from, and the scale of the kicks out
+    /// of local minima: the typical distance at which the weight matches the target's
+    /// root-mean-square weight `√(m_2/(n−1))` (for the Laplacian its mean weight
+    /// `m_1/(n−1)`, as `m_1 = (2/n) Σ_{i<j} a_ij`), times 1.5.
     fn start_side(&self) -> f64 {
         let n = self.target.n;
         let moments = &self.spectrum.moments;
@@ -518,13 +520,20 @@ impl<'a> Designer<'a> {
     }
 
     /// A random start: uniform in the workspace when there is one, else in a box of side
-    /// [`Designer::start_side`].
+    /// [`Designer::start_side`] (for the Laplacian, a box matched to the trace,
+    /// [`Designer::moment_matched_start`]).
     fn random_start(&self, index: usize) -> Vec<f64> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed);
         rng.set_stream(index as u64);
         let (n, d) = (self.target.n, self.target.model.dim);
         match &self.target.constraints.workspace {
             Some(w) => uniform_in_box(&mut rng, n, &w.min, &w.sides()),
+            // For the Laplacian a uniform box of the side below missed 4 of 56 random 1-D
+            // targets with 16 starts; starts matched to the trace m_1 missed none of 211
+            // (1-D to 3-D). For the adjacency matrix the two were even (docs/optimizer.md).
+            None if self.target.model.matrix == NetworkMatrix::Laplacian => {
+                self.moment_matched_start(index)
+            }
             None => uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![self.start_side(); d]),
         }
     }
@@ -666,9 +675,9 @@ impl<'a> Designer<'a> {
     }
 
     /// A uniform random start in `[0, L]^d`, `L` found by bisection so that the start's
-    /// second moment `m_2 = (1/n) Σ_{i≠j} a_ij²` equals the target's: the start then has
-    /// the target's overall density of strong links, and only their arrangement is left
-    /// to the search.
+    /// second moment `m_2 = (1/n) Σ_{i≠j} a_ij²` equals the target's (for the Laplacian its
+    /// trace `m_1 = (1/n) Σ_{i≠j} a_ij`): the start then has the target's overall density
+    /// of strong links, and only their arrangement is left to the search.
     fn moment_matched_start(&self, index: usize) -> Vec<f64> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed);
         rng.set_stream(index as u64);

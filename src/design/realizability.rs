@@ -11,9 +11,11 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 
 use crate::model::error::SpectrumError;
-use crate::model::network::{Formation, Metric};
+use crate::model::network::{Formation, Metric, NetworkMatrix};
 use crate::model::spectrum::{self, moments, moments_to_eigenvalues, nearest_real_spectrum};
 use crate::model::target::{Constraints, Spec, Target};
+
+mod laplacian;
 
 pub use crate::model::target::{NUMERICAL, Precision};
 
@@ -23,6 +25,9 @@ pub use crate::model::target::{NUMERICAL, Precision};
 pub struct TargetSpectrum {
     /// Robots.
     pub n: usize,
+    /// The matrix the spectrum is of (adjacency unless the target says `"laplacian"`).
+    #[serde(skip_serializing_if = "NetworkMatrix::is_adjacency")]
+    pub matrix: NetworkMatrix,
     /// Eigenvalues, ascending; `None` for a truncated-moment target.
     pub eigenvalues: Option<Vec<f64>>,
     /// Moments `m_1..m_n` (or `m_1..m_s` for a truncated-moment target).
@@ -76,6 +81,12 @@ impl TargetSpectrum {
     /// [`TargetSpectrum::of`] as far as it goes: the moments always, the eigenvalues when
     /// they exist, and in [`TargetSpectrum::failure`] why they do not.
     pub fn resolve(target: &Target) -> TargetSpectrum {
+        let mut resolved = Self::resolve_values(target);
+        resolved.matrix = target.model.matrix;
+        resolved
+    }
+
+    fn resolve_values(target: &Target) -> TargetSpectrum {
         let n = target.n;
         match &target.spec {
             Spec::Formation(f) => {
@@ -91,6 +102,7 @@ impl TargetSpectrum {
                     .collect();
                 let mut out = TargetSpectrum {
                     n,
+                    matrix: NetworkMatrix::Adjacency,
                     eigenvalues: None,
                     moments: m.clone(),
                     precision,
@@ -165,6 +177,7 @@ impl TargetSpectrum {
             .collect();
         TargetSpectrum {
             n,
+            matrix: NetworkMatrix::Adjacency,
             eigenvalues_tolerance: vec![precision.delta; n],
             eigenvalues: Some(l),
             moments: m,
@@ -348,6 +361,9 @@ pub struct CheckReport {
     pub target: String,
     /// Number of robots.
     pub n: usize,
+    /// The matrix whose spectrum is checked (written only when it is the Laplacian).
+    #[serde(skip_serializing_if = "NetworkMatrix::is_adjacency")]
+    pub matrix: NetworkMatrix,
     /// The verdict.
     pub verdict: Verdict,
     /// Every condition checked, in order.
@@ -433,11 +449,21 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
                 tolerance: 0.0,
                 detail: format!("{} values for n = {n}", l.len()),
             });
-            spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &mut checks);
+            match target.model.matrix {
+                NetworkMatrix::Adjacency => {
+                    spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &mut checks)
+                }
+                NetworkMatrix::Laplacian => {
+                    laplacian::spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &mut checks)
+                }
+            }
         }
         (None, None) => {}
     }
-    moment_conditions(target, ts, &mut checks);
+    match target.model.matrix {
+        NetworkMatrix::Adjacency => moment_conditions(target, ts, &mut checks),
+        NetworkMatrix::Laplacian => laplacian::moment_conditions(target, ts, &mut checks),
+    }
     constraint_conditions(target, ts, &mut checks);
 
     let mut verdict = if checks.iter().all(|c| c.passed) {
@@ -473,6 +499,7 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
     CheckReport {
         target: target.display_name(),
         n,
+        matrix: target.model.matrix,
         verdict,
         checks,
         eigenvalues: ts.eigenvalues.clone(),
@@ -660,11 +687,47 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
 /// The tolerance is Weyl's bound: a perturbation `E` of the entries moves the smallest
 /// eigenvalue by at most `‖E‖_F`.
 fn hankel_conditions(n: usize, m: &[f64], tol: &[f64], checks: &mut Vec<Condition>) {
+    let support = Support {
+        mass: 1.0,
+        lo: -1.0,
+        hi: (n - 1) as f64,
+        lo_name: "localizing matrix for λ > −1".into(),
+        hi_name: "localizing matrix for λ < n − 1".into(),
+        lo_what: "matrix [m_(i+j+1) + m_(i+j)]".into(),
+        hi_what: "matrix [(n−1) m_(i+j) − m_(i+j+1)]".into(),
+    };
+    measure_conditions(m, tol, &support, checks);
+}
+
+/// A measure `ν` with moments `ν_0 = mass`, `ν_k = m_k` (`k ≥ 1`), supported in
+/// `[lo, hi]`, and how its conditions are named.
+pub(crate) struct Support {
+    pub mass: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub lo_name: String,
+    pub hi_name: String,
+    pub lo_what: String,
+    pub hi_what: String,
+}
+
+/// The Hankel matrix `[ν_(i+j)]` and the localizing matrices `[ν_(i+j+1) − lo ν_(i+j)]`,
+/// `[hi ν_(i+j) − ν_(i+j+1)]` of a measure supported in `[lo, hi]` are positive
+/// semidefinite (each is `∫ p(t)² w(t) dν` for `w = 1, t − lo, hi − t`). Tolerances by
+/// Weyl's bound, as [`hankel_conditions`].
+pub(crate) fn measure_conditions(
+    m: &[f64],
+    tol: &[f64],
+    support: &Support,
+    checks: &mut Vec<Condition>,
+) {
     let s = m.len();
-    // mu[k] = m_k with m_0 = 1, dmu[k] its uncertainty.
-    let mu: Vec<f64> = std::iter::once(1.0).chain(m.iter().copied()).collect();
+    // mu[k] = ν_k, dmu[k] its uncertainty.
+    let mu: Vec<f64> = std::iter::once(support.mass)
+        .chain(m.iter().copied())
+        .collect();
     let dmu: Vec<f64> = std::iter::once(0.0).chain(tol.iter().copied()).collect();
-    let n1 = (n - 1) as f64;
+    let (lo, hi) = (support.lo, support.hi);
     let mut test = |name: &str, size: usize, entry: &dyn Fn(usize) -> (f64, f64), what: &str| {
         if size == 0 {
             return;
@@ -694,16 +757,16 @@ fn hankel_conditions(n: usize, m: &[f64], tol: &[f64], checks: &mut Vec<Conditio
         "Hankel matrix [m_(i+j)]",
     );
     test(
-        "localizing matrix for λ > −1",
+        &support.lo_name,
         s.div_ceil(2),
-        &|k| (mu[k + 1] + mu[k], dmu[k + 1] + dmu[k]),
-        "matrix [m_(i+j+1) + m_(i+j)]",
+        &|k| (mu[k + 1] - lo * mu[k], dmu[k + 1] + lo.abs() * dmu[k]),
+        &support.lo_what,
     );
     test(
-        "localizing matrix for λ < n − 1",
+        &support.hi_name,
         s.div_ceil(2),
-        &|k| (n1 * mu[k] - mu[k + 1], n1 * dmu[k] + dmu[k + 1]),
-        "matrix [(n−1) m_(i+j) − m_(i+j+1)]",
+        &|k| (hi * mu[k] - mu[k + 1], hi.abs() * dmu[k] + dmu[k + 1]),
+        &support.hi_what,
     );
 }
 
@@ -715,25 +778,39 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
     let Constraints { spacing, workspace } = &target.constraints;
     let m = &ts.moments;
     let tol = &ts.moments_tolerance;
-    let lmax = ts.eigenvalues.as_ref().map(|l| l[n - 1]);
-    let lmax_tolerance = ts.eigenvalues_tolerance.last().copied().unwrap_or(0.0);
+    let laplacian = target.model.matrix == NetworkMatrix::Laplacian;
     // Entrywise 0 ≤ B ≤ A implies B^k ≤ A^k entrywise, so bounds on the entries bound
-    // every moment through the complete graph's moments μ_k.
+    // every moment through the complete graph's moments μ_k. For the Laplacian the order
+    // is Loewner's: a_ij ≤ q for every pair gives L ⪯ q(nI − 11ᵀ), the complete graph's
+    // Laplacian times q, and a_ij ≥ p gives L ⪰ p(nI − 11ᵀ); so μ_max ≤ qn, μ_2 ≥ pn, and
+    // (both sides ⪰ 0) every tr(L^k) is bounded by the complete graph's.
     let mut bound = |name: &str, q: f64, upper: bool, why: String| {
         let sign = if upper { 1.0 } else { -1.0 };
         let mut worst = (f64::INFINITY, String::new(), 0.0);
-        if let Some(lmax) = lmax {
-            let b = (n - 1) as f64 * q;
-            let margin = sign * (b - lmax);
-            let t = lmax_tolerance + NUMERICAL * (1.0 + b);
+        if let Some(l) = &ts.eigenvalues {
+            // Which eigenvalue the entry bound constrains, and the complete graph's.
+            let (at, scale, label, factor) = match (laplacian, upper) {
+                (false, _) => (n - 1, (n - 1) as f64, "λ_max", "(n−1)"),
+                (true, true) => (n - 1, n as f64, "μ_max", "n"),
+                (true, false) => (1, n as f64, "μ_2", "n"),
+            };
+            let b = scale * q;
+            let margin = sign * (b - l[at]);
+            let t = ts.eigenvalues_tolerance[at] + NUMERICAL * (1.0 + b);
             worst = (
                 margin,
-                format!("λ_max = {:.6} vs (n−1)·{q:.4} = {b:.6}", Num(lmax)),
+                format!("{label} = {:.6} vs {factor}·{q:.4} = {b:.6}", Num(l[at])),
                 t,
             );
         }
-        for k in 2..=m.len() {
-            let b = q.powi(k as i32) * complete_graph_moment(n, k);
+        let first = if laplacian { 1 } else { 2 };
+        for k in first..=m.len() {
+            let complete = if laplacian {
+                laplacian::complete_graph_moment(n, k)
+            } else {
+                complete_graph_moment(n, k)
+            };
+            let b = q.powi(k as i32) * complete;
             let margin = sign * (b - m[k - 1]);
             let t = tol[k - 1];
             // Compare relative to each bound's size, so no single moment dominates.
@@ -817,8 +894,9 @@ pub enum ErrorMeasure {
     /// `max_i |λ_i − λ*_i|` over sorted eigenvalues: the target spectrum is known.
     Eigenvalues,
     /// `max_k |m_k − m*_k|`, `k = 2..s`: a truncated-moment target (or moments with no
-    /// real spectrum). `m_1` is left out: it is 0 for every formation (`a_ii = 0`), and a
-    /// target with `m*_1 ≠ 0` already fails the check's trace condition.
+    /// real spectrum). `m_1` is left out for the adjacency matrix: it is 0 for every
+    /// formation (`a_ii = 0`), and a target with `m*_1 ≠ 0` already fails the check's
+    /// trace condition. For the Laplacian, `k = 1..s`: its trace varies.
     Moments,
 }
 
@@ -858,7 +936,7 @@ impl TargetSpectrum {
                 moments(got, self.moments.len())
                     .iter()
                     .zip(&self.moments)
-                    .skip(1)
+                    .skip(usize::from(self.matrix.is_adjacency()))
                     .map(|(a, b)| (a - b).abs()),
             ),
         }

@@ -245,7 +245,7 @@ impl NetworkModel {
 
     /// The weight `a_ij` (`i ≠ j`) of the pair `(i, j)`, read off the spectral matrix `m`.
     #[inline]
-    pub(crate) fn weight_in(&self, m: &DMatrix<f64>, i: usize, j: usize) -> f64 {
+    pub fn weight_in(&self, m: &DMatrix<f64>, i: usize, j: usize) -> f64 {
         match self.matrix {
             NetworkMatrix::Adjacency => m[(i, j)],
             NetworkMatrix::Laplacian => -m[(i, j)],
@@ -257,7 +257,7 @@ impl NetworkModel {
     /// `G_ij + G_ji` for `A` (the weight sits at `(i, j)` and `(j, i)`), and
     /// `G_ii + G_jj − G_ij − G_ji` for `L`, where `a_ij` also enters both degrees.
     #[inline]
-    pub(crate) fn pair_derivative(&self, g: &DMatrix<f64>, i: usize, j: usize) -> f64 {
+    pub fn pair_derivative(&self, g: &DMatrix<f64>, i: usize, j: usize) -> f64 {
         match self.matrix {
             NetworkMatrix::Adjacency => g[(i, j)] + g[(j, i)],
             NetworkMatrix::Laplacian => g[(i, i)] + g[(j, j)] - g[(i, j)] - g[(j, i)],
@@ -357,11 +357,10 @@ impl NetworkModel {
                 match self.matrix {
                     NetworkMatrix::Adjacency => DMatrix::from_fn(n, columns, adjacency_part),
                     NetworkMatrix::Laplacian => {
-                        let products =
-                            DMatrix::from_fn(n, columns, |p, t| {
-                                let (i, j) = pair_of(t);
-                                v[(p, i)] * v[(p, j)]
-                            });
+                        let products = DMatrix::from_fn(n, columns, |p, t| {
+                            let (i, j) = pair_of(t);
+                            v[(p, i)] * v[(p, j)]
+                        });
                         let spread = product_with(br, &products, parallelism);
                         let degree: Vec<f64> = (0..n).map(|p| br.row(p).sum()).collect();
                         DMatrix::from_fn(n, columns, |p, t| {
@@ -405,7 +404,7 @@ impl NetworkModel {
 
     /// The eigenvalue Jacobian in blocks `N_r`, one per coordinate `r`, for the eigenvector
     /// columns `V` of the spectral matrix `m = M(x)`: `∂λ_k/∂x_pr = −2c N_r[p, k]`
-    /// ([`NetworkModel::bilinear_jacobian`] without pairs; for `A`, `N_r = V ∘ (B_r V)`
+    /// (the bilinear-form Jacobian of docs/controller.md without pairs; for `A`, `N_r = V ∘ (B_r V)`
     /// with `B_r[p, q] = a_pq ∂‖x_p − x_q‖/∂x_pr`).
     pub fn eigenvalue_jacobian(
         &self,

@@ -114,3 +114,13 @@ pub fn property_cases(cases: u32) -> proptest::test_runner::Config {
     config.max_local_rejects = config.max_local_rejects.max(16 * cases);
     config
 }
+
+/// The names of the conditions a check report failed.
+pub fn failed_conditions(report: spectral_design::CheckReport) -> Vec<String> {
+    report
+        .checks
+        .into_iter()
+        .filter(|c| !c.passed)
+        .map(|c| c.name)
+        .collect()
+}
