@@ -156,15 +156,15 @@ impl DesignSettings {
 
 /// The constraints as smooth functions `g_j(x) ≤ 0`: `r − ‖x_i − x_j‖` for every pair and
 /// the box faces.
-struct ConstraintSet<'a> {
-    constraints: &'a Constraints,
-    metric: Metric,
-    dim: usize,
-    n: usize,
+pub(crate) struct ConstraintSet<'a> {
+    pub(crate) constraints: &'a Constraints,
+    pub(crate) metric: Metric,
+    pub(crate) dim: usize,
+    pub(crate) n: usize,
 }
 
 impl ConstraintSet<'_> {
-    fn count(&self) -> usize {
+    pub(crate) fn count(&self) -> usize {
         let pairs = if self.constraints.spacing > 0.0 {
             self.n * (self.n - 1) / 2
         } else {
@@ -179,7 +179,7 @@ impl ConstraintSet<'_> {
     }
 
     /// Calls `visit(j, g_j, ∇g_j as sparse (index, value) pairs)` for every constraint.
-    fn for_each(&self, x: &[f64], mut visit: impl FnMut(usize, f64, &[(usize, f64)])) {
+    pub(crate) fn for_each(&self, x: &[f64], mut visit: impl FnMut(usize, f64, &[(usize, f64)])) {
         let (d, n) = (self.dim, self.n);
         let mut j = 0;
         let mut grad: Vec<(usize, f64)> = Vec::with_capacity(2 * d);
@@ -213,7 +213,7 @@ impl ConstraintSet<'_> {
         }
     }
 
-    fn violation(&self, x: &[f64]) -> f64 {
+    pub(crate) fn violation(&self, x: &[f64]) -> f64 {
         let mut worst: f64 = 0.0;
         self.for_each(x, |_, g, _| worst = worst.max(g));
         worst
@@ -223,20 +223,20 @@ impl ConstraintSet<'_> {
 /// The spectral cost plus the augmented-Lagrangian term
 /// `(μ/2) Σ_j max(0, g_j + λ_j/μ)²` of the constraints, as an argmin problem.
 pub(crate) struct FormationProblem<'a> {
-    model: NetworkModel,
-    cost: &'a dyn SpectralCost,
-    constraints: ConstraintSet<'a>,
-    multipliers: Vec<f64>,
-    mu: f64,
-    evaluations: &'a Cell<u64>,
-    calls: Cell<u64>,
-    budget: u64,
-    best: &'a RefCell<(f64, Vec<f64>)>,
-    cache: RefCell<Option<Evaluated>>,
+    pub(crate) model: NetworkModel,
+    pub(crate) cost: &'a dyn SpectralCost,
+    pub(crate) constraints: ConstraintSet<'a>,
+    pub(crate) multipliers: Vec<f64>,
+    pub(crate) mu: f64,
+    pub(crate) evaluations: &'a Cell<u64>,
+    pub(crate) calls: Cell<u64>,
+    pub(crate) budget: u64,
+    pub(crate) best: &'a RefCell<(f64, Vec<f64>)>,
+    pub(crate) cache: RefCell<Option<Evaluated>>,
 }
 
 /// A point with its value and gradient.
-type Evaluated = (Vec<f64>, f64, Vec<f64>);
+pub(crate) type Evaluated = (Vec<f64>, f64, Vec<f64>);
 
 impl FormationProblem<'_> {
     /// Value and gradient at `x`, computed once per point: argmin asks for the cost and
@@ -436,9 +436,9 @@ impl<'a> Designer<'a> {
                     .to_vec(),
             )),
             SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
-            SearchCost::Weighted => Box::new(
-                MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?,
-            ),
+            SearchCost::Weighted => {
+                Box::new(MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?)
+            }
         };
         // The spectrum depends on positions only through c·x, so a target can be searched
         // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and
@@ -489,8 +489,9 @@ impl<'a> Designer<'a> {
 
     /// [`Designer::error`] of positions in search units.
     fn search_error(&self, x: &[f64]) -> f64 {
-        self.spectrum
-            .error(&spectrum::eigenvalues(&self.target.model.spectral_matrix(x)))
+        self.spectrum.error(&spectrum::eigenvalues(
+            &self.target.model.spectral_matrix(x),
+        ))
     }
 
     /// Search units back to the target's.
@@ -912,7 +913,11 @@ impl<'a> Designer<'a> {
 /// (`None` when the run ended in an error) and whether the run ended in a line-search
 /// failure, which argmin reports as `Ok` with a `SolverExit` status: the status is read,
 /// never the `Ok` alone.
-fn lbfgs(problem: FormationProblem<'_>, x0: &[f64], max_iters: u64) -> (Option<Vec<f64>>, bool) {
+pub(crate) fn lbfgs(
+    problem: FormationProblem<'_>,
+    x0: &[f64],
+    max_iters: u64,
+) -> (Option<Vec<f64>>, bool) {
     let solver = LBFGS::new(MoreThuenteLineSearch::new(), 10)
         .with_tolerance_grad(1e-14)
         .and_then(|s| s.with_tolerance_cost(0.0))
@@ -941,7 +946,7 @@ fn lbfgs(problem: FormationProblem<'_>, x0: &[f64], max_iters: u64) -> (Option<V
 /// `n_ijᵀ(x_i − x_j) ≥ r` with `n_ij` the (sub)gradient of the norm (conservative, since
 /// `‖z‖ ≥ n_ijᵀz`), add the box rows, and solve `min ½‖y − x‖²` with Clarabel. `None` when
 /// a QP is infeasible or fails.
-fn project(cs: &ConstraintSet<'_>, x: &[f64]) -> Option<Vec<f64>> {
+pub(crate) fn project(cs: &ConstraintSet<'_>, x: &[f64]) -> Option<Vec<f64>> {
     if cs.violation(x) <= 0.0 {
         return Some(x.to_vec());
     }
