@@ -258,19 +258,21 @@ fn print_methods(n: usize, report: &ConnectivityReport) {
     }
     println!("\nPer start (SDP | L-BFGS):\n");
     println!(
-        "| start | origin | λ₂ start | SDP λ₂ end | iterations | SDPs | stop | SDP time (s) | L-BFGS λ₂ | L-BFGS time (s) |"
+        "| start | origin | λ₂ start | SDP λ₂ end | iterations | SDPs | failed | repairs | stop | SDP time (s) | L-BFGS λ₂ | L-BFGS time (s) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &report.runs {
         let lb = r.lbfgs.as_ref().unwrap();
         println!(
-            "| {} | {:?} | {:.6} | {:.10} | {} | {} | {:?} | {:.3} | {:.10} | {:.3} |",
+            "| {} | {:?} | {:.6} | {:.10} | {} | {} | {} | {} | {:?} | {:.3} | {:.10} | {:.3} |",
             r.start,
             r.origin,
             r.start_connectivity,
             r.end_connectivity,
             r.iterations,
             r.sdps,
+            r.solver_failures,
+            r.repairs,
             r.stop,
             r.time_s,
             lb.algebraic_connectivity,

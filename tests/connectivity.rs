@@ -6,7 +6,8 @@ use nalgebra::DMatrix;
 use rand::{Rng, SeedableRng};
 use spectral_design::design::connectivity::{
     ConnectivityError, ConnectivityReport, ConnectivitySettings, LatticeKind, MAX_ROBOTS,
-    StartOrigin, algebraic_connectivity, connectivity_step, lattice_patches, maximize_connectivity,
+    StartOrigin, StopReason, algebraic_connectivity, connectivity_step, lattice_patches,
+    maximize_connectivity,
 };
 use spectral_design::{Constraints, Formation, Metric, NetworkMatrix, NetworkModel, Workspace};
 
@@ -397,7 +398,8 @@ fn the_report_is_consistent() {
     );
     for run in &report.runs {
         assert!(run.end_connectivity >= run.start_connectivity);
-        assert!(run.sdps >= run.iterations.saturating_sub(run.solver_failures));
+        let jammed = usize::from(run.stop == StopReason::Jammed);
+        assert_eq!(run.sdps + run.solver_failures + jammed, run.iterations);
         assert!(run.lbfgs.is_some());
     }
     let active = &report.active_constraints;
@@ -458,6 +460,17 @@ fn bad_inputs_and_settings_are_errors() {
     let err = maximize_connectivity(&m, 10, &packed, &settings).unwrap_err();
     assert!(
         matches!(err, ConnectivityError::Infeasible { n: 10, .. }),
+        "{err}"
+    );
+    // 12 robots pass the packing bound in a 2.2 × 2.2 box, but need a side of about 2.6:
+    // no lattice patch fits and no random start can be placed.
+    let crowded = Constraints {
+        spacing: 1.0,
+        workspace: Some(Workspace::new(vec![0.0, 0.0], vec![2.2, 2.2]).unwrap()),
+    };
+    let err = maximize_connectivity(&m, 12, &crowded, &settings).unwrap_err();
+    assert!(
+        matches!(err, ConnectivityError::NoFeasibleStart { n: 12, .. }),
         "{err}"
     );
     let wrong_dim = Constraints {

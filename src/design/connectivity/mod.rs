@@ -56,8 +56,9 @@ use sdp::{Linearization, StepConstraints, connectivity};
 /// The most robots [`maximize_connectivity`] accepts. The SDP's PSD block is
 /// `(n − 1) × (n − 1)`, and Clarabel factors the dense `n(n − 1)/2`-square scaling block
 /// of that cone at every interior-point iteration, `O(n⁶)`: docs/connectivity.md measures
-/// one SDP at 0.025 s for n = 19, 1 s for n = 37 and 15 s for n = 61, and a start takes
-/// 15–20 of them; beyond this one start runs for longer than an hour.
+/// one SDP at 0.025 s for n = 19, 0.9 s for n = 37 and 15 s for n = 61, where a start of
+/// about 20 SDPs takes 5 minutes; the growth (about `n^5.3`) extrapolates to over an hour
+/// per start at n = 100.
 pub const MAX_ROBOTS: usize = 64;
 
 /// The products `c · spacing` accepted: below, every weight at the spacing is 1 to within
@@ -309,15 +310,14 @@ pub struct StartRun {
     pub start_connectivity: f64,
     /// `λ_2` where the search ended.
     pub end_connectivity: f64,
-    /// Trust-region iterations.
+    /// Trust-region iterations: `sdps + solver_failures`, plus one for a `jammed` stop.
     pub iterations: usize,
-    /// Clarabel solves of the step's SDP (one per iteration, two when the tight
-    /// tolerances failed and the defaults were tried).
+    /// SDPs solved to a step.
     pub sdps: usize,
     /// Steps accepted.
     pub accepted_steps: usize,
-    /// Iterations whose SDP ended without a solution at either tolerance (the radius is
-    /// then shrunk).
+    /// SDPs that ended without a solution (`NumericalError`, `InsufficientProgress`, …):
+    /// the radius is then shrunk.
     pub solver_failures: usize,
     /// Trial points that slipped outside the exact constraints and were projected back.
     pub repairs: usize,
@@ -731,19 +731,16 @@ impl Search {
             run.iterations += 1;
             let solution = match sdp::solve(&lin, &x, &step_constraints, rho) {
                 Ok(s) => {
-                    run.sdps += s.solves;
+                    run.sdps += 1;
                     s
                 }
                 Err(qp::Failure::Unsolved(
                     SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible,
                 )) => {
-                    run.sdps += 1;
                     run.stop = StopReason::Jammed;
                     break;
                 }
                 Err(_) => {
-                    // Both tolerances were tried.
-                    run.sdps += 2;
                     run.failures += 1;
                     rho *= 0.25;
                     continue;

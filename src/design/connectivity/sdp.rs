@@ -14,7 +14,7 @@
 //! in Clarabel's PSD triangle cone. docs/connectivity.md has the derivation.
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{DefaultSettings, DefaultSettingsBuilder, SolverStatus, SupportedConeT};
+use clarabel::solver::{DefaultSettings, DefaultSettingsBuilder, SupportedConeT};
 use nalgebra::{DMatrix, DVector};
 
 use crate::design::optimizer::ConstraintSet;
@@ -216,24 +216,22 @@ pub(crate) struct SdpSolution {
     /// The model's `λ_2` at the step ([`Linearization::model_connectivity`] with the
     /// step's kinks): the prediction the trust region judges.
     pub(crate) model_connectivity: f64,
-    /// Clarabel solves it took: 2 when the tight tolerances failed and the defaults were
-    /// tried.
-    pub(crate) solves: usize,
 }
 
-/// Clarabel's settings for the step: quiet, and with `tight` gap and feasibility
-/// tolerances of `1e-10` (defaults `1e-8`). The SDP is scaled so that `γ ≈ 1` (below), so
-/// the optimal gain `γ − λ_2` is then resolved to about `1e-10 λ_2`, below the search's
-/// stopping gain, and the linearized rows hold to `1e-10 ρ`, far inside the search's
-/// feasibility margin. Near a maximizer, where the SDP's solution set is degenerate, the
-/// tight tolerances occasionally end in `NumericalError` (2 of 55 SDPs of the 19-robot
-/// design); [`solve`] then retries with the defaults.
-fn settings(tight: bool) -> DefaultSettings<f64> {
+/// Clarabel's settings for the step: quiet, with gap and feasibility tolerances of
+/// `1e-10` (defaults `1e-8`). The SDP is scaled so that `γ ≈ 1` (below), so the optimal
+/// gain `γ − λ_2` is resolved to about `1e-10 λ_2`, below the search's stopping gain, and
+/// the linearized rows hold to `1e-10 ρ`, far inside the search's feasibility margin.
+/// Near a maximizer, where the SDP's solution set is degenerate, Clarabel occasionally
+/// ends in `NumericalError` or `InsufficientProgress` (2 of the 56 iterations of the
+/// 19-robot design); the search then shrinks the radius. Retrying with the default
+/// tolerances was tried and failed again in all 7 cases seen, so there is no retry.
+fn settings() -> DefaultSettings<f64> {
     let mut s = DefaultSettingsBuilder::default();
-    s.verbose(false);
-    if tight {
-        s.tol_gap_abs(1e-10).tol_gap_rel(1e-10).tol_feas(1e-10);
-    }
+    s.verbose(false)
+        .tol_gap_abs(1e-10)
+        .tol_gap_rel(1e-10)
+        .tol_feas(1e-10);
     s.build().expect("constant settings are valid")
 }
 
@@ -246,11 +244,10 @@ fn triangle_index(i: usize, j: usize) -> usize {
 
 /// Limits OpenBLAS, which Clarabel's PSD cone calls for its eigendecompositions and
 /// products, to one thread, once per process, unless `OPENBLAS_NUM_THREADS` says
-/// otherwise. The cone's matrices are at most 99 × 99, far too small for threads to pay,
-/// and the starts already run in parallel: on 2 cores the 7- and 19-robot designs took
-/// 1.1 s with one OpenBLAS thread and 2.5–3.9 s with its default of one per core
-/// (docs/connectivity.md). The setting is process-wide; nothing else in the crate calls
-/// BLAS.
+/// otherwise. The cone's matrices are at most 63 × 63, too small for threads to pay, and
+/// the starts already run in parallel: on the 2 shared cores the default 19-robot design
+/// took 2.0–2.4 s with one OpenBLAS thread and 3.6 s with two (docs/connectivity.md). The
+/// setting is process-wide; nothing else in the crate calls BLAS.
 fn single_threaded_blas() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -396,24 +393,12 @@ pub(crate) fn solve(
     let p = CscMatrix::zeros((columns, columns));
     let mut q = vec![0.0; columns];
     q[gamma] = -1.0;
-    let mut solves = 1;
-    let z = match qp::solve(&p, &q, &a, &b, &cones, settings(true)) {
-        Ok(z) => z,
-        // Infeasible rows stay infeasible at any tolerance.
-        Err(qp::Failure::Unsolved(
-            status @ (SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible),
-        )) => return Err(qp::Failure::Unsolved(status)),
-        Err(_) => {
-            solves += 1;
-            qp::solve(&p, &q, &a, &b, &cones, settings(false))?
-        }
-    };
+    let z = qp::solve(&p, &q, &a, &b, &cones, settings())?;
     let delta: Vec<f64> = z[..dims].iter().map(|u| rho * u).collect();
     Ok(SdpSolution {
         model_connectivity: lin.model_connectivity(&delta, &kinks),
         delta,
         gamma: s * z[gamma],
-        solves,
     })
 }
 
@@ -437,7 +422,7 @@ mod tests {
             &a,
             &b,
             &[SupportedConeT::PSDTriangleConeT(2)],
-            settings(true),
+            settings(),
         )
         .unwrap();
         assert!((z[0] - 1.0).abs() < 1e-8, "t = {}", z[0]);
