@@ -436,9 +436,9 @@ impl<'a> Designer<'a> {
                     .to_vec(),
             )),
             SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
-            SearchCost::Weighted => {
-                Box::new(MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?)
-            }
+            SearchCost::Weighted => Box::new(
+                MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?,
+            ),
         };
         // The spectrum depends on positions only through c·x, so a target can be searched
         // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and
@@ -489,9 +489,8 @@ impl<'a> Designer<'a> {
 
     /// [`Designer::error`] of positions in search units.
     fn search_error(&self, x: &[f64]) -> f64 {
-        self.spectrum.error(&spectrum::eigenvalues(
-            &self.target.model.spectral_matrix(x),
-        ))
+        self.spectrum
+            .error(&spectrum::eigenvalues(&self.target.model.spectral_matrix(x)))
     }
 
     /// Search units back to the target's.

@@ -199,12 +199,11 @@ pub(crate) fn patches(
     // only runs of equal λ_2 need the distance comparison.
     let mut distinct: Vec<LatticePatch> = Vec::new();
     for p in found {
-        let duplicate = distinct.iter().rev().take_while(|q| {
+        let mut equal = distinct.iter().rev().take_while(|q| {
             (q.algebraic_connectivity - p.algebraic_connectivity).abs()
                 <= 1e-12 * q.algebraic_connectivity.abs()
         });
-        let mut duplicate = duplicate;
-        if !duplicate.any(|q| {
+        if !equal.any(|q| {
             crate::design::optimizer::congruent(q.formation.coords(), p.formation.coords(), d)
         }) {
             distinct.push(p);
