@@ -50,7 +50,13 @@ pub enum PipelineError {
     /// No random start keeps the safety radius.
     #[error(transparent)]
     Start(#[from] StartError),
+    /// The connectivity designer cannot run (an objective target).
+    #[error(transparent)]
+    Connectivity(#[from] crate::design::connectivity::ConnectivityError),
 }
+
+mod objective;
+pub use objective::{ObjectiveReport, ObjectiveRun, run_objective};
 
 /// No random start could be drawn.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -97,11 +103,20 @@ impl PipelineSettings {
     /// for ℓ1 (`r/√d` is the largest Euclidean radius every ℓ1-spaced formation keeps,
     /// since `‖z‖₁ ≤ √d ‖z‖₂`).
     pub fn for_target(target: &Target) -> PipelineSettings {
-        let r = target.constraints.spacing;
+        Self::for_constraints(&target.model, &target.constraints)
+    }
+
+    /// [`PipelineSettings::for_target`] for any target's model and constraints (an
+    /// objective target's too).
+    pub fn for_constraints(
+        model: &crate::NetworkModel,
+        constraints: &crate::Constraints,
+    ) -> PipelineSettings {
+        let r = constraints.spacing;
         let radius = SAFETY_MARGIN
-            * match target.model.metric {
+            * match model.metric {
                 Metric::L2 => r,
-                Metric::L1 => r / (target.model.dim as f64).sqrt(),
+                Metric::L1 => r / (model.dim as f64).sqrt(),
             };
         PipelineSettings {
             seed: 1,
@@ -109,9 +124,9 @@ impl PipelineSettings {
             horizon: 2000.0,
             starts: 16,
             safety: (r > 0.0)
-                .then(|| SafetyFilter::new(radius, target.model.dim).ok())
+                .then(|| SafetyFilter::new(radius, model.dim).ok())
                 .flatten()
-                .map(|f| match &target.constraints.workspace {
+                .map(|f| match &constraints.workspace {
                     Some(w) => f.clone().with_workspace(w.clone()).unwrap_or(f),
                     None => f,
                 }),

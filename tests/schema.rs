@@ -16,7 +16,18 @@ fn validator() -> jsonschema::Validator {
 #[test]
 fn every_shipped_target_is_valid() {
     let v = validator();
-    for file in target_files() {
+    // targets/ and its subfolders (the scale and connectivity examples).
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("targets");
+    let mut files = target_files();
+    for sub in ["scale", "connectivity"] {
+        for e in std::fs::read_dir(root.join(sub)).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "json") {
+                files.push(p);
+            }
+        }
+    }
+    for file in files {
         let doc: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
         let errors: Vec<String> = v.iter_errors(&doc).map(|e| e.to_string()).collect();
@@ -60,6 +71,22 @@ fn what_the_tool_rejects_the_schema_rejects() {
         format!("{{{BASE}, \"moments\": [0, 1], \"n\": 1}}"),
         format!("{{{BASE}, \"moments\": [0, 1], \"n\": 1000000}}"),
         format!("{{{BASE}, \"name\": 3, \"eigenvalues\": [0.5, -0.5]}}"),
+        format!("{{{BASE}, \"matrix\": \"incidence\", \"eigenvalues\": [0, 1]}}"),
+        format!("{{{BASE}, \"objective\": \"max_algebraic_connectivity\", \"spacing\": 1}}"),
+        format!("{{{BASE}, \"objective\": \"max_algebraic_connectivity\", \"n\": 7}}"),
+        format!(
+            "{{{BASE}, \"objective\": \"max_algebraic_connectivity\", \"n\": 7, \"spacing\": 0}}"
+        ),
+        format!(
+            "{{{BASE}, \"objective\": \"max_algebraic_connectivity\", \"n\": 7, \"spacing\": 1, \"matrix\": \"adjacency\"}}"
+        ),
+        format!(
+            "{{{BASE}, \"objective\": \"max_algebraic_connectivity\", \"n\": 2, \"spacing\": 1, \"eigenvalues\": [0, 1]}}"
+        ),
+        format!(
+            "{{{BASE}, \"objective\": \"max_algebraic_connectivity\", \"n\": 7, \"spacing\": 1, \"tolerance\": 0.1}}"
+        ),
+        format!("{{{BASE}, \"objective\": \"max_fun\", \"n\": 7, \"spacing\": 1}}"),
     ];
     let dir = tempfile::tempdir().unwrap();
     for (k, text) in cases.iter().enumerate() {

@@ -13,15 +13,21 @@ use spectral_design::control::flow::random_start;
 use spectral_design::control::{
     Controller, CostKind, FlowError, FlowSettings, Integrator, SafetyFilter,
 };
+use spectral_design::design::connectivity::{
+    ConnectivityError, ConnectivitySettings, maximize_connectivity,
+};
 use spectral_design::design::{
     self, CheckReport, DesignError, DesignSettings, Designer, SearchCost, TargetSpectrum,
 };
 use spectral_design::model::error::one_line;
-use spectral_design::model::target::load_formation;
+use spectral_design::model::target::{Job, ObjectiveTarget, load_formation};
 use spectral_design::output::export;
 use spectral_design::pipeline::{self, PipelineError, PipelineSettings};
 
 mod report;
+
+/// Design starts when `--starts` is not given (spectrum targets).
+const DEFAULT_STARTS: usize = 16;
 
 #[derive(Parser)]
 #[command(
@@ -71,9 +77,10 @@ struct PipelineArgs {
     /// Time horizon of both motions [default: 2000].
     #[arg(long, value_name = "T", allow_negative_numbers = true, value_parser = positive)]
     horizon: Option<f64>,
-    /// Random starts of the design.
-    #[arg(long, default_value_t = 16, value_parser = count)]
-    starts: usize,
+    /// Random starts of the design [default: 16; for a connectivity objective 4, besides
+    /// the start from the best lattice patch].
+    #[arg(long, value_parser = count)]
+    starts: Option<usize>,
     /// Turn the safety filter on with this Euclidean radius [default: on when the target
     /// has a spacing, at 0.9 × spacing (0.9 × spacing/√d for ℓ1)].
     #[arg(long, value_name = "R", allow_negative_numbers = true, value_parser = positive)]
@@ -175,9 +182,10 @@ enum CostArg {
 
 #[derive(Args, Clone)]
 struct OptimizeArgs {
-    /// Number of random starts (run in parallel).
-    #[arg(long, default_value_t = 16, value_parser = count)]
-    starts: usize,
+    /// Number of random starts, run in parallel [default: 16; for a connectivity
+    /// objective 4, besides the start from the best lattice patch].
+    #[arg(long, value_parser = count)]
+    starts: Option<usize>,
     /// Seed of the random starts.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -271,11 +279,71 @@ impl std::fmt::Display for BadInput {
 impl std::error::Error for BadInput {}
 
 fn load(path: &std::path::Path) -> Result<Target> {
-    Target::load(path).map_err(|e| BadInput(one_line(&e)).into())
+    match load_job(path)? {
+        Job::Spectrum(t) => Ok(*t),
+        Job::Objective(_) => Err(bad(
+            path,
+            "this target asks for an `objective`, not a spectrum: `spectral-design optimize` \
+             designs it and the bare command drives the robots there",
+        )),
+    }
+}
+
+fn load_job(path: &std::path::Path) -> Result<Job> {
+    Job::load(path).map_err(|e| BadInput(one_line(&e)).into())
+}
+
+/// The connectivity designer's settings from the command line.
+fn connectivity_settings(
+    path: &std::path::Path,
+    starts: Option<usize>,
+    seed: u64,
+) -> Result<ConnectivitySettings> {
+    let settings = ConnectivitySettings::default().with_seed(seed);
+    match starts {
+        Some(k) => settings.with_random_starts(k).map_err(|e| bad(path, e)),
+        None => Ok(settings),
+    }
+}
+
+/// The objective's feasibility: with a workspace, whether the robots fit at the spacing.
+fn objective_checks(t: &ObjectiveTarget) -> Vec<design::Condition> {
+    t.constraints
+        .workspace
+        .as_ref()
+        .map(|w| {
+            design::realizability::packing_condition(
+                t.n,
+                t.constraints.spacing,
+                &w.sides(),
+                t.model.metric,
+            )
+        })
+        .into_iter()
+        .collect()
 }
 
 fn run_check(path: &std::path::Path, out: Output) -> Result<()> {
-    let target = load(path)?;
+    let target = match load_job(path)? {
+        Job::Spectrum(t) => *t,
+        Job::Objective(t) => {
+            let checks = objective_checks(&t);
+            if out.json {
+                let value = serde_json::json!({
+                    "target": t.display_name(),
+                    "n": t.n,
+                    "matrix": t.model.matrix,
+                    "objective": t.objective,
+                    "verdict": if checks.iter().all(|c| c.passed) { "feasible" } else { "infeasible" },
+                    "checks": checks,
+                });
+                println!("{}", serde_json::to_string_pretty(&value)?);
+            } else {
+                print!("{}", report::objective_check_table(&t, &checks));
+            }
+            return Ok(());
+        }
+    };
     let report: CheckReport = design::check(&target);
     if out.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -367,11 +435,61 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     Ok(())
 }
 
+/// `optimize` on an objective target: the connectivity designer.
+fn run_objective_optimize(
+    path: &std::path::Path,
+    t: &ObjectiveTarget,
+    args: &OptimizeArgs,
+    out: Output,
+) -> Result<()> {
+    if args.keep != 1 || args.cost.is_some() {
+        return Err(bad(
+            path,
+            "--keep and --cost are for spectrum targets; an objective target takes --starts \
+             and --seed",
+        ));
+    }
+    let settings = connectivity_settings(path, args.starts, args.seed)?;
+    prepare_output(args.out.as_deref())?;
+    let report = match maximize_connectivity(&t.model, t.n, &t.constraints, &settings) {
+        Ok(r) => r,
+        // Robots that cannot all fit: a target that cannot be met, not bad input.
+        Err(e @ ConnectivityError::Infeasible { .. }) => {
+            let checks = objective_checks(t);
+            if out.json {
+                let value = serde_json::json!({
+                    "verdict": "infeasible",
+                    "infeasible_because": [e.to_string()],
+                    "checks": checks,
+                });
+                println!("{}", serde_json::to_string_pretty(&value)?);
+            } else {
+                print!("{}", report::objective_check_table(t, &checks));
+                println!("optimize: nothing to search: {e}");
+            }
+            return Ok(());
+        }
+        Err(e) => return Err(bad(path, e)),
+    };
+    if let Some(dir) = &args.out {
+        write_output(dir, &export::objective_design_files(t, &report))?;
+    }
+    if out.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report::connectivity_table(t, &report));
+    }
+    Ok(())
+}
+
 fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Result<()> {
-    let target = load(path)?;
+    let target = match load_job(path)? {
+        Job::Spectrum(t) => *t,
+        Job::Objective(t) => return run_objective_optimize(path, &t, args, out),
+    };
     let spectrum = TargetSpectrum::resolve(&target);
     let mut settings = DesignSettings::default()
-        .with_starts(args.starts)
+        .with_starts(args.starts.unwrap_or(DEFAULT_STARTS))
         .and_then(|s| s.with_keep(args.keep))
         .map_err(|e| bad(path, e))?
         .with_seed(args.seed);
@@ -421,14 +539,26 @@ fn pipeline_settings(
     target: &Target,
     args: &PipelineArgs,
 ) -> Result<PipelineSettings> {
-    let mut settings = PipelineSettings::for_target(target)
-        .with_starts(args.starts)
-        .and_then(|s| s.with_samples(args.motion.samples))
-        .map_err(|e| bad(path, e))?
-        .with_integrator(args.motion.integrator.method());
+    let mut settings = pipeline_settings_for(path, &target.model, &target.constraints, args)?;
     if let Some(s) = args.moments {
         settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
     }
+    Ok(settings)
+}
+
+/// The pipeline settings for any target's model and constraints: starts, samples,
+/// integrator, horizon and the safety filter.
+fn pipeline_settings_for(
+    path: &std::path::Path,
+    model: &spectral_design::NetworkModel,
+    constraints: &spectral_design::Constraints,
+    args: &PipelineArgs,
+) -> Result<PipelineSettings> {
+    let mut settings = PipelineSettings::for_constraints(model, constraints)
+        .with_starts(args.starts.unwrap_or(DEFAULT_STARTS))
+        .and_then(|s| s.with_samples(args.motion.samples))
+        .map_err(|e| bad(path, e))?
+        .with_integrator(args.motion.integrator.method());
     if let Some(h) = args.horizon {
         settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
     }
@@ -437,11 +567,9 @@ fn pipeline_settings(
     let filter = if wants_filter {
         let base = match args.safety_radius {
             // The filter keeps the robots in the target's workspace too.
-            Some(r) => SafetyFilter::new(r, target.model.dim).and_then(|f| {
-                match &target.constraints.workspace {
-                    Some(w) => f.with_workspace(w.clone()),
-                    None => Ok(f),
-                }
+            Some(r) => SafetyFilter::new(r, model.dim).and_then(|f| match &constraints.workspace {
+                Some(w) => f.with_workspace(w.clone()),
+                None => Ok(f),
             }),
             None => Ok(settings.safety().expect("on by the target").clone()),
         };
@@ -472,7 +600,10 @@ fn run_pipeline(
     args: &PipelineArgs,
     out: Output,
 ) -> Result<()> {
-    let target = load(path)?;
+    let target = match load_job(path)? {
+        Job::Spectrum(t) => *t,
+        Job::Objective(t) => return run_objective_pipeline(path, &t, run, args, out),
+    };
     let settings = pipeline_settings(path, &target, args)?.with_seed(run.seed);
     let start = match &run.from {
         Some(p) => Some(load_formation(p).map_err(|e| BadInput(one_line(&e)))?),
@@ -510,6 +641,45 @@ fn run_pipeline(
             stage.stage,
             stage.reason.as_deref().unwrap_or("")
         ));
+    }
+    Ok(())
+}
+
+/// The bare command on an objective target: design, then drive the robots there.
+fn run_objective_pipeline(
+    path: &std::path::Path,
+    t: &ObjectiveTarget,
+    run: &RunArgs,
+    args: &PipelineArgs,
+    out: Output,
+) -> Result<()> {
+    if args.moments.is_some() {
+        return Err(bad(
+            path,
+            "--moments is for spectrum targets: an objective target has no moments to match",
+        ));
+    }
+    let settings = pipeline_settings_for(path, &t.model, &t.constraints, args)?.with_seed(run.seed);
+    let design = connectivity_settings(path, args.starts, run.seed)?;
+    let start = match &run.from {
+        Some(p) => Some(load_formation(p).map_err(|e| BadInput(one_line(&e)))?),
+        None => None,
+    };
+    prepare_output(run.out.as_deref())?;
+    let result = pipeline::run_objective(t, start.as_ref(), &settings, &design).map_err(|e| {
+        let file = match (&e, &run.from) {
+            (PipelineError::Flow(_), Some(p)) => p.as_path(),
+            _ => path,
+        };
+        bad(file, e)
+    })?;
+    if let Some(dir) = &run.out {
+        write_output(dir, &export::objective_pipeline_files(t, &result))?;
+    }
+    if out.json {
+        println!("{}", serde_json::to_string_pretty(&result.report)?);
+    } else {
+        print!("{}", report::objective_pipeline_table(t, &result.report));
     }
     Ok(())
 }

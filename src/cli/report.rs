@@ -409,3 +409,182 @@ pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
     let _ = writeln!(s, "runs stopped by the safety filter: {}", m.safety_stops);
     s
 }
+
+/// An objective target's check as text: what it asks for and whether the robots fit.
+pub fn objective_check_table(
+    t: &spectral_design::model::target::ObjectiveTarget,
+    checks: &[spectral_design::design::Condition],
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "target: {} ({})",
+        t.display_name(),
+        network(t.n, t.model.matrix)
+    );
+    let _ = writeln!(
+        s,
+        "objective: maximize the algebraic connectivity λ₂ with every pair at least {} apart{}",
+        t.constraints.spacing,
+        if t.constraints.workspace.is_some() {
+            " inside the workspace"
+        } else {
+            ""
+        }
+    );
+    for c in checks {
+        let _ = writeln!(
+            s,
+            "  {} {}  margin {:>10.3e}  {}",
+            if c.passed { "pass" } else { "FAIL" },
+            c.name,
+            c.margin,
+            c.detail
+        );
+    }
+    let feasible = checks.iter().all(|c| c.passed);
+    let _ = writeln!(
+        s,
+        "{}",
+        if feasible {
+            "note: the robots fit; `spectral-design optimize` finds the formation with the largest λ₂"
+        } else {
+            "note: the robots cannot all keep the spacing inside the workspace"
+        }
+    );
+    let _ = writeln!(
+        s,
+        "verdict: {}",
+        if feasible { "feasible" } else { "infeasible" }
+    );
+    s
+}
+
+/// The connectivity designer's report as text.
+pub fn connectivity_table(
+    t: &spectral_design::model::target::ObjectiveTarget,
+    r: &spectral_design::design::connectivity::ConnectivityReport,
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "connectivity design: {} ({})",
+        t.display_name(),
+        network(t.n, t.model.matrix)
+    );
+    let lattice_starts = r
+        .runs
+        .iter()
+        .filter(|run| {
+            matches!(
+                run.origin,
+                spectral_design::design::connectivity::StartOrigin::Lattice
+            )
+        })
+        .count();
+    let _ = writeln!(
+        s,
+        "method: iterated SDP (Kim–Mesbahi) with Clarabel's PSD cone, {} starts ({} from the best lattice patch)",
+        r.runs.len(),
+        lattice_starts
+    );
+    let _ = writeln!(s);
+    formation_rows(&mut s, "best formation:", &r.formation);
+    let _ = writeln!(s, "eigenvalues: {}", numbers(&r.eigenvalues, 6));
+    let _ = writeln!(
+        s,
+        "algebraic connectivity λ₂: {:.10}",
+        r.algebraic_connectivity
+    );
+    let _ = writeln!(
+        s,
+        "  its start: {:.10} (gain {:+.3e})",
+        r.start_connectivity, r.gain_over_start
+    );
+    if let (Some(l), Some(g)) = (&r.lattice, r.gain_over_lattice) {
+        let _ = writeln!(
+            s,
+            "  best lattice patch ({:?}, of {} that fit): {:.10} (gain {:+.3e})",
+            l.kind, l.candidates, l.algebraic_connectivity, g
+        );
+    }
+    if let Some(b) = &r.lbfgs {
+        let _ = writeln!(
+            s,
+            "  L-BFGS on a smooth soft-min of λ₂..λ_n, same starts: {:.10}{}",
+            b.algebraic_connectivity,
+            if b.feasible { "" } else { " (infeasible)" }
+        );
+    }
+    let _ = writeln!(
+        s,
+        "active constraints: {} pairs at the spacing, {} robots on a workspace face",
+        r.active_constraints.pairs.len(),
+        r.active_constraints.faces.len()
+    );
+    let _ = writeln!(
+        s,
+        "min distance: {:.10} (spacing {}); constraint violation {:.1e}",
+        r.min_distance, t.constraints.spacing, r.violation
+    );
+    let _ = writeln!(s, "compute: {:.3} s", r.time_s);
+    s
+}
+
+/// The pipeline on an objective target as text.
+pub fn objective_pipeline_table(
+    t: &spectral_design::model::target::ObjectiveTarget,
+    r: &spectral_design::pipeline::ObjectiveReport,
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "target: {} ({}), seed {}",
+        t.display_name(),
+        network(t.n, t.model.matrix),
+        r.seed
+    );
+    let _ = writeln!(
+        s,
+        "design: λ₂ = {:.10} by iterated SDP in {:.3} s (best lattice patch {}; start {:.6})",
+        r.design.algebraic_connectivity,
+        r.design.time_s,
+        r.design
+            .lattice
+            .as_ref()
+            .map_or("none fits".to_string(), |l| format!(
+                "{:.10}",
+                l.algebraic_connectivity
+            )),
+        r.design.start_connectivity
+    );
+    let path = &r.direct.motion.path;
+    let _ = writeln!(
+        s,
+        "direct: {}; total travel {:.4}, max {:.4}",
+        r.direct.motion.stop_reason, path.total_path_length, path.max_path_length
+    );
+    let _ = writeln!(
+        s,
+        "safety: {}",
+        match r.safety_radius {
+            Some(radius) => format!("filter on, radius {radius}"),
+            None => "filter off".into(),
+        }
+    );
+    let _ = writeln!(
+        s,
+        "λ₂: start {:.6} → final {:.10} (designed {:.10})",
+        r.start_connectivity, r.final_connectivity, r.design.algebraic_connectivity
+    );
+    let _ = writeln!(
+        s,
+        "min distance along the path: {:.6} (spacing {})",
+        path.min_distance, t.constraints.spacing
+    );
+    let _ = writeln!(
+        s,
+        "note: an objective names no spectrum, so the paper's gradient flow has nothing to descend to; only design-then-go runs"
+    );
+    s
+}

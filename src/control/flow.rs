@@ -280,6 +280,8 @@ pub struct Controller {
     target_moments: Vec<f64>,
     target_eigenvalues: Option<Vec<f64>>,
     s: usize,
+    /// The scale `σ` of the moment costs (1 for the paper's).
+    sigma: f64,
     settings: FlowSettings,
     safety: Option<SafetyFilter>,
 }
@@ -512,7 +514,17 @@ impl Controller {
             });
         }
         let target_moments: Vec<f64> = spectrum.moments[..s].to_vec();
-        let sigma = moment_scale_for(target.model.matrix, n, s);
+        // The Laplacian's eigenvalues sit near the weighted degrees, so its unscaled
+        // moments grow like (mean degree)^k and the paper's cost makes the flow fast
+        // and stiff: on a 10-robot target the explicit integrator needed 10⁵ steps for
+        // t = 0.5 where the adjacency flow of the same formation takes 89. Matching the
+        // moments of L/σ with σ the target's mean degree m*_1 keeps every moment O(1).
+        let sigma = match target.model.matrix {
+            crate::model::network::NetworkMatrix::Laplacian if target_moments[0] > 0.0 => {
+                moment_scale_for(target.model.matrix, n, s).max(target_moments[0])
+            }
+            _ => moment_scale_for(target.model.matrix, n, s),
+        };
         let (cost, unbarred, barrier): (
             Box<dyn SpectralCost>,
             Box<dyn SpectralCost>,
@@ -564,6 +576,7 @@ impl Controller {
             target_moments,
             target_eigenvalues: spectrum.eigenvalues.clone(),
             s,
+            sigma,
             settings,
             safety: None,
         })
@@ -718,7 +731,7 @@ impl Controller {
             cost: self.settings.cost,
             moments_matched: self.s,
             barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
-            moment_scale: moment_scale_for(self.model.matrix, self.n, self.s),
+            moment_scale: self.sigma,
             start: start_report,
             final_formation: x_final
                 .chunks(self.model.dim)
@@ -863,7 +876,7 @@ pub fn check_start(
     check_start_shape(target.model, target.n, safety, start)
 }
 
-fn check_start_shape(
+pub(crate) fn check_start_shape(
     model: NetworkModel,
     n: usize,
     safety: Option<&SafetyFilter>,

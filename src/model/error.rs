@@ -298,6 +298,28 @@ pub enum TargetProblem {
     /// Not exactly one of `formation`, `eigenvalues` and `moments`.
     #[error("give exactly one of `formation`, `eigenvalues` or `moments`")]
     DataChoice,
+    /// An `objective` target read where a spectrum target was expected.
+    #[error("this target asks for an `objective`, not a spectrum")]
+    ObjectiveNotSpectrum,
+    /// An `objective` given together with a spectrum to match.
+    #[error("an `objective` target takes no `formation`, `eigenvalues` or `moments`")]
+    ObjectiveWithData,
+    /// An `objective` without `n`.
+    #[error("an `objective` target needs `n`, the number of robots")]
+    ObjectiveWithoutN,
+    /// A field an `objective` target has no use for.
+    #[error("`{0}` has no meaning for an `objective` target")]
+    ObjectiveField(&'static str),
+    /// The connectivity objective under the adjacency matrix.
+    #[error(
+        "`max_algebraic_connectivity` is about the Laplacian: leave out `matrix` or set it to \"laplacian\""
+    )]
+    ObjectiveMatrix,
+    /// The connectivity objective without a positive spacing.
+    #[error(
+        "`max_algebraic_connectivity` needs `spacing` > 0: without it every robot at one point drives λ₂ towards n, and no formation attains it"
+    )]
+    ObjectiveSpacing,
     /// `n` given and different from the robots the data describes.
     #[error("`n` = {given} disagrees with the {n} robots the data describes")]
     RobotCount {

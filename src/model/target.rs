@@ -352,8 +352,8 @@ struct TargetFile {
     dim: usize,
     c: f64,
     metric: Metric,
-    #[serde(default, skip_serializing_if = "NetworkMatrix::is_adjacency")]
-    matrix: NetworkMatrix,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    matrix: Option<NetworkMatrix>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     n: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -370,6 +370,95 @@ struct TargetFile {
     spacing: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     workspace: Option<Workspace>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    objective: Option<Objective>,
+}
+
+/// An optimization objective a target file can ask for instead of a spectrum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Objective {
+    /// Maximize the algebraic connectivity `λ₂(L)` under the spacing and the workspace:
+    /// the fastest-consensus formation ([`crate::design::connectivity`]).
+    MaxAlgebraicConnectivity,
+}
+
+impl Objective {
+    /// The name used in target files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::MaxAlgebraicConnectivity => "max_algebraic_connectivity",
+        }
+    }
+}
+
+/// A validated objective target: `n` robots under a model and constraints, and what to
+/// maximize.
+///
+/// ```
+/// use spectral_design::model::target::{Job, Objective};
+/// let job = Job::from_json(r#"{"objective": "max_algebraic_connectivity", "n": 7,
+///     "dim": 2, "c": 1, "metric": "l2", "spacing": 1}"#).unwrap();
+/// let Job::Objective(t) = job else { unreachable!() };
+/// assert_eq!((t.n, t.objective), (7, Objective::MaxAlgebraicConnectivity));
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectiveTarget {
+    /// Display name.
+    pub name: Option<String>,
+    /// Dimension, decay constant and metric; the matrix is the Laplacian.
+    pub model: NetworkModel,
+    /// Number of robots.
+    pub n: usize,
+    /// What to maximize.
+    pub objective: Objective,
+    /// Spacing (positive) and workspace.
+    pub constraints: Constraints,
+}
+
+impl ObjectiveTarget {
+    /// The display name: its `name`, or what it asks for.
+    pub fn display_name(&self) -> String {
+        self.name
+            .clone()
+            .unwrap_or_else(|| format!("{}, n = {}", self.objective.name(), self.n))
+    }
+
+    /// A Laplacian formation target for `formation` under this target's model and
+    /// constraints, so that a designed formation can be fed back to `check`.
+    pub fn formation_json(&self, formation: &Formation, name: &str) -> serde_json::Value {
+        formation_file(&self.model, &self.constraints, None, formation, name)
+    }
+}
+
+/// What a target file asks for: a spectrum ([`Target`]) or an objective
+/// ([`ObjectiveTarget`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Job {
+    /// A spectrum to realize.
+    Spectrum(Box<Target>),
+    /// An objective to maximize.
+    Objective(ObjectiveTarget),
+}
+
+impl Job {
+    /// Load and validate a target file of either kind.
+    pub fn load(path: &Path) -> Result<Job, TargetError> {
+        let text = read_json_file(path)?;
+        Job::from_json(&text).map_err(|problem| TargetError {
+            path: path.to_path_buf(),
+            problem,
+        })
+    }
+
+    /// Parse and validate a target of either kind from JSON text.
+    pub fn from_json(text: &str) -> Result<Job, TargetProblem> {
+        let file: TargetFile = serde_json::from_str(text)?;
+        match file.objective {
+            Some(objective) => Target::validate_objective(file, objective).map(Job::Objective),
+            None => Target::validate(file).map(|t| Job::Spectrum(Box::new(t))),
+        }
+    }
 }
 
 /// Lengths in a target live on the scale 1/c, and the code works with c·x and with
@@ -418,8 +507,49 @@ impl Target {
         Target::validate(file)
     }
 
+    fn validate_objective(
+        file: TargetFile,
+        objective: Objective,
+    ) -> Result<ObjectiveTarget, TargetProblem> {
+        let model = NetworkModel::new(file.dim, file.c, file.metric)?;
+        if file.formation.is_some() || file.eigenvalues.is_some() || file.moments.is_some() {
+            return Err(TargetProblem::ObjectiveWithData);
+        }
+        if file.tolerance.is_some() {
+            return Err(TargetProblem::ObjectiveField("tolerance"));
+        }
+        if file.moments_to_match.is_some() {
+            return Err(TargetProblem::ObjectiveField("moments_to_match"));
+        }
+        if file.matrix == Some(NetworkMatrix::Adjacency) {
+            return Err(TargetProblem::ObjectiveMatrix);
+        }
+        let n = file.n.ok_or(TargetProblem::ObjectiveWithoutN)?;
+        if n > MAX_ROBOTS {
+            return Err(TargetProblem::TooManyRobots { n });
+        }
+        if n < 2 {
+            return Err(ModelError::TooFewRobots(n).into());
+        }
+        let constraints = Self::constraints_of(&file, model.c)?;
+        if constraints.spacing <= 0.0 {
+            return Err(TargetProblem::ObjectiveSpacing);
+        }
+        Ok(ObjectiveTarget {
+            name: file.name,
+            model: model.with_matrix(NetworkMatrix::Laplacian),
+            n,
+            objective,
+            constraints,
+        })
+    }
+
     fn validate(file: TargetFile) -> Result<Target, TargetProblem> {
-        let model = NetworkModel::new(file.dim, file.c, file.metric)?.with_matrix(file.matrix);
+        if file.objective.is_some() {
+            return Err(TargetProblem::ObjectiveNotSpectrum);
+        }
+        let model = NetworkModel::new(file.dim, file.c, file.metric)?
+            .with_matrix(file.matrix.unwrap_or_default());
         let given = [
             file.formation.is_some(),
             file.eigenvalues.is_some(),
@@ -588,23 +718,42 @@ impl Target {
     /// A target-schema JSON document for `formation` under this target's model and
     /// constraints, so an exported formation can be fed back to `check`.
     pub fn formation_json(&self, formation: &Formation, name: &str) -> serde_json::Value {
-        let file = TargetFile {
-            name: Some(name.to_string()),
-            dim: self.model.dim,
-            c: self.model.c,
-            metric: self.model.metric,
-            matrix: self.model.matrix,
-            n: Some(formation.n()),
-            formation: Some(formation.rows()),
-            eigenvalues: None,
-            moments: None,
-            moments_to_match: self.moments_to_match,
-            tolerance: None,
-            spacing: (self.constraints.spacing > 0.0).then_some(self.constraints.spacing),
-            workspace: self.constraints.workspace.clone(),
-        };
-        serde_json::to_value(file).expect("a target file always serializes")
+        formation_file(
+            &self.model,
+            &self.constraints,
+            self.moments_to_match,
+            formation,
+            name,
+        )
     }
+}
+
+/// A formation target file under `model` and `constraints`.
+fn formation_file(
+    model: &NetworkModel,
+    constraints: &Constraints,
+    moments_to_match: Option<usize>,
+    formation: &Formation,
+    name: &str,
+) -> serde_json::Value {
+    let file = TargetFile {
+        name: Some(name.to_string()),
+        dim: model.dim,
+        c: model.c,
+        metric: model.metric,
+        // Written only for the Laplacian, so adjacency exports stay as they were.
+        matrix: (!model.matrix.is_adjacency()).then_some(model.matrix),
+        n: Some(formation.n()),
+        formation: Some(formation.rows()),
+        eigenvalues: None,
+        moments: None,
+        moments_to_match,
+        tolerance: None,
+        spacing: (constraints.spacing > 0.0).then_some(constraints.spacing),
+        workspace: constraints.workspace.clone(),
+        objective: None,
+    };
+    serde_json::to_value(file).expect("a target file always serializes")
 }
 
 /// Load a start formation: either a bare array of rows, or an object with a `formation`

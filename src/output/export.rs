@@ -224,12 +224,105 @@ pub fn write_all(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>
 
 /// A formation of `target` drawn with its weighted edges and the target's workspace.
 fn formation_picture(target: &crate::Target, title: &str, x: &[f64]) -> String {
-    let ws = target
-        .constraints
+    picture(&target.model, &target.constraints, title, x)
+}
+
+/// A formation under `model` drawn with its weighted edges and the workspace, if any.
+fn picture(
+    model: &crate::NetworkModel,
+    constraints: &crate::Constraints,
+    title: &str,
+    x: &[f64],
+) -> String {
+    let ws = constraints
         .workspace
         .as_ref()
         .map(|w| (w.min.as_slice(), w.max.as_slice()));
-    crate::output::plot::formation_svg(title, target.model.dim, x, &target.model.adjacency(x), ws)
+    crate::output::plot::formation_svg(title, model.dim, x, &model.adjacency(x), ws)
+}
+
+/// The files `optimize --out` writes for an objective target: the formation as a
+/// Laplacian formation target (re-checkable), its CSV and picture, and the report.
+pub fn objective_design_files(
+    target: &crate::model::target::ObjectiveTarget,
+    report: &crate::design::connectivity::ConnectivityReport,
+) -> Vec<(String, Vec<u8>)> {
+    let d = target.model.dim;
+    let x: Vec<f64> = report.formation.concat();
+    let f = crate::Formation::new(d, x.clone()).expect("the designer keeps the shape");
+    let name = format!("{} — designed formation", target.display_name());
+    let title = format!(
+        "Designed formation, λ₂ = {:.6} (edge width ∝ weight)",
+        report.algebraic_connectivity
+    );
+    vec![
+        (
+            "formation.json".into(),
+            to_json_pretty(&target.formation_json(&f, &name)).into_bytes(),
+        ),
+        ("formation.csv".into(), positions_csv(&x, d).into_bytes()),
+        (
+            "formation.svg".into(),
+            picture(&target.model, &target.constraints, &title, &x).into_bytes(),
+        ),
+        (
+            "report.json".into(),
+            to_json_pretty(&serde_json::to_value(report).expect("reports serialize")).into_bytes(),
+        ),
+    ]
+}
+
+/// The files the pipeline's `--out` writes for an objective target: the report, the
+/// designed formation as a target file, the design-then-go trajectory and the designed
+/// and final formations drawn.
+pub fn objective_pipeline_files(
+    target: &crate::model::target::ObjectiveTarget,
+    run: &crate::pipeline::ObjectiveRun,
+) -> Vec<(String, Vec<u8>)> {
+    let d = target.model.dim;
+    let name = format!("{} — designed formation", target.display_name());
+    let last = run.direct.states.last().cloned().unwrap_or_default();
+    vec![
+        (
+            "report.json".into(),
+            to_json_pretty(&serde_json::to_value(&run.report).expect("reports serialize"))
+                .into_bytes(),
+        ),
+        (
+            "designed_formation.json".into(),
+            to_json_pretty(&target.formation_json(&run.designed, &name)).into_bytes(),
+        ),
+        (
+            "direct_trajectory.csv".into(),
+            trajectory_csv(&run.direct.times, &run.direct.states, d).into_bytes(),
+        ),
+        (
+            "designed_formation.svg".into(),
+            picture(
+                &target.model,
+                &target.constraints,
+                &format!(
+                    "Designed formation, λ₂ = {:.6}",
+                    run.report.design.algebraic_connectivity
+                ),
+                run.designed.coords(),
+            )
+            .into_bytes(),
+        ),
+        (
+            "final_formation.svg".into(),
+            picture(
+                &target.model,
+                &target.constraints,
+                &format!(
+                    "Where design-then-go stopped, λ₂ = {:.6}",
+                    run.report.final_connectivity
+                ),
+                &last,
+            )
+            .into_bytes(),
+        ),
+    ]
 }
 
 /// The files `flow --out` writes: the trajectory CSV, the final formation as a target
