@@ -33,7 +33,7 @@ const DEFAULT_STARTS: usize = 16;
 #[command(
     name = "spectral-design",
     version,
-    about = "Design mobile-robot formations with a chosen adjacency spectrum",
+    about = "Design mobile-robot formations with a chosen adjacency or Laplacian spectrum, or the fastest-consensus formation",
     args_conflicts_with_subcommands = true,
     subcommand_negates_reqs = true
 )]
@@ -216,7 +216,8 @@ enum Command {
         target: PathBuf,
     },
     /// Find feasible formations with the target spectrum (multi-start L-BFGS, Clarabel
-    /// projections for spacing and workspace).
+    /// projections for spacing and workspace), or for an objective target the formation
+    /// with the largest algebraic connectivity (iterated SDP, Clarabel's PSD cone).
     Optimize {
         /// Target file.
         target: PathBuf,
