@@ -39,20 +39,7 @@ fn laplacian_case() -> impl Strategy<Value = (NetworkModel, Formation, bool)> {
 
 /// `, "spacing": …, "workspace": …` taken from the formation, so that it meets them.
 fn constraints_of(model: &NetworkModel, f: &Formation) -> String {
-    let d = model.dim;
-    let bound = |r: usize, pick: fn(f64, f64) -> f64, start: f64| {
-        (0..f.n()).map(|i| f.position(i)[r]).fold(start, pick)
-    };
-    let lo: Vec<f64> = (0..d)
-        .map(|r| bound(r, f64::min, f64::INFINITY) - 0.01)
-        .collect();
-    let hi: Vec<f64> = (0..d)
-        .map(|r| bound(r, f64::max, f64::NEG_INFINITY) + 0.01)
-        .collect();
-    format!(
-        r#", "spacing": {}, "workspace": {{"min": {lo:?}, "max": {hi:?}}}"#,
-        0.999 * f.min_distance(model.metric).0
-    )
+    own_constraints(f, model.metric, 0.01)
 }
 
 /// The Laplacian eigenvalue target of `f`, with `extra` fields.

@@ -36,10 +36,7 @@ fn random_targets() -> Vec<Target> {
             let l = eigenvalues(&model.adjacency(f.coords()));
             let mut extra = String::new();
             if k % 4 == 0 {
-                let r = 0.999 * f.min_distance(metric).0;
-                let lo: Vec<f64> = (0..d).map(|r| (0..n).map(|i| f.position(i)[r]).fold(f64::INFINITY, f64::min) - 0.01).collect();
-                let hi: Vec<f64> = (0..d).map(|r| (0..n).map(|i| f.position(i)[r]).fold(f64::NEG_INFINITY, f64::max) + 0.01).collect();
-                extra = format!(r#", "spacing": {r}, "workspace": {{"min": {lo:?}, "max": {hi:?}}}"#);
+                extra = own_constraints(&f, metric, 0.01);
             }
             let json = format!(
                 r#"{{"name": "random {k}", "dim": {d}, "c": {c}, "metric": "{}", "eigenvalues": {l:?}{extra}}}"#,

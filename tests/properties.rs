@@ -37,28 +37,7 @@ fn eigen_target(model: &NetworkModel, f: &Formation, extra: &str) -> (Target, Ve
 }
 
 fn constraints_of(model: &NetworkModel, f: &Formation) -> String {
-    let d = model.dim;
-    let lo: Vec<f64> = (0..d)
-        .map(|r| {
-            (0..f.n())
-                .map(|i| f.position(i)[r])
-                .fold(f64::INFINITY, f64::min)
-                - 1e-3
-        })
-        .collect();
-    let hi: Vec<f64> = (0..d)
-        .map(|r| {
-            (0..f.n())
-                .map(|i| f.position(i)[r])
-                .fold(f64::NEG_INFINITY, f64::max)
-                + 1e-3
-        })
-        .collect();
-    let r = f.min_distance(model.metric).0;
-    format!(
-        r#", "spacing": {}, "workspace": {{"min": {lo:?}, "max": {hi:?}}}"#,
-        r * 0.999
-    )
+    common::own_constraints(f, model.metric, 1e-3)
 }
 
 fn failed(t: &Target) -> Vec<String> {

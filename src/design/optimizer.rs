@@ -39,6 +39,17 @@ use crate::model::{qp, spectrum};
 /// the ℓ1 cube) L-BFGS solves more starts (docs/optimizer.md).
 pub const LEVENBERG_FROM: usize = 32;
 
+/// The moment that measures the weights alone, as `(k, p)` with
+/// `m_k = (2/n) Σ_{i<j} a_ij^p` for every formation: `m_2` of `A` (`p = 2`), or the trace
+/// `m_1` of `L` (`p = 1`; the Laplacian's `m_2` mixes degrees and weights). The start boxes
+/// are sized by it.
+fn weight_moment(matrix: NetworkMatrix) -> (usize, i32) {
+    match matrix {
+        NetworkMatrix::Adjacency => (2, 2),
+        NetworkMatrix::Laplacian => (1, 1),
+    }
+}
+
 /// Spectral error at or below which a formation counts as matching the target.
 pub const SUCCESS_TOLERANCE: f64 = 1e-8;
 
@@ -508,13 +519,10 @@ impl<'a> Designer<'a> {
     /// `m_1/(n−1)`, as `m_1 = (2/n) Σ_{i<j} a_ij`), times 1.5.
     fn start_side(&self) -> f64 {
         let n = self.target.n;
-        let moments = &self.spectrum.moments;
-        let typical = match self.target.model.matrix {
-            NetworkMatrix::Adjacency => {
-                (moments.get(1).copied().unwrap_or(0.5) / (n - 1) as f64).sqrt()
-            }
-            NetworkMatrix::Laplacian => moments.first().copied().unwrap_or(0.5) / (n - 1) as f64,
-        };
+        let (order, power) = weight_moment(self.target.model.matrix);
+        // (n/2) m_k/(n(n−1)/2) is the mean of a_ij^p over the pairs.
+        let mean = self.spectrum.moments.get(order - 1).copied().unwrap_or(0.5) / (n - 1) as f64;
+        let typical = if power == 2 { mean.sqrt() } else { mean };
         let rms = typical.clamp(1e-6, 0.99);
         1.5 * (-rms.ln()).max(0.1) / self.target.model.c
     }
@@ -695,12 +703,8 @@ impl<'a> Designer<'a> {
                 );
             }
         }
-        // The matched moment is (2/n) Σ_{i<j} a_ij^p: m_2 of A (p = 2), or the trace
-        // m_1 of L (p = 1), which carries the same information about the weights.
-        let (power, order) = match model.matrix {
-            NetworkMatrix::Adjacency => (2.0, 2),
-            NetworkMatrix::Laplacian => (1.0, 1),
-        };
+        let (order, power) = weight_moment(model.matrix);
+        let power = power as f64;
         let m2_at = |side: f64| -> f64 {
             let sum: f64 = distances
                 .iter()

@@ -124,3 +124,26 @@ pub fn failed_conditions(report: spectral_design::CheckReport) -> Vec<String> {
         .map(|c| c.name)
         .collect()
 }
+
+/// `, "spacing": …, "workspace": …` fields that the formation `f` itself meets: the
+/// spacing 0.999 times its closest pair (in `metric`), the box around it grown by `pad`.
+pub fn own_constraints(
+    f: &spectral_design::Formation,
+    metric: spectral_design::Metric,
+    pad: f64,
+) -> String {
+    let d = f.dim();
+    let bound = |r: usize, pick: fn(f64, f64) -> f64, start: f64| {
+        (0..f.n()).map(|i| f.position(i)[r]).fold(start, pick)
+    };
+    let lo: Vec<f64> = (0..d)
+        .map(|r| bound(r, f64::min, f64::INFINITY) - pad)
+        .collect();
+    let hi: Vec<f64> = (0..d)
+        .map(|r| bound(r, f64::max, f64::NEG_INFINITY) + pad)
+        .collect();
+    format!(
+        r#", "spacing": {}, "workspace": {{"min": {lo:?}, "max": {hi:?}}}"#,
+        0.999 * f.min_distance(metric).0
+    )
+}
