@@ -56,7 +56,9 @@ pub enum PipelineError {
 }
 
 mod objective;
-pub use objective::{ObjectiveReport, ObjectiveRun, run_objective};
+pub use objective::{
+    ObjectiveCheck, ObjectiveReport, ObjectiveRun, check_objective, run_objective,
+};
 
 /// No random start could be drawn.
 #[derive(Debug, Clone, PartialEq, Error)]

@@ -188,6 +188,72 @@ fn the_trajectory_is_bounded_by_the_sample_count() {
 }
 
 #[test]
+fn auto_hands_a_sliding_l1_flow_to_dopri5_at_a_short_horizon() {
+    // The fuzz test's box8-laplacian with a duplicated line (ten eigenvalues): the seed-2
+    // pipeline's gradient flow (ℓ1, safety filter on) slides along a tie of two robots'
+    // coordinates, where BDF's Newton fails every other step. At horizon 5 the stall test
+    // once compared the pace with 10⁻⁴ of the horizon, missed the stall, and BDF crawled
+    // through the million-step limit.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("t.json");
+    std::fs::write(&file, TEXT).unwrap();
+    let file = file.to_string_lossy().into_owned();
+    let out = run(&[
+        &file,
+        "--horizon",
+        "5",
+        "--starts",
+        "2",
+        "--seed",
+        "2",
+        "--json",
+    ]);
+    let v = json_ok(&out);
+    let flow = &v["flow"];
+    assert_eq!(flow["ended_by"], "horizon", "{flow:#}");
+    assert!(
+        flow["switched_to_explicit_at"].as_f64().is_some(),
+        "{flow:#}"
+    );
+    assert!(
+        flow["steps"].as_u64().unwrap() < 100_000,
+        "{}",
+        flow["steps"]
+    );
+    const TEXT: &str = r#"{
+  "name": "Laplacian spectrum of 8 robots, l1, spacing 0.4 in a 1.6 box",
+  "dim": 2,
+  "c": 1.5,
+  "metric": "l1",
+  "matrix": "laplacian",
+  "eigenvalues": [
+    0.0,
+    1.0992187608190138,
+    1.4491819120327583,
+    1.87608190138,
+    1.4491819120327583,
+    1.7624276776426928,
+    2.036262243207018,
+    2.0835630755665795,
+    2.3179648290294015,
+    2.6128419951418653
+  ],
+  "spacing": 0.4,
+  "workspace": {
+    "min": [
+      -0.05,
+      -0.05
+    ],
+    "max": [
+      1.55,
+      1.55
+    ]
+  }
+}
+"#;
+}
+
+#[test]
 fn a_flow_that_hits_a_limit_says_so_in_plain_words() {
     let (t, ts) = hex();
     let settings = FlowSettings::default().with_max_steps(20).unwrap();

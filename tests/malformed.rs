@@ -266,8 +266,16 @@ fn run_bounded(args: &[String]) -> (Option<i32>, String, Duration) {
     }
 }
 
+/// The cases, with shrinking capped: each shrink step of a case that ran into `LIMIT`
+/// takes `LIMIT` again, and CI once spent 75 minutes shrinking one.
+fn config() -> proptest::test_runner::Config {
+    let mut config = property_cases(10_000);
+    config.max_shrink_time = 300_000;
+    config
+}
+
 proptest! {
-    #![proptest_config(property_cases(10_000))]
+    #![proptest_config(config())]
 
     #[test]
     fn mutated_targets_and_arguments_exit_0_or_2_without_panicking(

@@ -307,40 +307,15 @@ fn connectivity_settings(
     }
 }
 
-/// The objective's feasibility: with a workspace, whether the robots fit at the spacing.
-fn objective_checks(t: &ObjectiveTarget) -> Vec<design::Condition> {
-    t.constraints
-        .workspace
-        .as_ref()
-        .map(|w| {
-            design::realizability::packing_condition(
-                t.n,
-                t.constraints.spacing,
-                &w.sides(),
-                t.model.metric,
-            )
-        })
-        .into_iter()
-        .collect()
-}
-
 fn run_check(path: &std::path::Path, out: Output) -> Result<()> {
     let target = match load_job(path)? {
         Job::Spectrum(t) => *t,
         Job::Objective(t) => {
-            let checks = objective_checks(&t);
+            let report = pipeline::check_objective(&t);
             if out.json {
-                let value = serde_json::json!({
-                    "target": t.display_name(),
-                    "n": t.n,
-                    "matrix": t.model.matrix,
-                    "objective": t.objective,
-                    "verdict": if checks.iter().all(|c| c.passed) { "feasible" } else { "infeasible" },
-                    "checks": checks,
-                });
-                println!("{}", serde_json::to_string_pretty(&value)?);
+                println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                print!("{}", report::objective_check_table(&t, &checks));
+                print!("{}", report::objective_check_table(&t, &report.checks));
             }
             return Ok(());
         }
@@ -456,7 +431,7 @@ fn run_objective_optimize(
         Ok(r) => r,
         // Robots that cannot all fit: a target that cannot be met, not bad input.
         Err(e @ ConnectivityError::Infeasible { .. }) => {
-            let checks = objective_checks(t);
+            let checks = pipeline::check_objective(t).checks;
             if out.json {
                 let value = serde_json::json!({
                     "verdict": "infeasible",
@@ -810,6 +785,10 @@ fn run_sweep(
                 (
                     "summary.json".into(),
                     export::to_json_pretty(&summary_json).into_bytes(),
+                ),
+                (
+                    "errors.svg".into(),
+                    export::sweep_errors_svg(&rows, tolerance).into_bytes(),
                 ),
             ],
         )?;

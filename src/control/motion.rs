@@ -800,9 +800,10 @@ struct Run<'a, 'b> {
 }
 
 /// A BDF run counts as stalled when over its last `STALL_WINDOW` accepted steps the time
-/// advanced by less than `1e-4` of the horizon and by less than 1% of the time already
-/// elapsed, while Newton failed at least once every four steps. 1000 steps, not fewer: a
-/// 200-robot flow slows down for a few hundred steps near t = 0.005 and recovers.
+/// advanced so little that, at that pace, the rest of the horizon would take more steps
+/// than the step limit leaves, and by less than 1% of the time already elapsed, while
+/// Newton failed at least once every four steps. 1000 steps, not fewer: a 200-robot flow
+/// slows down for a few hundred steps near t = 0.005 and recovers.
 const STALL_WINDOW: usize = 1000;
 
 impl<'a, 'b> Run<'a, 'b> {
@@ -1119,7 +1120,14 @@ impl<'a, 'b> Run<'a, 'b> {
                     // elapsed time; a stall adds almost nothing to it (cube-l1: 2e-5 of
                     // it). Without that test 200-robot flows switched at t = 3e-4 or
                     // 5e-3 and crawled from there, where BDF alone reaches the horizon.
-                    if t_new - t_old < 1e-4 * self.settings.horizon
+                    // The pace test is relative to what is left, not to the horizon: an
+                    // ℓ1 flow sliding along a tie of two coordinates (box8-laplacian
+                    // mutated, horizon 5) crawled at 2e-3 per window, under 1% of the
+                    // elapsed time but above 1e-4 of that short horizon, through the
+                    // million-step limit in three minutes; Dopri5 finishes it in 1.4 s.
+                    let left = self.settings.max_steps.saturating_sub(self.steps) as f64;
+                    let window = STALL_WINDOW as f64;
+                    if (t_new - t_old) * left < window * (self.t_end - t_new)
                         && t_new - t_old < 0.01 * (t_old - self.t_start)
                         && fails - fails_old >= STALL_WINDOW / 4
                     {

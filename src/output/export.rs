@@ -1,6 +1,7 @@
 //! Output files. Every file is written to a temporary sibling and renamed into place, so
 //! a reader never sees half a file and an interrupted run leaves the old file intact.
 
+use crate::output::viewer::{ViewerMotion, ViewerTarget};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -282,7 +283,26 @@ pub fn objective_pipeline_files(
     let d = target.model.dim;
     let name = format!("{} — designed formation", target.display_name());
     let last = run.direct.states.last().cloned().unwrap_or_default();
+    let designed =
+        crate::model::spectrum::eigenvalues(&target.model.spectral_matrix(run.designed.coords()));
+    let designed_moments = crate::model::spectrum::moments(&designed, 4);
+    let viewer = crate::output::viewer::viewer_html(
+        &ViewerTarget {
+            title: &target.display_name(),
+            model: &target.model,
+            eigenvalues: Some(&designed),
+            moments: &designed_moments,
+            spacing: target.constraints.spacing,
+            workspace: target.constraints.workspace.as_ref(),
+        },
+        &[ViewerMotion {
+            name: "design then go",
+            times: &run.direct.times,
+            states: &run.direct.states,
+        }],
+    );
     vec![
+        ("viewer.html".into(), viewer.into_bytes()),
         (
             "report.json".into(),
             to_json_pretty(&serde_json::to_value(&run.report).expect("reports serialize"))
@@ -368,7 +388,7 @@ pub fn flow_files(
         series.push(Series {
             name: format!("m_{k}"),
             points: pts,
-            markers: false,
+            marker: None,
             dashed: false,
             colour: j,
         });
@@ -376,7 +396,7 @@ pub fn flow_files(
             series.push(Series {
                 name: format!("m*_{k}"),
                 points: vec![(t_first, *target_m), (t_end, *target_m)],
-                markers: false,
+                marker: None,
                 dashed: true,
                 colour: j,
             });
@@ -406,6 +426,25 @@ pub fn flow_files(
         (format!("{prefix}final_formation.json"), json.into_bytes()),
         (format!("{prefix}moments.svg"), chart.into_bytes()),
         (format!("{prefix}formation.svg"), picture.into_bytes()),
+        (
+            format!("{prefix}viewer.html"),
+            crate::output::viewer::viewer_html(
+                &ViewerTarget {
+                    title: &target.display_name(),
+                    model,
+                    eigenvalues: r.target_eigenvalues.as_deref(),
+                    moments: &r.target_moments,
+                    spacing: target.constraints.spacing,
+                    workspace: target.constraints.workspace.as_ref(),
+                },
+                &[ViewerMotion {
+                    name: "gradient flow",
+                    times: &flow.times,
+                    states: &flow.states,
+                }],
+            )
+            .into_bytes(),
+        ),
     ]
 }
 
@@ -416,7 +455,7 @@ pub fn design_files(
     target: &crate::Target,
     report: &crate::design::optimizer::DesignReport,
 ) -> Vec<(String, Vec<u8>)> {
-    use crate::output::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Marker, Series};
     let d = target.model.dim;
     let mut files = Vec::new();
     for (k, rows) in report.solutions.iter().enumerate() {
@@ -457,7 +496,7 @@ pub fn design_files(
                 .enumerate()
                 .map(|(i, v)| ((i + 1) as f64, *v))
                 .collect(),
-            markers: true,
+            marker: Some(Marker::Ring),
             dashed: false,
             colour: 2,
         });
@@ -465,12 +504,136 @@ pub fn design_files(
     chart = chart.series(Series {
         name: "achieved".into(),
         points: achieved,
-        markers: true,
+        marker: Some(Marker::Disc),
         dashed: false,
         colour: 0,
     });
     files.push(("eigenvalues.svg".into(), chart.to_svg().into_bytes()));
+    if let Some(t) = &report.target_eigenvalues {
+        files.push((
+            "eigenvalue_errors.svg".into(),
+            eigenvalue_errors_svg(t, &[("achieved", &report.eigenvalues, 0)]).into_bytes(),
+        ));
+    }
     files
+}
+
+/// The differences `λ_i − λ*_i` by index, one marker series per formation: the chart of
+/// the eigenvalues themselves squashes them under the largest eigenvalue, and they are
+/// what a design is judged by.
+fn eigenvalue_errors_svg(target: &[f64], achieved: &[(&str, &[f64], usize)]) -> String {
+    use crate::output::plot::{Chart, Marker, Series};
+    let k = achieved.len().max(1) as f64;
+    let mut chart = Chart::new(
+        "Eigenvalue errors λ_i − λ*_i",
+        "index (ascending)",
+        "λ_i − λ*_i",
+    )
+    .series(Series {
+        name: String::new(),
+        points: vec![(0.5, 0.0), (target.len() as f64 + 0.5, 0.0)],
+        marker: None,
+        dashed: true,
+        colour: 8,
+    });
+    for (j, (name, values, colour)) in achieved.iter().enumerate() {
+        // Side by side within each index, so coinciding markers stay visible.
+        let shift = 0.3 * (j as f64 - (k - 1.0) / 2.0) / k;
+        chart = chart.series(Series {
+            name: name.to_string(),
+            points: values
+                .iter()
+                .zip(target)
+                .enumerate()
+                .map(|(i, (a, b))| ((i + 1) as f64 + shift, a - b))
+                .collect(),
+            marker: Some(Marker::Disc),
+            dashed: false,
+            colour: *colour,
+        });
+    }
+    chart.to_svg()
+}
+
+/// Histograms of the final max eigenvalue errors of a sweep, both methods, over decades
+/// of the error (a run with error 0 counts in the lowest bin). Runs that failed are left
+/// out.
+pub fn sweep_errors_svg(rows: &[crate::pipeline::SweepRow], tolerance: f64) -> String {
+    use crate::output::plot::{Chart, Series};
+    let ok: Vec<&crate::pipeline::SweepRow> = rows.iter().filter(|r| r.error.is_none()).collect();
+    let logs = |f: &dyn Fn(&crate::pipeline::SweepRow) -> f64| -> Vec<f64> {
+        ok.iter()
+            .map(|r| f(r))
+            .filter(|e| e.is_finite())
+            .map(|e| e.max(1e-16).log10())
+            .collect()
+    };
+    let flow = logs(&|r| r.flow_error);
+    let direct = logs(&|r| r.direct_error);
+    let all: Vec<f64> = flow.iter().chain(&direct).copied().collect();
+    let lo = all.iter().copied().fold(f64::INFINITY, f64::min).floor();
+    let hi = all
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max)
+        .floor()
+        + 1.0;
+    let (lo, hi) = if lo.is_finite() && hi > lo {
+        (lo, hi)
+    } else {
+        (-16.0, 0.0)
+    };
+    // Half-decade bins; each histogram drawn as a step outline.
+    let width = 0.5;
+    let bins = ((hi - lo) / width).round().max(1.0) as usize;
+    let steps = |values: &[f64]| -> Vec<(f64, f64)> {
+        let mut count = vec![0usize; bins];
+        for v in values {
+            let b = (((v - lo) / width).floor().max(0.0) as usize).min(bins - 1);
+            count[b] += 1;
+        }
+        let mut pts = vec![(10f64.powf(lo), 0.0)];
+        for (b, c) in count.iter().enumerate() {
+            let (x0, x1) = (lo + b as f64 * width, lo + (b + 1) as f64 * width);
+            pts.push((10f64.powf(x0), *c as f64));
+            pts.push((10f64.powf(x1), *c as f64));
+        }
+        pts.push((10f64.powf(hi), 0.0));
+        pts
+    };
+    let top = ok.len().max(1) as f64;
+    Chart::new(
+        &format!("Final max eigenvalue errors of {} runs", ok.len()),
+        "max |λ_i − λ*_i| at the end (log scale)",
+        "runs",
+    )
+    .log_x()
+    .series(Series {
+        name: "gradient flow".into(),
+        points: steps(&flow),
+        marker: None,
+        dashed: false,
+        colour: 0,
+    })
+    .series(Series {
+        name: "design then go".into(),
+        points: steps(&direct),
+        marker: None,
+        dashed: true,
+        colour: 1,
+    })
+    .series(Series {
+        name: format!("tolerance {tolerance}"),
+        points: if tolerance > 0.0 {
+            vec![(tolerance, 0.0), (tolerance, top)]
+        } else {
+            Vec::new()
+        },
+        marker: None,
+        dashed: true,
+        colour: 8,
+    })
+    .to_svg()
 }
 
 /// At most `limit` evenly spaced indices of `0..len`, always with the last.
@@ -516,22 +679,51 @@ fn drawn(run: &crate::pipeline::PipelineRun) -> Vec<Drawn<'_>> {
     out
 }
 
-/// Both sets of trajectories over the workspace (the first two coordinates; position
-/// against time in one dimension), with the start and final positions marked.
+/// Both sets of trajectories over the workspace, with equal scales on both axes (position
+/// against time in one dimension; three projections in three), with the start and final
+/// positions marked. Robots have one colour each; the markers are dark grey, told apart
+/// by shape, so that no robot's colour is a marker's.
 fn trajectories_svg(run: &crate::pipeline::PipelineRun, d: usize) -> String {
-    use crate::output::plot::{Chart, Series};
-    let (x_label, y_label) = if d == 1 { ("t", "x") } else { ("x", "y") };
-    let title = if d == 3 {
-        "Trajectories (projected on x, y): flow solid, design-then-go dashed"
-    } else {
-        "Trajectories: gradient flow solid, design then go dashed"
+    let planes: &[(usize, usize)] = match d {
+        3 => &[(0, 1), (0, 2), (1, 2)],
+        _ => &[(0, 1)],
     };
-    let mut chart = Chart::new(title, x_label, y_label);
+    let panels: Vec<String> = planes
+        .iter()
+        .map(|&plane| trajectories_panel(run, d, plane))
+        .collect();
+    crate::output::plot::side_by_side(&panels)
+}
+
+/// One projection of [`trajectories_svg`], on coordinates `plane`.
+fn trajectories_panel(
+    run: &crate::pipeline::PipelineRun,
+    d: usize,
+    plane: (usize, usize),
+) -> String {
+    use crate::output::plot::{Chart, Marker, ROBOT_COLOURS, Series};
+    const AXES: [&str; 3] = ["x", "y", "z"];
+    let (x_label, y_label) = if d == 1 {
+        ("t", "x")
+    } else {
+        (AXES[plane.0], AXES[plane.1])
+    };
+    let title = match d {
+        3 => format!(
+            "Trajectories on {}–{}: flow solid, design-then-go dashed",
+            AXES[plane.0], AXES[plane.1]
+        ),
+        _ => "Trajectories: gradient flow solid, design then go dashed".to_string(),
+    };
+    let mut chart = Chart::new(&title, x_label, y_label);
+    if d > 1 {
+        chart = chart.equal_aspect();
+    }
     let point = |t: f64, x: &[f64], i: usize| {
         if d == 1 {
             (t, x[i])
         } else {
-            (x[i * d], x[i * d + 1])
+            (x[i * d + plane.0], x[i * d + plane.1])
         }
     };
     let start: Vec<f64> = run.report.start.concat();
@@ -550,9 +742,9 @@ fn trajectories_svg(run: &crate::pipeline::PipelineRun, d: usize) -> String {
                     .iter()
                     .map(|&k| point(m.times[k], &m.states[k], i))
                     .collect(),
-                markers: false,
+                marker: None,
                 dashed: m.dashed,
-                colour: i % crate::output::plot::PALETTE.len(),
+                colour: i % ROBOT_COLOURS,
             });
         }
         let last = m.states.last().expect("a motion has a state");
@@ -560,17 +752,17 @@ fn trajectories_svg(run: &crate::pipeline::PipelineRun, d: usize) -> String {
         chart = chart.series(Series {
             name: format!("{label} final"),
             points: (0..n).map(|i| point(t_last, last, i)).collect(),
-            markers: true,
+            marker: Some(if m.dashed { Marker::Ring } else { Marker::Disc }),
             dashed: false,
-            colour: if m.dashed { 7 } else { 6 },
+            colour: ROBOT_COLOURS,
         });
     }
     chart = chart.series(Series {
         name: "start".into(),
         points: (0..n).map(|i| point(0.0, &start, i)).collect(),
-        markers: true,
+        marker: Some(Marker::Square),
         dashed: false,
-        colour: 8,
+        colour: ROBOT_COLOURS,
     });
     chart.to_svg()
 }
@@ -605,7 +797,7 @@ fn spectral_error_svg(
                 .into_iter()
                 .map(|k| (m.times[k], error(&m.states[k])))
                 .collect(),
-            markers: false,
+            marker: None,
             dashed: false,
             colour: m.colour,
         });
@@ -615,7 +807,7 @@ fn spectral_error_svg(
 
 /// Target against achieved eigenvalues of both motions.
 fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun, designed: &[f64]) -> String {
-    use crate::output::plot::{Chart, Series};
+    use crate::output::plot::{Chart, Marker, Series};
     // Each series is shifted a little sideways so coinciding markers stay visible.
     let indexed = |v: &[f64], shift: f64| -> Vec<(f64, f64)> {
         v.iter()
@@ -633,7 +825,7 @@ fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun, designed: &[f64]
         chart = chart.series(Series {
             name: "requested".into(),
             points: indexed(requested, -0.15),
-            markers: true,
+            marker: Some(Marker::Cross),
             dashed: true,
             colour: 3,
         });
@@ -641,7 +833,7 @@ fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun, designed: &[f64]
     chart = chart.series(Series {
         name: "designed (target)".into(),
         points: indexed(designed, -0.05),
-        markers: true,
+        marker: Some(Marker::Ring),
         dashed: false,
         colour: 2,
     });
@@ -666,7 +858,7 @@ fn pipeline_eigenvalues_svg(run: &crate::pipeline::PipelineRun, designed: &[f64]
             chart = chart.series(Series {
                 name: name.into(),
                 points: indexed(v, shift),
-                markers: true,
+                marker: Some(Marker::Disc),
                 dashed: false,
                 colour,
             });
@@ -762,6 +954,61 @@ pub fn pipeline_files(run: &crate::pipeline::PipelineRun) -> Vec<(String, Vec<u8
     files.push((
         "eigenvalues.svg".into(),
         pipeline_eigenvalues_svg(run, &designed_eigenvalues).into_bytes(),
+    ));
+    let r = &run.report;
+    let finals: Vec<(&str, &[f64], usize)> = [
+        (
+            "gradient flow",
+            r.flow
+                .as_ref()
+                .map(|f| &f.motion.outcome.final_eigenvalues[..]),
+            0,
+        ),
+        (
+            "design then go",
+            r.direct
+                .as_ref()
+                .map(|d| &d.motion.outcome.final_eigenvalues[..]),
+            1,
+        ),
+    ]
+    .into_iter()
+    .filter_map(|(name, v, colour)| v.map(|v| (name, v, colour)))
+    .collect();
+    files.push((
+        "eigenvalue_errors.svg".into(),
+        eigenvalue_errors_svg(&designed_eigenvalues, &finals).into_bytes(),
+    ));
+    let mut motions: Vec<ViewerMotion<'_>> = Vec::new();
+    if let Some(f) = &run.flow {
+        motions.push(ViewerMotion {
+            name: "gradient flow",
+            times: &f.times,
+            states: &f.states,
+        });
+    }
+    if let Some(m) = &run.direct {
+        motions.push(ViewerMotion {
+            name: "design then go",
+            times: &m.times,
+            states: &m.states,
+        });
+    }
+    let designed_moments = crate::model::spectrum::moments(&designed_eigenvalues, 4);
+    files.push((
+        "viewer.html".into(),
+        crate::output::viewer::viewer_html(
+            &ViewerTarget {
+                title: &run.report.target,
+                model: &designed.model,
+                eigenvalues: Some(&designed_eigenvalues),
+                moments: &designed_moments,
+                spacing: designed.constraints.spacing,
+                workspace: designed.constraints.workspace.as_ref(),
+            },
+            &motions,
+        )
+        .into_bytes(),
     ));
     if let Some(f) = &run.flow {
         files.push((

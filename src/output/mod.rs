@@ -1,4 +1,6 @@
-//! Output: files written atomically ([`export`]) and SVG charts ([`plot`]).
+//! Output: files written atomically ([`export`]), SVG charts ([`plot`]) and the animated
+//! viewer ([`viewer`]).
 
 pub mod export;
 pub mod plot;
+pub mod viewer;

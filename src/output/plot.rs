@@ -17,6 +17,38 @@ pub(crate) const PALETTE: [&str; 9] = [
     "#333333",
 ];
 
+/// The palette's colours for robots: all but the last, which is the markers' dark grey.
+pub const ROBOT_COLOURS: usize = PALETTE.len() - 1;
+
+/// SVG pictures side by side in one SVG (three projections of a 3-D formation).
+pub fn side_by_side(panels: &[String]) -> String {
+    if panels.len() == 1 {
+        return panels[0].clone();
+    }
+    let size = |svg: &str, key: &str| -> f64 {
+        svg.split(&format!(" {key}=\""))
+            .nth(1)
+            .and_then(|r| r.split('"').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0)
+    };
+    let height = panels.iter().map(|p| size(p, "height")).fold(0.0, f64::max);
+    let mut x = 0.0;
+    let mut body = String::new();
+    for p in panels {
+        // A nested <svg> at its offset: the panel's own coordinates are kept.
+        let inner = p
+            .trim_end()
+            .replacen("<svg ", &format!("<svg x=\"{x}\" y=\"0\" "), 1);
+        body.push_str(&inner);
+        x += size(p, "width");
+    }
+    format!(
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{x}" height="{height}" viewBox="0 0 {x} {height}">{body}</svg>
+"#
+    )
+}
+
 fn escape(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
@@ -53,6 +85,55 @@ fn label(v: f64) -> String {
     }
 }
 
+/// A marker shape. Shapes tell marker series apart without colour, so the colours can be
+/// left to the lines (one per robot in the trajectory charts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Marker {
+    /// A filled disc.
+    Disc,
+    /// A hollow ring.
+    Ring,
+    /// A filled square.
+    Square,
+    /// A diagonal cross.
+    Cross,
+}
+
+impl Marker {
+    /// The marker centred at `(x, y)`, `r` its radius in pixels.
+    fn svg(self, x: f64, y: f64, r: f64, colour: &str) -> String {
+        match self {
+            Marker::Disc => format!(
+                r#"<circle cx="{x:.1}" cy="{y:.1}" r="{r}" fill="{colour}" fill-opacity="0.85"/>"#
+            ),
+            Marker::Ring => format!(
+                r#"<circle cx="{x:.1}" cy="{y:.1}" r="{r}" fill="none" stroke="{colour}" stroke-width="1.8"/>"#
+            ),
+            Marker::Square => format!(
+                r#"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{colour}"/>"#,
+                x - 0.85 * r,
+                y - 0.85 * r,
+                1.7 * r,
+                1.7 * r
+            ),
+            Marker::Cross => format!(
+                r#"<path d="M{:.1},{:.1}L{:.1},{:.1}M{:.1},{:.1}L{:.1},{:.1}" stroke="{colour}" stroke-width="2"/>"#,
+                x - r,
+                y - r,
+                x + r,
+                y + r,
+                x - r,
+                y + r,
+                x + r,
+                y - r
+            ),
+        }
+    }
+}
+
+/// The radius of a marker, in pixels; the plot range is padded by it.
+const MARKER_R: f64 = 4.5;
+
 /// One series of a [`Chart`].
 #[derive(Debug, Clone)]
 pub struct Series {
@@ -60,8 +141,8 @@ pub struct Series {
     pub name: String,
     /// Points `(x, y)`.
     pub points: Vec<(f64, f64)>,
-    /// Draw markers instead of a line.
-    pub markers: bool,
+    /// Draw markers of this shape instead of a line.
+    pub marker: Option<Marker>,
     /// Dashed line (used for targets).
     pub dashed: bool,
     /// Colour index into the palette (nine colours, repeating).
@@ -74,7 +155,7 @@ pub struct Series {
 /// use spectral_design::output::plot::{Chart, Series};
 /// let svg = Chart::new("m_2", "t", "moment")
 ///     .series(Series { name: "m_2".into(), points: vec![(0.0, 1.0), (1.0, 0.5)],
-///                      markers: false, dashed: false, colour: 0 })
+///                      marker: None, dashed: false, colour: 0 })
 ///     .to_svg();
 /// assert!(svg.starts_with("<svg") && svg.contains("m_2"));
 /// ```
@@ -86,6 +167,7 @@ pub struct Chart {
     series: Vec<Series>,
     log_x: bool,
     log_y: bool,
+    equal: bool,
 }
 
 impl Chart {
@@ -98,6 +180,7 @@ impl Chart {
             series: Vec::new(),
             log_x: false,
             log_y: false,
+            equal: false,
         }
     }
 
@@ -117,6 +200,13 @@ impl Chart {
     /// Use a logarithmic y axis (non-positive values are dropped).
     pub fn log_y(mut self) -> Chart {
         self.log_y = true;
+        self
+    }
+
+    /// Equal scales on both axes (a spatial plot: a formation must not look stretched).
+    /// The range of the shorter side grows about its centre.
+    pub fn equal_aspect(mut self) -> Chart {
+        self.equal = true;
         self
     }
 
@@ -171,17 +261,44 @@ impl Chart {
         if !x0.is_finite() {
             (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
         }
-        if x1 - x0 < 1e-12 {
-            x1 = x0 + 1.0;
+        // Degenerate ranges widened; then 5% on each side, and a marker's radius more, so
+        // that no marker is cut by the plot box.
+        let widen = |a: &mut f64, b: &mut f64| {
+            if *b - *a < 1e-12 * a.abs().max(b.abs()).max(1.0) {
+                let half = if self.equal {
+                    0.0
+                } else {
+                    0.5 * a.abs().max(1.0)
+                };
+                *a -= half;
+                *b += half;
+            }
+        };
+        widen(&mut x0, &mut x1);
+        widen(&mut y0, &mut y1);
+        if self.equal {
+            // Units per pixel equal on both axes.
+            let per = ((x1 - x0) / Frame::PW)
+                .max((y1 - y0) / Frame::PH)
+                .max(1e-300);
+            let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+            (x0, x1) = (cx - per * Frame::PW / 2.0, cx + per * Frame::PW / 2.0);
+            (y0, y1) = (cy - per * Frame::PH / 2.0, cy + per * Frame::PH / 2.0);
         }
-        let pad = ((y1 - y0) * 0.05).max(1e-9 * y1.abs().max(1.0));
-        if y1 - y0 < 1e-12 {
-            y0 -= 0.5;
-            y1 += 0.5;
-        } else {
-            y0 -= pad;
-            y1 += pad;
+        let markers = self.series.iter().any(|s| s.marker.is_some());
+        let extra = if markers { MARKER_R + 2.0 } else { 0.0 };
+        let (px, py) = (
+            0.05 * (x1 - x0) + extra * (x1 - x0) / Frame::PW,
+            0.05 * (y1 - y0) + extra * (y1 - y0) / Frame::PH,
+        );
+        // A log axis starting at its data looks cut less than a linear one: only y is
+        // padded there.
+        if !self.log_x {
+            x0 -= px;
+            x1 += px;
         }
+        y0 -= py;
+        y1 += py;
         Frame { x0, x1, y0, y1 }
     }
 
@@ -260,12 +377,9 @@ impl Chart {
                 .filter(|(x, y)| self.keep(*x, *y))
                 .map(|(x, y)| (f.sx(self.tx(*x)), f.sy(self.ty(*y))))
                 .collect();
-            if series.markers {
+            if let Some(marker) = series.marker {
                 for (x, y) in &visible {
-                    let _ = write!(
-                        s,
-                        r#"<circle cx="{x:.1}" cy="{y:.1}" r="4" fill="{colour}" fill-opacity="0.8"/>"#
-                    );
+                    s.push_str(&marker.svg(*x, *y, MARKER_R, colour));
                 }
             } else if !visible.is_empty() {
                 let path: Vec<String> = visible
@@ -294,10 +408,20 @@ impl Chart {
             } else {
                 ""
             };
+            // The legend shows what the plot shows: the marker, or the line.
+            match series.marker {
+                Some(marker) => s.push_str(&marker.svg(lx + 9.0, ly, MARKER_R, colour)),
+                None => {
+                    let _ = write!(
+                        s,
+                        r#"<line x1="{lx}" y1="{ly}" x2="{}" y2="{ly}" stroke="{colour}" stroke-width="3"{dash}/>"#,
+                        lx + 18.0
+                    );
+                }
+            }
             let _ = write!(
                 s,
-                r#"<line x1="{lx}" y1="{ly}" x2="{}" y2="{ly}" stroke="{colour}" stroke-width="3"{dash}/><text x="{}" y="{}">{}</text>"#,
-                lx + 18.0,
+                r#"<text x="{}" y="{}">{}</text>"#,
                 lx + 24.0,
                 ly + 4.0,
                 escape(&series.name)
@@ -329,8 +453,9 @@ impl Frame {
     }
 }
 
-/// A formation drawn in the plane (the first two coordinates; `d = 1` on a line), with
-/// every edge's width proportional to its weight, as the paper's Fig. 4.
+/// A formation drawn with every edge's width proportional to its weight, as the paper's
+/// Fig. 4: in the plane (on a line for `d = 1`; three projections, x–y, x–z and y–z, for
+/// `d = 3`), with equal scales, axes with ticks and a scale bar.
 ///
 /// ```
 /// let svg = spectral_design::output::plot::formation_svg("pair", 2, &[0.0, 0.0, 1.0, 0.0],
@@ -344,15 +469,36 @@ pub fn formation_svg(
     weights: &nalgebra::DMatrix<f64>,
     workspace: Option<(&[f64], &[f64])>,
 ) -> String {
+    match dim {
+        3 => {
+            let panels: Vec<String> = [(0, 1), (0, 2), (1, 2)]
+                .iter()
+                .map(|&plane| formation_panel(title, dim, plane, x, weights, workspace))
+                .collect();
+            side_by_side(&panels)
+        }
+        _ => formation_panel(title, dim, (0, 1), x, weights, workspace),
+    }
+}
+
+/// One projection of [`formation_svg`], on the coordinates `plane`.
+fn formation_panel(
+    title: &str,
+    dim: usize,
+    plane: (usize, usize),
+    x: &[f64],
+    weights: &nalgebra::DMatrix<f64>,
+    workspace: Option<(&[f64], &[f64])>,
+) -> String {
+    const AXES: [&str; 3] = ["x", "y", "z"];
     let n = x.len() / dim;
-    let xy = |i: usize| -> (f64, f64) {
-        let p = &x[i * dim..(i + 1) * dim];
-        (p[0], if dim > 1 { p[1] } else { 0.0 })
-    };
+    let flat = dim == 1;
+    let at = |p: &[f64]| -> (f64, f64) { (p[plane.0], if flat { 0.0 } else { p[plane.1] }) };
+    let xy = |i: usize| at(&x[i * dim..(i + 1) * dim]);
     let mut pts: Vec<(f64, f64)> = (0..n).map(xy).collect();
     if let Some((lo, hi)) = workspace {
-        pts.push((lo[0], if dim > 1 { lo[1] } else { 0.0 }));
-        pts.push((hi[0], if dim > 1 { hi[1] } else { 0.0 }));
+        pts.push(at(lo));
+        pts.push(at(hi));
     }
     let (x0, x1, y0, y1) = pts.iter().fold(
         (
@@ -364,24 +510,28 @@ pub fn formation_svg(
         |(a, b, c, d), (px, py)| (a.min(*px), b.max(*px), c.min(*py), d.max(*py)),
     );
     let span = (x1 - x0).max(y1 - y0).max(1e-9);
-    let size = 520.0;
-    let pad = 40.0;
-    let scale = (size - 2.0 * pad) / span;
-    let cx = (x0 + x1) / 2.0;
-    let cy = (y0 + y1) / 2.0;
-    let sx = |v: f64| size / 2.0 + (v - cx) * scale;
-    let sy = |v: f64| size / 2.0 + 12.0 - (v - cy) * scale;
+    // The plot box: room on the left and below for the tick labels, and a robot's radius
+    // plus a margin inside it so that no robot is cut off.
+    let (size, left, top, bottom, right): (f64, f64, f64, f64, f64) =
+        (520.0, 52.0, 30.0, 40.0, 14.0);
+    let (bw, bh) = (size - left - right, size - top - bottom);
+    let inner = 14.0;
+    let scale = (bw.min(bh) - 2.0 * inner) / span;
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let sx = |v: f64| left + bw / 2.0 + (v - cx) * scale;
+    let sy = |v: f64| top + bh / 2.0 - (v - cy) * scale;
+    // The data range the box shows, for the ticks.
+    let (vx0, vx1) = (cx - bw / 2.0 / scale, cx + bw / 2.0 / scale);
+    let (vy0, vy1) = (cy - bh / 2.0 / scale, cy + bh / 2.0 / scale);
     let mut s = String::new();
     let _ = write!(
         s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{size}" height="{}" viewBox="0 0 {size} {}" font-family="sans-serif" font-size="11"><rect width="100%" height="100%" fill="white"/>"#,
-        size + 24.0,
-        size + 24.0
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{size}" height="{size}" viewBox="0 0 {size} {size}" font-family="sans-serif" font-size="11"><rect width="100%" height="100%" fill="white"/>"#
     );
     let note = if dim == 3 {
-        " (projected on x–y)"
+        format!(" ({}–{})", AXES[plane.0], AXES[plane.1])
     } else {
-        ""
+        String::new()
     };
     let _ = write!(
         s,
@@ -389,9 +539,68 @@ pub fn formation_svg(
         size / 2.0,
         escape(title)
     );
+    let _ = write!(
+        s,
+        r##"<rect x="{left}" y="{top}" width="{bw}" height="{bh}" fill="none" stroke="#444"/>"##
+    );
+    for t in ticks(vx0, vx1, 6) {
+        let px = sx(t);
+        let _ = write!(
+            s,
+            r##"<line x1="{px:.1}" y1="{}" x2="{px:.1}" y2="{}" stroke="#444"/><text x="{px:.1}" y="{}" text-anchor="middle">{}</text>"##,
+            top + bh,
+            top + bh + 4.0,
+            top + bh + 16.0,
+            label(t)
+        );
+    }
+    let _ = write!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
+        left + bw / 2.0,
+        size - 6.0,
+        AXES[plane.0]
+    );
+    if !flat {
+        for t in ticks(vy0, vy1, 6) {
+            let py = sy(t);
+            let _ = write!(
+                s,
+                r##"<line x1="{}" y1="{py:.1}" x2="{left}" y2="{py:.1}" stroke="#444"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
+                left - 4.0,
+                left - 6.0,
+                py + 4.0,
+                label(t)
+            );
+        }
+        let _ = write!(
+            s,
+            r#"<text transform="translate(12 {}) rotate(-90)" text-anchor="middle">{}</text>"#,
+            top + bh / 2.0,
+            AXES[plane.1]
+        );
+    }
+    // A scale bar of a round length, about a fifth of the box, in its top right corner.
+    let most = 0.2 * bw / scale;
+    let mag = 10f64.powf(most.log10().floor());
+    let bar = [5.0, 2.0, 1.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|&v| v <= most)
+        .unwrap_or(mag);
+    let (bx1, by) = (left + bw - 10.0, top + 16.0);
+    let bx0 = bx1 - bar * scale;
+    let _ = write!(
+        s,
+        r##"<line x1="{bx0:.1}" y1="{by}" x2="{bx1:.1}" y2="{by}" stroke="#111" stroke-width="2.5"/><text x="{:.1}" y="{}" text-anchor="middle">{}</text>"##,
+        (bx0 + bx1) / 2.0,
+        by - 5.0,
+        label(bar)
+    );
     if let Some((lo, hi)) = workspace {
-        let (ax, ay) = (sx(lo[0]), sy(if dim > 1 { hi[1] } else { 0.0 }));
-        let (bx, by) = (sx(hi[0]), sy(if dim > 1 { lo[1] } else { 0.0 }));
+        let (a, b) = (at(lo), at(hi));
+        let (ax, ay) = (sx(a.0), sy(b.1));
+        let (bx, by) = (sx(b.0), sy(a.1));
         let _ = write!(
             s,
             r##"<rect x="{ax:.1}" y="{ay:.1}" width="{:.1}" height="{:.1}" fill="none" stroke="#999" stroke-dasharray="4 3"/>"##,

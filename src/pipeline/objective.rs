@@ -13,6 +13,63 @@ use crate::design::connectivity::{
 use crate::model::network::Formation;
 use crate::model::target::{Objective, ObjectiveTarget};
 
+/// The check of an objective target: it names no spectrum, so the one question is whether
+/// the robots fit, at the spacing, in the workspace (always, without a workspace).
+#[derive(Debug, Clone, Serialize)]
+pub struct ObjectiveCheck {
+    /// The target's name.
+    pub target: String,
+    /// The number of robots.
+    pub n: usize,
+    /// The matrix whose spectrum the objective is about.
+    pub matrix: crate::model::network::NetworkMatrix,
+    /// What is to be maximized.
+    pub objective: Objective,
+    /// `feasible` or `infeasible`.
+    pub verdict: &'static str,
+    /// The packing condition, when there is a workspace.
+    pub checks: Vec<crate::design::Condition>,
+}
+
+/// Check an objective target.
+///
+/// ```
+/// use spectral_design::model::target::Job;
+/// use spectral_design::pipeline::check_objective;
+/// let Job::Objective(t) = Job::from_json(r#"{"objective": "max_algebraic_connectivity",
+///     "n": 50, "dim": 2, "c": 1, "metric": "l2", "spacing": 1,
+///     "workspace": {"min": [0, 0], "max": [2, 2]}}"#).unwrap() else { panic!() };
+/// assert_eq!(check_objective(&t).verdict, "infeasible");
+/// ```
+pub fn check_objective(t: &ObjectiveTarget) -> ObjectiveCheck {
+    let checks: Vec<crate::design::Condition> = t
+        .constraints
+        .workspace
+        .as_ref()
+        .map(|w| {
+            crate::design::realizability::packing_condition(
+                t.n,
+                t.constraints.spacing,
+                &w.sides(),
+                t.model.metric,
+            )
+        })
+        .into_iter()
+        .collect();
+    ObjectiveCheck {
+        target: t.display_name(),
+        n: t.n,
+        matrix: t.model.matrix,
+        objective: t.objective,
+        verdict: if checks.iter().all(|c| c.passed) {
+            "feasible"
+        } else {
+            "infeasible"
+        },
+        checks,
+    }
+}
+
 /// What the pipeline did on an objective target.
 #[derive(Debug, Clone, Serialize)]
 pub struct ObjectiveReport {
