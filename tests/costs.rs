@@ -19,7 +19,8 @@ fn positions(n: usize, d: usize) -> impl Strategy<Value = Vec<f64>> {
     })
 }
 
-/// A model (either metric, either spectral matrix) and two formations.
+/// A model (either metric, either spectral matrix, with or without a communication
+/// range) and two formations.
 fn case() -> impl Strategy<Value = (NetworkModel, Vec<f64>, Vec<f64>)> {
     (
         3usize..=9,
@@ -27,17 +28,44 @@ fn case() -> impl Strategy<Value = (NetworkModel, Vec<f64>, Vec<f64>)> {
         prop::bool::ANY,
         0.5f64..2.0,
         prop::bool::ANY,
+        prop::option::of(0.6f64..3.0),
     )
-        .prop_flat_map(|(n, d, l1, c, laplacian)| {
+        .prop_flat_map(|(n, d, l1, c, laplacian, range)| {
             let metric = if l1 { Metric::L1 } else { Metric::L2 };
             let matrix = if laplacian {
                 NetworkMatrix::Laplacian
             } else {
                 NetworkMatrix::Adjacency
             };
-            let model = NetworkModel::new(d, c, metric).unwrap().with_matrix(matrix);
+            let model = NetworkModel::new(d, c, metric)
+                .unwrap()
+                .with_matrix(matrix)
+                .with_range(range)
+                .unwrap();
             (Just(model), positions(n, d), positions(n, d))
         })
+        .prop_filter("a pair near the cutoff", |(m, x, o)| {
+            clear_of_cutoff(m, x) && clear_of_cutoff(m, o)
+        })
+}
+
+/// Whether no pair lies in the last 20% of the range, where the weight is below 0.7% of
+/// its uncut value and its relative curvature `~1/(R − d)²` makes finite differences and
+/// relative comparisons measure rounding rather than the gradient.
+fn clear_of_cutoff(model: &NetworkModel, x: &[f64]) -> bool {
+    let Some(r) = model.range else {
+        return true;
+    };
+    let d = model.dim;
+    let n = x.len() / d;
+    (0..n).all(|i| {
+        ((i + 1)..n).all(|j| {
+            let dist = model
+                .metric
+                .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+            !(0.8 * r..r).contains(&dist)
+        })
+    })
 }
 
 /// Both spectral matrices of one model.
@@ -53,9 +81,11 @@ fn costs(model: &NetworkModel, x: &[f64], other: &[f64]) -> Vec<(String, Box<dyn
     let l = eigenvalues(&model.spectral_matrix(other));
     let n = l.len();
     let m = moments(&l, n);
+    // Within a communication range a moment can be 0 (no closed walk of that length
+    // inside the range): its barrier target then sits a little below 0.
     let inside: Vec<f64> = moments(&eigenvalues(&model.spectral_matrix(x)), n)
         .iter()
-        .map(|v| 0.7 * v)
+        .map(|&v| if v > 1e-9 { 0.7 * v } else { v - 1e-3 })
         .collect();
     let s = (n / 2).max(2);
     vec![
@@ -123,11 +153,38 @@ fn eigenvalue_gap(model: &NetworkModel, x: &[f64]) -> f64 {
 /// (h = g/100). Below g = 1e-5 that step would drown in rounding (ε·|F|/h), so such
 /// points are left to the invariance tests.
 fn step_for(name: &str, model: &NetworkModel, x: &[f64]) -> Option<f64> {
+    // Within a range, a weight near the cutoff behaves like (1 − d/R)⁴, and a moment of
+    // order k like its k-th power: curved on the scale (R − d)/4k, so the step must be
+    // well below that for a central difference to be accurate (a pair 0.013 inside
+    // R = 0.6 missed by 3e-5 with h = 1e-5). Pairs so close to the cutoff that no step
+    // above rounding resolves them are not tested here.
+    let edge = match model.range {
+        Some(r) => {
+            let d = model.dim;
+            let n = x.len() / d;
+            let mut gap = f64::INFINITY;
+            for i in 0..n {
+                for j in (i + 1)..n {
+                    let dist = model
+                        .metric
+                        .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+                    if dist < r {
+                        gap = gap.min(r - dist);
+                    }
+                }
+            }
+            gap / (4000.0 * n as f64)
+        }
+        None => f64::INFINITY,
+    };
+    if edge < 1e-9 {
+        return None;
+    }
     if name != "eigenvalues" {
-        return Some(1e-5);
+        return Some(1e-5f64.min(edge));
     }
     let gap = eigenvalue_gap(model, x);
-    (gap >= 1e-5).then(|| (gap / 100.0).min(1e-5))
+    (gap >= 1e-5).then(|| (gap / 100.0).min(1e-5).min(edge))
 }
 
 fn norm(v: &[f64]) -> f64 {
@@ -413,7 +470,8 @@ fn hessians_match(model: &NetworkModel, x: &[f64], other: &[f64]) -> Result<(), 
             prop_assert!(
                 name == "eigenvalues"
                     || cost.moment_order().is_some_and(|s| s > 8)
-                    || model.matrix == NetworkMatrix::Laplacian,
+                    || model.matrix == NetworkMatrix::Laplacian
+                    || model.range.is_some(),
                 "{name}: no Hessian"
             );
             continue;

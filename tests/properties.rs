@@ -8,7 +8,7 @@ use spectral_design::design::realizability::{Verdict, check, eigenvalue_uncertai
 use spectral_design::model::spectrum::{
     eigenvalues, elementary_from_moments, moments, moments_of_matrix, moments_to_eigenvalues,
 };
-use spectral_design::{Formation, Metric, NetworkModel, Target};
+use spectral_design::{Formation, Metric, NetworkMatrix, NetworkModel, Target};
 
 /// A random formation in the unit cube with no two robots closer than 0.02, with a random
 /// model: n in 2..=12, d in 1..=3, either metric, c in [0.3, 4].
@@ -135,6 +135,44 @@ proptest! {
         );
         let mt = Target::from_json(&json).unwrap();
         let fails = failed(&mt);
+        prop_assert!(fails.is_empty(), "moment target (s = {s}) failed {fails:?}");
+    }
+
+    #[test]
+    fn truncated_formations_pass_every_condition(
+        (model, f) in formation_case(),
+        range in 0.1f64..2.0,
+        laplacian in prop::bool::ANY,
+        s in 1usize..=12,
+    ) {
+        // Within a communication range some weights are 0 and the network may even be
+        // disconnected: the conditions re-derived for truncation must still hold for
+        // every formation (docs/decentralized.md).
+        let matrix = if laplacian { NetworkMatrix::Laplacian } else { NetworkMatrix::Adjacency };
+        let model = model.with_matrix(matrix).with_range(Some(range)).unwrap();
+        let l = eigenvalues(&model.spectral_matrix(f.coords()));
+        let extra = format!(
+            r#", "range": {range}, "matrix": "{}"{}"#,
+            if laplacian { "laplacian" } else { "adjacency" },
+            constraints_of(&model, &f)
+        );
+        let head = format!(
+            r#""dim": {}, "c": {}, "metric": "{}""#,
+            model.dim, model.c, model.metric.name()
+        );
+        let t = Target::from_json(&format!(r#"{{{head}, "eigenvalues": {l:?}{extra}}}"#)).unwrap();
+        let fails = failed(&t);
+        prop_assert!(fails.is_empty(), "eigenvalue target failed {fails:?}");
+        let ft = Target::from_json(&t.formation_json(&f, "f").to_string()).unwrap();
+        prop_assert_eq!(ft.model.range, Some(range));
+        prop_assert_eq!(check(&ft).verdict, Verdict::Realizable);
+        let s = s.min(l.len());
+        let json = format!(
+            r#"{{{head}, "n": {}, "moments": {:?}{extra}}}"#,
+            l.len(),
+            moments(&l, s)
+        );
+        let fails = failed(&Target::from_json(&json).unwrap());
         prop_assert!(fails.is_empty(), "moment target (s = {s}) failed {fails:?}");
     }
 

@@ -171,6 +171,20 @@ struct FlowArgs {
     out: Option<PathBuf>,
     #[command(flatten)]
     motion: MotionArgs,
+    /// Run the decentralized controller: every robot computes its velocity from messages
+    /// of its neighbours (within the range) and consensus on the moments.
+    #[arg(long)]
+    decentralized: bool,
+    /// Communication range R: no link beyond it, weights cut off smoothly before it
+    /// (overrides the target's `range`; both controllers use it).
+    #[arg(long, value_name = "R", allow_negative_numbers = true)]
+    range: Option<f64>,
+    /// Consensus rounds per control step of the decentralized controller [default: 20].
+    #[arg(long, value_name = "K", allow_negative_numbers = true)]
+    consensus_rounds: Option<i64>,
+    /// Control period of the decentralized controller [default: 0.01].
+    #[arg(long, value_name = "T", allow_negative_numbers = true)]
+    control_period: Option<f64>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy)]
@@ -355,7 +369,21 @@ fn write_output(dir: &std::path::Path, files: &[(String, Vec<u8>)]) -> Result<()
 }
 
 fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> {
-    let target = load(path)?;
+    let mut target = load(path)?;
+    if let Some(r) = args.range {
+        target.model = target
+            .model
+            .with_range(Some(r))
+            .map_err(|e| BadInput(format!("--range: {e}")))?;
+    }
+    if !args.decentralized && (args.consensus_rounds.is_some() || args.control_period.is_some()) {
+        return Err(BadInput(
+            "--consensus-rounds and --control-period are for the decentralized controller \
+             (--decentralized)"
+                .into(),
+        )
+        .into());
+    }
     let spectrum = TargetSpectrum::resolve(&target);
     if let Some(why) = &spectrum.failure {
         // The moment costs need only the moments; the eigenvalue cost refuses below.
@@ -394,6 +422,9 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         }
         None => random_start(target.n, target.model.dim, args.seed),
     };
+    if args.decentralized {
+        return run_decentralized(path, &target, &controller, &start, args, out);
+    }
     prepare_output(args.out.as_deref())?;
     let bar = FlowProgress::new(settings_horizon, out.json);
     let flow = controller
@@ -407,6 +438,49 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         println!("{}", serde_json::to_string_pretty(&flow.report)?);
     } else {
         print!("{}", report::flow_table(&target, &flow.report));
+    }
+    Ok(())
+}
+
+/// `flow --decentralized`: the robot-by-robot controller from the same start.
+fn run_decentralized(
+    path: &std::path::Path,
+    target: &Target,
+    controller: &Controller,
+    start: &spectral_design::Formation,
+    args: &FlowArgs,
+    out: Output,
+) -> Result<()> {
+    use spectral_design::control::decentralized::{DecentralizedController, DecentralizedSettings};
+    let mut settings = DecentralizedSettings::default();
+    if let Some(k) = args.consensus_rounds {
+        let k = usize::try_from(k)
+            .map_err(|_| BadInput(format!("--consensus-rounds must be at least 1, got {k}")))?;
+        settings = settings
+            .with_consensus_rounds(k)
+            .map_err(|e| BadInput(format!("--consensus-rounds: {e}")))?;
+    }
+    if let Some(t) = args.control_period {
+        settings = settings
+            .with_control_period(t)
+            .map_err(|e| BadInput(format!("--control-period: {e}")))?;
+    }
+    let robots = DecentralizedController::new(controller, settings).map_err(|e| bad(path, e))?;
+    prepare_output(args.out.as_deref())?;
+    let run = robots.flow(start).map_err(|e| bad(path, e))?;
+    if let Some(dir) = &args.out {
+        let flow = spectral_design::control::flow::Flow {
+            report: run.report.flow.clone(),
+            times: run.times.clone(),
+            states: run.states.clone(),
+        };
+        write_output(dir, &export::flow_files(target, &flow, ""))?;
+    }
+    if out.json {
+        println!("{}", serde_json::to_string_pretty(&run.report)?);
+    } else {
+        print!("{}", report::flow_table(target, &run.report.flow));
+        print!("{}", report::decentralized_table(&run.report.decentralized));
     }
     Ok(())
 }

@@ -588,3 +588,64 @@ pub fn objective_pipeline_table(
     );
     s
 }
+
+/// The decentralized controller's communication and agreement, as text.
+pub fn decentralized_table(
+    d: &spectral_design::control::decentralized::DecentralizedStats,
+) -> String {
+    let mut s = String::new();
+    let range = d
+        .range
+        .map_or("∞ (everyone talks to everyone)".to_string(), |r| {
+            format!("{r}")
+        });
+    let _ = writeln!(
+        s,
+        "decentralized: range {range}, {} consensus rounds per step, control period {}, speed limit {}",
+        d.consensus_rounds, d.control_period, d.max_speed
+    );
+    let _ = writeln!(
+        s,
+        "  control steps {}, {} rounds of messages per step",
+        d.control_steps, d.rounds_per_step
+    );
+    let _ = writeln!(
+        s,
+        "  messages per robot per step {:.1} (max {}), bytes per robot per step {:.0} (max {})",
+        d.messages_per_robot_per_step,
+        d.max_messages_per_robot_per_step,
+        d.bytes_per_robot_per_step,
+        d.max_bytes_per_robot_per_step
+    );
+    let _ = writeln!(
+        s,
+        "  largest neighbourhood held {} robots, largest degree {}",
+        d.largest_neighbourhood, d.max_degree
+    );
+    let last = d.consensus_error.last().map_or(0.0, |e| e.1);
+    let _ = writeln!(
+        s,
+        "  consensus error of the moment estimates: max {:.2e}, at the end {:.2e}",
+        d.max_consensus_error, last
+    );
+    let _ = writeln!(
+        s,
+        "  compute per robot per step {:.2} µs",
+        d.compute_per_robot_per_step_us
+    );
+    if d.unbarred_robot_steps > 0 {
+        let _ = writeln!(
+            s,
+            "note: in {} robot-steps a robot's estimates were outside F; it followed the cost without the barrier",
+            d.unbarred_robot_steps
+        );
+    }
+    if let Some(t) = d.disconnected_at {
+        let _ = writeln!(
+            s,
+            "DISCONNECTED: the network was disconnected in {} steps, first at t = {t:.4}: the robots cannot agree on global moments and held their positions",
+            d.disconnected_steps
+        );
+    }
+    s
+}

@@ -590,7 +590,12 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     let s = cost.moment_order()?;
     // The rank-two structure of a robot's move below is the adjacency matrix's; a move
     // changes the Laplacian's diagonal too. Laplacian flows get finite differences.
-    if s > POWERS_UP_TO || model.matrix != crate::model::network::NetworkMatrix::Adjacency {
+    // A communication range changes the weights' second derivatives too; truncated
+    // flows get finite differences as well.
+    if s > POWERS_UP_TO
+        || model.matrix != crate::model::network::NetworkMatrix::Adjacency
+        || model.range.is_some()
+    {
         return None;
     }
     let d = model.dim;

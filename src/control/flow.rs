@@ -478,6 +478,49 @@ impl VelocityField for Contraction<'_> {
 /// past which no realizable target's moments lie.
 const CONTRACTION_HORIZON: f64 = 25.0;
 
+/// What the decentralized controller shares with the centralized one
+/// ([`crate::control::decentralized`]): the model, the robots, the cost and its parts.
+pub(crate) struct Law<'a> {
+    pub model: &'a NetworkModel,
+    pub n: usize,
+    pub workspace: Option<&'a Workspace>,
+    /// The cost with its barrier, when it has one.
+    pub cost: &'a dyn SpectralCost,
+    /// The cost without its barrier.
+    pub unbarred: &'a dyn SpectralCost,
+    pub barred: bool,
+    pub s: usize,
+    pub target_moments: &'a [f64],
+    pub target_eigenvalues: Option<&'a [f64]>,
+    pub cost_kind: CostKind,
+    pub barrier_epsilon: Option<f64>,
+    pub horizon: f64,
+    pub samples: usize,
+    pub sigma: f64,
+}
+
+impl Controller {
+    /// The control law's parts, for the decentralized controller.
+    pub(crate) fn law(&self) -> Law<'_> {
+        Law {
+            model: &self.model,
+            n: self.n,
+            workspace: self.workspace.as_ref(),
+            cost: self.cost.as_ref(),
+            unbarred: self.unbarred.as_ref(),
+            barred: self.barrier.is_some(),
+            s: self.s,
+            target_moments: &self.target_moments,
+            target_eigenvalues: self.target_eigenvalues.as_deref(),
+            cost_kind: self.settings.cost,
+            barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
+            horizon: self.settings.horizon,
+            samples: self.settings.samples,
+            sigma: self.sigma,
+        }
+    }
+}
+
 impl Controller {
     /// The paper's controller for a target's resolved spectrum: the moment cost `f_s` on
     /// the first `s` moments (default [`Target::flow_moments`]) with the barrier `b_s`,

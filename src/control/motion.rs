@@ -130,6 +130,11 @@ pub enum Integrator {
     /// coefficients on diffsol's explicit Runge–Kutta driver). Kept for comparison: on
     /// the paper's stiff flow it needs orders of magnitude more steps.
     Dopri5,
+    /// The decentralized controller's sampled data ([`crate::control::decentralized`]):
+    /// each robot holds its velocity over a control period, so the positions advance by
+    /// the period times the velocity. Not an ODE method: [`integrate`] runs it as
+    /// [`Integrator::Dopri5`].
+    SampledData,
 }
 
 impl Integrator {
@@ -141,12 +146,13 @@ impl Integrator {
             Integrator::Esdirk34 => "esdirk34",
             Integrator::TrBdf2 => "tr-bdf2",
             Integrator::Dopri5 => "dopri5",
+            Integrator::SampledData => "sampled-data",
         }
     }
 
     /// Whether the method solves implicit stages (and so uses a Jacobian).
     pub fn is_implicit(self) -> bool {
-        !matches!(self, Integrator::Dopri5)
+        !matches!(self, Integrator::Dopri5 | Integrator::SampledData)
     }
 }
 
@@ -454,6 +460,84 @@ pub struct Motion {
     meter: PathMeter,
 }
 
+/// A motion recorded step by step by a loop of its own (the decentralized controller's
+/// sampled data): every step is measured, and the states at the sample times are kept.
+pub(crate) struct Recorder {
+    meter: PathMeter,
+    samples: Vec<f64>,
+    next: usize,
+    times: Vec<f64>,
+    states: Vec<Vec<f64>>,
+    last: (f64, Vec<f64>),
+    steps: usize,
+}
+
+impl Recorder {
+    /// A recording from `x0` at `t0` to the horizon, keeping about `samples` samples.
+    pub(crate) fn new(
+        model: &NetworkModel,
+        workspace: Option<&Workspace>,
+        t0: f64,
+        x0: &[f64],
+        horizon: f64,
+        samples: usize,
+    ) -> Recorder {
+        let mut grid = sample_times(t0, horizon, samples);
+        grid.remove(0);
+        Recorder {
+            meter: PathMeter::new(model.dim, model.metric, workspace, x0),
+            samples: grid,
+            next: 0,
+            times: vec![t0],
+            states: vec![x0.to_vec()],
+            last: (t0, x0.to_vec()),
+            steps: 0,
+        }
+    }
+
+    /// The step to `x` at `t`, kept when it reaches the next sample time.
+    pub(crate) fn step(&mut self, t: f64, x: &[f64]) {
+        self.meter.add_segment(&self.last.1, x);
+        self.steps += 1;
+        if self.samples.get(self.next).is_some_and(|&ts| t >= ts) {
+            while self.samples.get(self.next).is_some_and(|&ts| t >= ts) {
+                self.next += 1;
+            }
+            self.times.push(t);
+            self.states.push(x.to_vec());
+        }
+        self.last = (t, x.to_vec());
+    }
+
+    /// The motion, ended as said.
+    pub(crate) fn finish(
+        mut self,
+        ending: Ending,
+        stop_reason: String,
+        evaluations: u64,
+        integrator: Integrator,
+    ) -> Motion {
+        if self.times.last() != Some(&self.last.0) {
+            self.times.push(self.last.0);
+            self.states.push(self.last.1.clone());
+        }
+        Motion {
+            times: self.times,
+            states: self.states,
+            stop_reason,
+            ending,
+            steps: self.steps,
+            rejected_steps: 0,
+            evaluations,
+            jacobians: 0,
+            integrator,
+            switched_to_explicit_at: None,
+            safety: None,
+            meter: self.meter,
+        }
+    }
+}
+
 impl Motion {
     /// The path statistics (closest approach, path lengths, workspace) over every accepted
     /// step, and the settling time over the samples.
@@ -754,6 +838,7 @@ pub fn integrate(
     let mut run = Run::new(&loop_, model, workspace, t0, x0, settings);
     let method = match settings.integrator {
         Integrator::Auto => Integrator::Bdf,
+        Integrator::SampledData => Integrator::Dopri5,
         other => other,
     };
     let stalled = run.drive_with(
@@ -873,7 +958,7 @@ impl<'a, 'b> Run<'a, 'b> {
             }
             Integrator::Esdirk34 => self.drive(problem.esdirk34::<FaerLU<f64>>(), false, progress),
             Integrator::TrBdf2 => self.drive(problem.tr_bdf2::<FaerLU<f64>>(), false, progress),
-            Integrator::Dopri5 => {
+            Integrator::Dopri5 | Integrator::SampledData => {
                 let tableau = dopri5_tableau();
                 let solver = problem
                     .rk_state(&tableau)

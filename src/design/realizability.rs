@@ -11,7 +11,7 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 
 use crate::model::error::SpectrumError;
-use crate::model::network::{Formation, Metric, NetworkMatrix};
+use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel};
 use crate::model::spectrum::{self, moments, moments_to_eigenvalues, nearest_real_spectrum};
 use crate::model::target::{Constraints, Spec, Target};
 
@@ -451,11 +451,15 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
             });
             match target.model.matrix {
                 NetworkMatrix::Adjacency => {
-                    spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &mut checks)
+                    spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &target.model, &mut checks)
                 }
-                NetworkMatrix::Laplacian => {
-                    laplacian::spectrum_conditions(l, &ts.eigenvalues_tolerance, n, &mut checks)
-                }
+                NetworkMatrix::Laplacian => laplacian::spectrum_conditions(
+                    l,
+                    &ts.eigenvalues_tolerance,
+                    n,
+                    &target.model,
+                    &mut checks,
+                ),
             }
         }
         (None, None) => {}
@@ -511,7 +515,16 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
 
 /// Conditions on a full, real spectrum `l` (ascending).
 /// `tolerance[i]` is the uncertainty of `l[i]`.
-fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<Condition>) {
+fn spectrum_conditions(
+    l: &[f64],
+    tolerance: &[f64],
+    n: usize,
+    model: &NetworkModel,
+    checks: &mut Vec<Condition>,
+) {
+    // Within a communication range, links beyond it are 0: A is only nonnegative, and the
+    // strict inequalities that every a_ij > 0 gave become weak (docs/decentralized.md).
+    let ranged = model.range.is_some();
     let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs()));
     let num = NUMERICAL * (1.0 + rho);
     let lmax = l[n - 1];
@@ -536,8 +549,16 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
         // Every other eigenvalue must stay below λ_max in modulus. The one reported is the
         // closest to failing once its uncertainty counts, so that a loosely determined
         // eigenvalue cannot hide a well-determined violation.
+        let strict = if ranged { 0.0 } else { num };
+        let weak = if ranged { num } else { 0.0 };
         let candidates: Vec<(usize, f64, f64)> = (0..n - 1)
-            .map(|i| (i, lmax - l[i].abs() - num, tolerance[n - 1] + tolerance[i]))
+            .map(|i| {
+                (
+                    i,
+                    lmax - l[i].abs() - strict,
+                    tolerance[n - 1] + tolerance[i] + weak,
+                )
+            })
             .collect();
         let (at, margin, slack) = closest_to_failing(&candidates);
         let raw = nearest_without_tolerance(&candidates);
@@ -553,15 +574,19 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
                 tolerance[raw]
             )
         };
-        checks.push(Condition::new(
-            "Perron–Frobenius",
-            margin,
-            slack,
+        let detail = if ranged {
+            format!(
+                "A ≥ 0 entrywise (links beyond the range are 0), so λ_max = {:.6} ≥ every \
+                 |λ_i| ({which})",
+                Num(lmax)
+            )
+        } else {
             format!(
                 "λ_max = {:.6} must be simple and exceed every other |λ_i| ({which}), since A² > 0",
                 Num(lmax)
-            ),
-        ));
+            )
+        };
+        checks.push(Condition::new("Perron–Frobenius", margin, slack, detail));
     }
     let candidates: Vec<(usize, f64, f64)> = (0..n)
         .map(|i| (i, l[i] + 1.0 - num, tolerance[i]))
@@ -578,12 +603,24 @@ fn spectrum_conditions(l: &[f64], tolerance: &[f64], n: usize, checks: &mut Vec<
             tolerance[0]
         )
     };
-    checks.push(Condition::new(
-        "I + A positive definite",
-        margin,
-        slack,
-        format!("exp(−c‖·‖) is a positive-definite kernel, so {which}"),
-    ));
+    // Truncated, the ℓ2 kernel exp(−c‖·‖)·φ(‖·‖/R) is still positive definite (φ is
+    // Wendland's, positive definite on R³, and a Schur product of positive-definite
+    // matrices is one); φ of the ℓ1 norm is not known to be, so the condition is dropped.
+    let kernel = match (ranged, model.metric) {
+        (false, _) => Some("exp(−c‖·‖) is a positive-definite kernel"),
+        (true, Metric::L2) => {
+            Some("exp(−c‖·‖₂)·φ(‖·‖₂/R) is a positive-definite kernel (a product of two)")
+        }
+        (true, Metric::L1) => None,
+    };
+    if let Some(kernel) = kernel {
+        checks.push(Condition::new(
+            "I + A positive definite",
+            margin,
+            slack,
+            format!("{kernel}, so {which}"),
+        ));
+    }
     checks.push(Condition::new(
         "entries below 1: λ_max",
         (n - 1) as f64 - lmax - num,
@@ -646,12 +683,19 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
         ));
     }
     // Closed walks of length k ≥ 2 have positive weight; for n = 2 only even k exist.
+    // Within a range they can all be 0 (robots out of each other's range): m_k ≥ 0.
+    let ranged = target.model.range.is_some();
     let mut worst = (f64::INFINITY, 0usize, 0.0);
     for k in 2..=m.len() {
-        let (margin, t) = if n == 2 && k % 2 == 1 {
-            (-m[k - 1].abs(), tol[k - 1])
+        let weak = if ranged {
+            NUMERICAL * (1.0 + m[k - 1].abs())
         } else {
-            (m[k - 1], tol[k - 1])
+            0.0
+        };
+        let (margin, t) = if n == 2 && k % 2 == 1 {
+            (-m[k - 1].abs(), tol[k - 1] + weak)
+        } else {
+            (m[k - 1], tol[k - 1] + weak)
         };
         if margin + t < worst.0 + worst.2 {
             worst = (margin, k, t);
@@ -662,6 +706,11 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
         let detail = if n == 2 {
             format!(
                 "n = 2: even moments > 0, odd moments = 0 (tightest m_{k} = {:.6})",
+                Num(m[k - 1])
+            )
+        } else if ranged {
+            format!(
+                "A ≥ 0 entrywise, so every m_k ≥ 0 for k ≥ 2 (smallest m_{k} = {:.6})",
                 Num(m[k - 1])
             )
         } else {
@@ -678,7 +727,9 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
         ));
     }
     if matches!(target.spec, Spec::Moments(_)) {
-        hankel_conditions(n, m, tol, checks);
+        // λ_min > −1 needs I + A ≻ 0; without it (ℓ1 within a range) λ_min ≥ −λ_max.
+        let pd = !(ranged && target.model.metric == Metric::L1);
+        hankel_conditions(n, m, tol, pd, checks);
     }
 }
 
@@ -686,14 +737,33 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
 /// `(1/n)Σδ_λi`, and of its localizing matrices for the support `(−1, n − 1)`.
 /// The tolerance is Weyl's bound: a perturbation `E` of the entries moves the smallest
 /// eigenvalue by at most `‖E‖_F`.
-fn hankel_conditions(n: usize, m: &[f64], tol: &[f64], checks: &mut Vec<Condition>) {
+fn hankel_conditions(
+    n: usize,
+    m: &[f64],
+    tol: &[f64],
+    positive_definite: bool,
+    checks: &mut Vec<Condition>,
+) {
+    let (lo, lo_name, lo_what) = if positive_definite {
+        (
+            -1.0,
+            "localizing matrix for λ > −1",
+            "matrix [m_(i+j+1) + m_(i+j)]",
+        )
+    } else {
+        (
+            -((n - 1) as f64),
+            "localizing matrix for λ > −(n − 1)",
+            "matrix [m_(i+j+1) + (n−1) m_(i+j)]",
+        )
+    };
     let support = Support {
         mass: 1.0,
-        lo: -1.0,
+        lo,
         hi: (n - 1) as f64,
-        lo_name: "localizing matrix for λ > −1".into(),
+        lo_name: lo_name.into(),
         hi_name: "localizing matrix for λ < n − 1".into(),
-        lo_what: "matrix [m_(i+j+1) + m_(i+j)]".into(),
+        lo_what: lo_what.into(),
         hi_what: "matrix [(n−1) m_(i+j) − m_(i+j+1)]".into(),
     };
     measure_conditions(m, tol, &support, checks);
@@ -829,24 +899,35 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
             format!("{why}; tightest: {}", worst.1),
         ));
     };
+    // The weight decreases with distance, cutoff and all: a spacing bounds every weight
+    // above by the weight at the spacing, a workspace below by the weight at its diameter
+    // (0, and no bound, when the diameter reaches the range).
+    let phi = if target.model.range.is_some() {
+        "·φ"
+    } else {
+        ""
+    };
+    let _ = c;
     if *spacing > 0.0 {
-        let q = (-c * spacing).exp();
+        let q = target.model.weight_at(*spacing);
         bound(
             "spacing upper bounds",
             q,
             true,
-            format!("spacing r = {spacing} gives a_ij ≤ e^(−cr) = {q:.6}"),
+            format!("spacing r = {spacing} gives a_ij ≤ e^(−cr){phi} = {q:.6}"),
         );
     }
     if let Some(w) = workspace {
         let diameter = w.diameter(target.model.metric);
-        let p = (-c * diameter).exp();
-        bound(
-            "workspace lower bounds",
-            p,
-            false,
-            format!("workspace diameter D = {diameter:.4} gives a_ij ≥ e^(−cD) = {p:.6}"),
-        );
+        let p = target.model.weight_at(diameter);
+        if p > 0.0 {
+            bound(
+                "workspace lower bounds",
+                p,
+                false,
+                format!("workspace diameter D = {diameter:.4} gives a_ij ≥ e^(−cD){phi} = {p:.6}"),
+            );
+        }
         if *spacing > 0.0 {
             checks.push(packing_condition(
                 n,

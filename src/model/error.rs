@@ -38,6 +38,9 @@ pub enum ModelError {
     /// `c` outside [`crate::NetworkModel::C_RANGE`].
     #[error("c must be a number in [1e-100, 1e100], got {0:e}")]
     DecayConstant(f64),
+    /// A communication range that is not a finite number `> 0`.
+    #[error("range must be a finite number > 0, got {0}")]
+    Range(f64),
     /// Stacked coordinates whose length is not a multiple of the dimension.
     #[error("{len} coordinates do not split into rows of dim = {dim}")]
     Ragged {

@@ -160,6 +160,38 @@ pub struct NetworkModel {
     /// Laplacian.
     #[serde(default, skip_serializing_if = "NetworkMatrix::is_adjacency")]
     pub matrix: NetworkMatrix,
+    /// The communication range `R`: robots farther apart than `R` have no link, and the
+    /// weights are `exp(−c‖x_i − x_j‖)·φ(‖x_i − x_j‖/R)` with Wendland's cutoff
+    /// [`cutoff`]. `None` (`R = ∞`) is the paper's model exactly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range: Option<f64>,
+}
+
+/// Wendland's compactly supported function `φ(s) = (1 − s)⁴(4s + 1)` for `s < 1`, and `0`
+/// from `s = 1` on, with its derivative.
+///
+/// `φ(0) = 1` with zero slope, and `φ` is twice continuously differentiable, so truncated
+/// flows stay smooth. Among such cutoffs this one is also a positive-definite radial
+/// function on `R³` (Wendland 1995), so under ℓ2 the truncated kernel
+/// `exp(−c‖·‖)·φ(‖·‖/R)` is a product of positive-definite kernels and `I + A ≻ 0` still
+/// holds (docs/decentralized.md).
+///
+/// ```
+/// use spectral_design::model::network::cutoff;
+/// assert_eq!(cutoff(0.0), (1.0, 0.0));
+/// assert_eq!(cutoff(1.0), (0.0, 0.0));
+/// assert_eq!(cutoff(2.5), (0.0, 0.0));
+/// let (p, dp) = cutoff(0.5);
+/// assert!((p - 0.1875).abs() < 1e-15 && (dp + 1.25).abs() < 1e-15);
+/// ```
+pub fn cutoff(s: f64) -> (f64, f64) {
+    if s >= 1.0 {
+        return (0.0, 0.0);
+    }
+    let s = s.max(0.0);
+    let u = 1.0 - s;
+    let u3 = u * u * u;
+    (u3 * u * (4.0 * s + 1.0), -20.0 * s * u3)
 }
 
 impl NetworkModel {
@@ -181,6 +213,7 @@ impl NetworkModel {
             c,
             metric,
             matrix: NetworkMatrix::Adjacency,
+            range: None,
         })
     }
 
@@ -190,7 +223,52 @@ impl NetworkModel {
         self
     }
 
-    /// The edge weight between two robots, `exp(-c‖x_i − x_j‖)`.
+    /// The same model with the communication range `R` (finite, `> 0`), in the metric's
+    /// distance; `None` removes it.
+    ///
+    /// ```
+    /// # use spectral_design::{Metric, NetworkModel};
+    /// let m = NetworkModel::new(2, 1.0, Metric::L2).unwrap().with_range(Some(1.0)).unwrap();
+    /// assert_eq!(m.weight(&[0.0, 0.0], &[1.0, 0.0]), 0.0);
+    /// assert!(m.with_range(Some(-1.0)).is_err());
+    /// ```
+    pub fn with_range(mut self, range: Option<f64>) -> Result<Self, ModelError> {
+        if let Some(r) = range
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(ModelError::Range(r));
+        }
+        self.range = range;
+        Ok(self)
+    }
+
+    /// The weight at distance `dist`: `exp(−c·dist)`, times `φ(dist/R)` within a range.
+    #[inline]
+    pub fn weight_at(&self, dist: f64) -> f64 {
+        let a = (-self.c * dist).exp();
+        match self.range {
+            None => a,
+            Some(r) => a * cutoff(dist / r).0,
+        }
+    }
+
+    /// `−(∂a/∂dist)/c` at distance `dist` for the weight `a` there: `a` itself without a
+    /// range (`∂a/∂dist = −c·a`), so that every derivative `−c·a·∂dist/∂x` of the paper's
+    /// model keeps its form with this factor in place of `a`. With a range,
+    /// `exp(−c·dist)·(φ − φ'/(cR))`.
+    #[inline]
+    pub(crate) fn rate(&self, dist: f64, a: f64) -> f64 {
+        match self.range {
+            None => a,
+            Some(r) => {
+                let (p, dp) = cutoff(dist / r);
+                (-self.c * dist).exp() * (p - dp / (self.c * r))
+            }
+        }
+    }
+
+    /// The edge weight between two robots, `exp(-c‖x_i − x_j‖)` (times the cutoff within a
+    /// communication range).
     ///
     /// ```
     /// # use spectral_design::{Metric, NetworkModel};
@@ -198,7 +276,7 @@ impl NetworkModel {
     /// assert!((m.weight(&[0.0], &[0.5]) - (-1.0f64).exp()).abs() < 1e-15);
     /// ```
     pub fn weight(&self, xi: &[f64], xj: &[f64]) -> f64 {
-        (-self.c * self.metric.distance(xi, xj)).exp()
+        self.weight_at(self.metric.distance(xi, xj))
     }
 
     /// The weighted adjacency matrix of stacked positions `x` (robot `i` at
@@ -299,8 +377,14 @@ impl NetworkModel {
             for j in (i + 1)..n {
                 // The pair term is shared by i and j with opposite signs, so it is
                 // computed once per unordered pair.
-                let s = -self.c * self.weight_in(m, i, j) * self.pair_derivative(g, i, j);
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
+                let a = self.weight_in(m, i, j);
+                let a = if self.range.is_some() {
+                    self.rate(self.metric.distance(xi, xj), a)
+                } else {
+                    a
+                };
+                let s = -self.c * a * self.pair_derivative(g, i, j);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
                 for r in 0..d {
                     grad[i * d + r] += s * dir[r];
@@ -392,7 +476,13 @@ impl NetworkModel {
             for i in (j + 1)..n {
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
-                let w = scale * self.weight_in(m, i, j);
+                let a = self.weight_in(m, i, j);
+                let a = if self.range.is_some() {
+                    self.rate(self.metric.distance(xi, xj), a)
+                } else {
+                    a
+                };
+                let w = scale * a;
                 for (r, br) in b.iter_mut().enumerate() {
                     br[(i, j)] = w * dir[r];
                     br[(j, i)] = -(w * dir[r]);

@@ -355,6 +355,8 @@ struct TargetFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     matrix: Option<NetworkMatrix>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    range: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     n: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     formation: Option<Vec<Vec<f64>>>,
@@ -524,6 +526,9 @@ impl Target {
         if file.matrix == Some(NetworkMatrix::Adjacency) {
             return Err(TargetProblem::ObjectiveMatrix);
         }
+        if file.range.is_some() {
+            return Err(TargetProblem::ObjectiveField("range"));
+        }
         let n = file.n.ok_or(TargetProblem::ObjectiveWithoutN)?;
         if n > MAX_ROBOTS {
             return Err(TargetProblem::TooManyRobots { n });
@@ -549,7 +554,8 @@ impl Target {
             return Err(TargetProblem::ObjectiveNotSpectrum);
         }
         let model = NetworkModel::new(file.dim, file.c, file.metric)?
-            .with_matrix(file.matrix.unwrap_or_default());
+            .with_matrix(file.matrix.unwrap_or_default())
+            .with_range(file.range)?;
         let given = [
             file.formation.is_some(),
             file.eigenvalues.is_some(),
@@ -743,6 +749,7 @@ fn formation_file(
         metric: model.metric,
         // Written only for the Laplacian, so adjacency exports stay as they were.
         matrix: (!model.matrix.is_adjacency()).then_some(model.matrix),
+        range: model.range,
         n: Some(formation.n()),
         formation: Some(formation.rows()),
         eigenvalues: None,

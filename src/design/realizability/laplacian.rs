@@ -17,6 +17,7 @@ pub(super) fn spectrum_conditions(
     l: &[f64],
     tolerance: &[f64],
     n: usize,
+    model: &crate::NetworkModel,
     checks: &mut Vec<Condition>,
 ) {
     let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs()));
@@ -44,16 +45,20 @@ pub(super) fn spectrum_conditions(
             Num(l[at])
         ),
     ));
-    checks.push(Condition::new(
-        "connected: μ_2 > 0",
-        l[1] - num,
-        tolerance[1],
-        format!(
-            "every a_ij > 0 links every pair, so the zero eigenvalue is simple: μ_2 = {:.6} \
+    // Within a range the network may be disconnected: μ_2 = 0 is then possible, and
+    // μ_2 ≥ 0 is the semidefiniteness above.
+    if model.range.is_none() {
+        checks.push(Condition::new(
+            "connected: μ_2 > 0",
+            l[1] - num,
+            tolerance[1],
+            format!(
+                "every a_ij > 0 links every pair, so the zero eigenvalue is simple: μ_2 = {:.6} \
              must be positive",
-            Num(l[1])
-        ),
-    ));
+                Num(l[1])
+            ),
+        ));
+    }
     checks.push(Condition::new(
         "entries below 1: μ_max",
         nf - l[n - 1] - num,
@@ -95,19 +100,31 @@ pub(super) fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &m
             ),
         ));
     }
-    // L ⪰ 0 and L ≠ 0 (every weight is positive): every moment is positive.
-    let candidates: Vec<(usize, f64, f64)> = (0..m.len()).map(|k| (k, m[k], tol[k])).collect();
+    // L ⪰ 0 and L ≠ 0 (every weight is positive): every moment is positive. Within a
+    // range every weight may be 0: L ⪰ 0 alone gives m_k ≥ 0.
+    let ranged = target.model.range.is_some();
+    let candidates: Vec<(usize, f64, f64)> = (0..m.len())
+        .map(|k| {
+            let weak = if ranged {
+                NUMERICAL * (1.0 + m[k].abs())
+            } else {
+                0.0
+            };
+            (k, m[k], tol[k] + weak)
+        })
+        .collect();
     if !candidates.is_empty() {
         let (at, margin, slack) = closest_to_failing(&candidates);
+        let (name, why) = if ranged {
+            ("moments nonnegative", "L ⪰ 0, so every m_k ≥ 0")
+        } else {
+            ("moments positive", "L ⪰ 0 and L ≠ 0, so every m_k > 0")
+        };
         checks.push(Condition::new(
-            "moments positive",
+            name,
             margin,
             slack,
-            format!(
-                "L ⪰ 0 and L ≠ 0, so every m_k > 0 (smallest m_{} = {:.6})",
-                at + 1,
-                Num(m[at])
-            ),
+            format!("{why} (smallest m_{} = {:.6})", at + 1, Num(m[at])),
         ));
     }
     if matches!(target.spec, Spec::Moments(_)) {
@@ -121,10 +138,9 @@ pub(super) fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &m
 /// `(n − 1)/n` and, since `μ_1 = 0`, the same moments `m_k` (`k ≥ 1`) as the spectrum.
 fn support(target: &Target) -> Support {
     let n = target.n as f64;
-    let c = target.model.c;
     let spacing = target.constraints.spacing;
     let (hi, hi_name, hi_what) = if spacing > 0.0 {
-        let hi = n * (-c * spacing).exp();
+        let hi = n * target.model.weight_at(spacing);
         (
             hi,
             "localizing matrix for μ ≤ n·e^(−cr)".to_string(),
@@ -138,15 +154,15 @@ fn support(target: &Target) -> Support {
         )
     };
     let (lo, lo_name, lo_what) = match &target.constraints.workspace {
-        Some(w) => {
-            let lo = n * (-c * w.diameter(target.model.metric)).exp();
+        Some(w) if target.model.weight_at(w.diameter(target.model.metric)) > 0.0 => {
+            let lo = n * target.model.weight_at(w.diameter(target.model.metric));
             (
                 lo,
                 "localizing matrix for μ_(i≥2) ≥ n·e^(−cD)".to_string(),
                 format!("matrix [m_(i+j+1) − {lo:.6} m_(i+j)]"),
             )
         }
-        None => (
+        _ => (
             0.0,
             "localizing matrix for μ_(i≥2) > 0".to_string(),
             "matrix [m_(i+j+1)]".to_string(),
