@@ -361,3 +361,27 @@ fn bad_decentralized_settings_exit_2() {
     let out = run(&["flow", hex.as_str(), "--consensus-rounds", "3"]);
     assert_eq!(out.status.code(), Some(2));
 }
+
+#[test]
+fn a_start_outside_f_is_contracted_first() {
+    // rgg10 within R = 0.8: the default start's moments are below the target's, so the
+    // robots contract towards their centroid into F, then run the decentralized law, as
+    // the centralized flow does; the trajectory is continuous across the two phases.
+    let v = json_ok(&run(&[
+        "flow",
+        &target("rgg10.json"),
+        "--decentralized",
+        "--range",
+        "0.8",
+        "--horizon",
+        "20",
+        "--json",
+    ]));
+    let start = &v["start"];
+    assert_eq!(start["in_feasible_set"], false, "{start:#}");
+    assert!(start["remedy"].as_str().unwrap().contains("contract"));
+    let t0 = start["flow_started_at"].as_f64().unwrap();
+    assert!(t0 > 0.0);
+    assert!((v["t_final"].as_f64().unwrap() - (t0 + 20.0)).abs() < 1e-9);
+    assert_eq!(v["decentralized"]["unbarred_robot_steps"], 0);
+}

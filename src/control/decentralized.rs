@@ -30,6 +30,10 @@
 //! With `R = ∞` the network is complete, Metropolis weights are `1/n`, one consensus
 //! round is exact, and every velocity is the centralized gradient's.
 //!
+//! **Starts outside `F`.** The robots first contract towards their centroid, as the
+//! centralized controller does (the centroid and the moments are averages consensus
+//! gives; that phase is simulated with their exact values, its messages not counted).
+//!
 //! **Safe behaviour.** A robot whose estimates lie outside the barrier's set `F` (the
 //! barrier is infinite there) follows the cost without the barrier. When the network is
 //! disconnected the robots cannot agree on global moments: every robot holds its position
@@ -135,10 +139,10 @@ pub enum DecentralizedError {
     /// A Laplacian target.
     #[error("the decentralized controller is for adjacency spectra; this target is a Laplacian's")]
     Laplacian,
-    /// The start is outside the barrier's set.
+    /// The start is outside the barrier's set and no contraction brings it in.
     #[error(
-        "the start is outside the barrier's set F: the decentralized controller needs a \
-         start in F (the centralized flow contracts the robots into it first)"
+        "the start is outside the barrier's set F and contracting the robots towards their \
+         centroid does not bring it in: the barrier cannot act"
     )]
     StartOutsideF,
     /// The start does not fit.
@@ -192,7 +196,9 @@ pub struct DecentralizedStats {
     pub disconnected_steps: usize,
     /// When the network was first disconnected.
     pub disconnected_at: Option<f64>,
-    /// Wall-clock compute per robot per control step, in microseconds (all threads).
+    /// The robots' wall-clock compute per robot per control step, in microseconds (all
+    /// threads): message passing, consensus and the gradient, not the simulator's own
+    /// measurements of the path.
     pub compute_per_robot_per_step_us: f64,
 }
 
@@ -736,27 +742,49 @@ impl<'a> DecentralizedController<'a> {
         let clock = Instant::now();
         self.controller.check_start(start)?;
         let law = self.controller.law();
-        let x0 = start.coords().to_vec();
-        if law.barred && !self.controller.in_feasible_set(&x0) {
-            return Err(DecentralizedError::StartOutsideF);
-        }
+        // A start outside F: the robots first contract towards their centroid, as the
+        // centralized controller does, until every moment is inside F with a margin. The
+        // centroid and the moments are averages the robots can agree on by consensus; this
+        // phase is simulated with their exact values, and its messages are not counted.
+        let (entry, start_report) =
+            if law.barred && !self.controller.in_feasible_set(start.coords()) {
+                let (entry, report) = self.controller.enter_feasible_set(start);
+                if !report.barrier_active {
+                    return Err(DecentralizedError::StartOutsideF);
+                }
+                (entry, report)
+            } else {
+                (
+                    None,
+                    StartReport {
+                        in_feasible_set: true,
+                        remedy: None,
+                        barrier_active: law.barred,
+                        flow_started_at: 0.0,
+                    },
+                )
+            };
+        let x0 = entry.as_ref().map_or(start.coords(), |m| m.last()).to_vec();
         let (model, n) = (law.model, law.n);
         let d = model.dim;
         let period = self.settings.control_period;
-        let horizon = law.horizon;
-        let mut recorder = Recorder::new(model, law.workspace, 0.0, &x0, horizon, law.samples);
+        let t0 = start_report.flow_started_at;
+        let horizon = t0 + law.horizon;
+        let mut recorder = Recorder::new(model, law.workspace, t0, &x0, horizon, law.samples);
         let mut x = x0.clone();
         let mut memory = None;
         // Each robot's gain and the cost its estimates gave last step.
         let mut gains = Gains::new(n);
-        let mut t = 0.0;
+        let mut robots_time = 0.0;
+        let mut t = t0;
         let mut step = 0usize;
         let mut stats = Totals::default();
         let mut consensus_error = Vec::new();
-        let mut next_record = 0.0;
+        let mut next_record = t0;
         let record_every = horizon / law.samples.max(1) as f64;
         while t < horizon * (1.0 - 1e-12) {
             let dt = period.min(horizon - t);
+            let robots_clock = Instant::now();
             let (velocities, mut counts) = self.velocities(&x, &mut memory);
             if let Some(v) = velocities {
                 let mut moves = self.moves(&v, dt, &mut counts);
@@ -765,6 +793,9 @@ impl<'a> DecentralizedController<'a> {
                     *xi += m;
                 }
             }
+            // The robots' own work; the observer's measurements (the path's closest
+            // approaches, O(n²) per step) are not theirs.
+            robots_time += robots_clock.elapsed().as_secs_f64();
             stats.add(&counts, t);
             if t >= next_record {
                 consensus_error.push((t, counts.consensus_error));
@@ -787,6 +818,10 @@ impl<'a> DecentralizedController<'a> {
             step as u64,
             Integrator::SampledData,
         );
+        let motion = match entry {
+            Some(entry) => entry.then(motion),
+            None => motion,
+        };
         let eval = crate::control::costs::evaluate(model, &x, law.cost);
         let steps = step.max(1) as f64;
         let elapsed = clock.elapsed().as_secs_f64();
@@ -795,12 +830,7 @@ impl<'a> DecentralizedController<'a> {
             moments_matched: law.s,
             barrier_epsilon: law.barrier_epsilon,
             moment_scale: law.sigma,
-            start: StartReport {
-                in_feasible_set: true,
-                remedy: None,
-                barrier_active: law.barred,
-                flow_started_at: 0.0,
-            },
+            start: start_report,
             final_formation: x.chunks(d).map(<[f64]>::to_vec).collect(),
             target_eigenvalues: law.target_eigenvalues.map(<[f64]>::to_vec),
             target_moments: law.target_moments.to_vec(),
@@ -829,7 +859,7 @@ impl<'a> DecentralizedController<'a> {
             unbarred_robot_steps: stats.unbarred,
             disconnected_steps: stats.disconnected,
             disconnected_at: stats.disconnected_at,
-            compute_per_robot_per_step_us: 1e6 * elapsed / (n as f64 * steps),
+            compute_per_robot_per_step_us: 1e6 * robots_time / (n as f64 * steps),
         };
         Ok(Decentralized {
             report: DecentralizedReport {

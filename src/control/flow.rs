@@ -815,7 +815,7 @@ impl Controller {
     /// distance at which the barrier's push balances the cost's pull, relative to the size
     /// of the moments ([`Controller::relative_margin`]), so that the flow does not start
     /// against the wall.
-    fn enter_feasible_set(&self, start: &Formation) -> (Option<Motion>, StartReport) {
+    pub(crate) fn enter_feasible_set(&self, start: &Formation) -> (Option<Motion>, StartReport) {
         let x0 = start.coords();
         let margin = self.settings.epsilon.powf(0.25);
         if self.barrier.is_none() || self.feasible_margin(x0) > 0.0 {
