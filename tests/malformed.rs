@@ -4,7 +4,8 @@
 //! does so in bounded time and memory: each run is killed after `LIMIT` and runs under an
 //! address-space limit of 4 GB, so a hang or a runaway allocation fails the test.
 //!
-//! 10 000 cases by default (`PROPTEST_CASES` raises it).
+//! 10 000 cases by default, in two properties of 5 000 that run side by side
+//! (`PROPTEST_CASES` raises each).
 
 mod common;
 
@@ -269,11 +270,85 @@ fn run_bounded(args: &[String]) -> (Option<i32>, String, Duration) {
 /// The cases, with shrinking capped: each shrink step of a case that ran into `LIMIT`
 /// takes `LIMIT` again, and CI once spent 75 minutes shrinking one.
 fn config() -> proptest::test_runner::Config {
-    let mut config = property_cases(10_000);
+    let mut config = property_cases(5_000);
     config.max_shrink_time = 300_000;
     config
 }
 
+/// One fuzz case: a shipped target mutated, a command and flags; the run must exit 0 or 2
+/// with at most one line on stderr, without a panic, in bounded time.
+fn fuzz_case(
+    base: prop::sample::Index,
+    mutations: &[Mutation],
+    command: usize,
+    flags: &[usize],
+) -> Result<(), TestCaseError> {
+    let bases = bases();
+    let mut text = bases[base.index(bases.len())].clone();
+    for m in mutations {
+        text = apply(&text, m);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("t.json");
+    std::fs::write(&file, &text).unwrap();
+    let file = file.to_string_lossy().into_owned();
+    // The commands that design or move robots get small budgets, and only targets
+    // small enough to finish quickly.
+    let command = if small(&text) { command } else { 0 };
+    let mut args: Vec<String> = match command {
+        0 => vec!["check".into(), file],
+        1 => vec!["optimize".into(), file, "--starts".into(), "2".into()],
+        2 => vec!["flow".into(), file, "--horizon".into(), "5".into()],
+        3 => vec![
+            file,
+            "--horizon".into(),
+            "5".into(),
+            "--starts".into(),
+            "2".into(),
+        ],
+        _ => vec![
+            "sweep".into(),
+            file,
+            "--seeds".into(),
+            "1..2".into(),
+            "--horizon".into(),
+            "5".into(),
+            "--starts".into(),
+            "2".into(),
+        ],
+    };
+    for f in flags {
+        args.extend(FLAGS[*f].iter().map(|s| s.to_string()));
+    }
+    // Dopri5 is the slow comparison method on these stiff flows, and with the safety
+    // filter it solves a QP per evaluation: the pipeline on rgg10 with both takes over
+    // 100 s (46 000 steps, 400 000 QPs) without anything being wrong. The explicit
+    // integrator is fuzzed with the filter off (a `--safety-radius` flag next to it
+    // becomes a usage error, which is fuzzed too).
+    let explicit = flags
+        .iter()
+        .any(|f| FLAGS[*f] == ["--integrator", "dopri5"]);
+    if explicit && command >= 3 {
+        args.push("--no-safety".into());
+    }
+    let (code, err, _) = run_bounded(&args);
+    prop_assert!(!err.contains("panicked"), "{args:?}\n{text}\n{err}");
+    prop_assert!(
+        code == Some(0) || code == Some(2),
+        "exit {code:?}: {args:?}\n{text}\n{err}"
+    );
+    if code == Some(2) {
+        let lines: Vec<&str> = err.trim_end().lines().collect();
+        prop_assert!(
+            lines.len() == 1 && lines[0].starts_with("error: "),
+            "{args:?}\n{err}"
+        );
+    }
+    Ok(())
+}
+
+// Two properties of the same cases, so that the two halves of the 10 000 run on two cores
+// at once (each spawns the binary per case; a single property runs its cases one by one).
 proptest! {
     #![proptest_config(config())]
 
@@ -284,53 +359,17 @@ proptest! {
         command in 0usize..5,
         flags in prop::collection::vec(0..FLAGS.len(), 0..3),
     ) {
-        let bases = bases();
-        let mut text = bases[base.index(bases.len())].clone();
-        for m in &mutations {
-            text = apply(&text, m);
-        }
-        let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("t.json");
-        std::fs::write(&file, &text).unwrap();
-        let file = file.to_string_lossy().into_owned();
-        // The commands that design or move robots get small budgets, and only targets
-        // small enough to finish quickly.
-        let command = if small(&text) { command } else { 0 };
-        let mut args: Vec<String> = match command {
-            0 => vec!["check".into(), file],
-            1 => vec!["optimize".into(), file, "--starts".into(), "2".into()],
-            2 => vec!["flow".into(), file, "--horizon".into(), "5".into()],
-            3 => vec![file, "--horizon".into(), "5".into(), "--starts".into(), "2".into()],
-            _ => vec![
-                "sweep".into(),
-                file,
-                "--seeds".into(),
-                "1..2".into(),
-                "--horizon".into(),
-                "5".into(),
-                "--starts".into(),
-                "2".into(),
-            ],
-        };
-        for f in &flags {
-            args.extend(FLAGS[*f].iter().map(|s| s.to_string()));
-        }
-        // Dopri5 is the slow comparison method on these stiff flows, and with the safety
-        // filter it solves a QP per evaluation: the pipeline on rgg10 with both takes over
-        // 100 s (46 000 steps, 400 000 QPs) without anything being wrong. The explicit
-        // integrator is fuzzed with the filter off (a `--safety-radius` flag next to it
-        // becomes a usage error, which is fuzzed too).
-        let explicit = flags.iter().any(|f| FLAGS[*f] == ["--integrator", "dopri5"]);
-        if explicit && command >= 3 {
-            args.push("--no-safety".into());
-        }
-        let (code, err, _) = run_bounded(&args);
-        prop_assert!(!err.contains("panicked"), "{args:?}\n{text}\n{err}");
-        prop_assert!(code == Some(0) || code == Some(2), "exit {code:?}: {args:?}\n{text}\n{err}");
-        if code == Some(2) {
-            let lines: Vec<&str> = err.trim_end().lines().collect();
-            prop_assert!(lines.len() == 1 && lines[0].starts_with("error: "), "{args:?}\n{err}");
-        }
+        fuzz_case(base, &mutations, command, &flags)?;
+    }
+
+    #[test]
+    fn mutated_targets_and_arguments_exit_0_or_2_without_panicking_again(
+        base in any::<prop::sample::Index>(),
+        mutations in prop::collection::vec(mutation(), 1..3),
+        command in 0usize..5,
+        flags in prop::collection::vec(0..FLAGS.len(), 0..3),
+    ) {
+        fuzz_case(base, &mutations, command, &flags)?;
     }
 }
 
