@@ -104,13 +104,7 @@ fn message_passing_gives_the_closed_walks_of_tr_a_k() {
 
 /// The second largest `|λ|` of a Metropolis matrix.
 fn rho(w: &DMatrix<f64>) -> f64 {
-    let mut v: Vec<f64> = w
-        .clone()
-        .symmetric_eigen()
-        .eigenvalues
-        .iter()
-        .copied()
-        .collect();
+    let mut v = spectral_design::model::spectrum::eigenvalues(w);
     v.sort_by(|a, b| b.abs().total_cmp(&a.abs()));
     // The largest is the eigenvalue 1 of the constant vector.
     assert!((v[0] - 1.0).abs() < 1e-12);

@@ -68,6 +68,18 @@ fn assert_script_parses(html: &str, dir: &std::path::Path) {
     );
 }
 
+/// Run the binary with `args` and `--out DIR`, expecting exit 0; the page it wrote.
+fn viewer_of(args: &[&str], out: &std::path::Path) -> String {
+    let o = run(&[args, &["--out", out.to_str().unwrap()]].concat());
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    std::fs::read_to_string(out.join("viewer.html")).unwrap()
+}
+
 #[test]
 fn the_pipeline_writes_a_viewer_of_both_motions() {
     let dir = tempfile::tempdir().unwrap();
@@ -146,21 +158,7 @@ fn the_pipeline_writes_a_viewer_of_both_motions() {
 fn flow_out_writes_a_viewer_of_the_flow() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("flow");
-    let o = run(&[
-        "flow",
-        &target("cube-l1.json"),
-        "--horizon",
-        "50",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let html = std::fs::read_to_string(out.join("viewer.html")).unwrap();
+    let html = viewer_of(&["flow", &target("cube-l1.json"), "--horizon", "50"], &out);
     assert_self_contained(&html);
     let data = embedded(&html);
     assert_eq!(data["dim"], 3);
@@ -185,20 +183,7 @@ fn a_title_cannot_break_out_of_the_page() {
     )
     .unwrap();
     let out = dir.path().join("out");
-    let o = run(&[
-        file.to_str().unwrap(),
-        "--horizon",
-        "5",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let html = std::fs::read_to_string(out.join("viewer.html")).unwrap();
+    let html = viewer_of(&[file.to_str().unwrap(), "--horizon", "5"], &out);
     assert_eq!(html.matches("</script>").count(), 2);
     assert_eq!(embedded(&html)["title"], "</script><b>x</b>");
 }

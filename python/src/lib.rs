@@ -170,20 +170,34 @@ fn report<'py>(py: Python<'py>, r: &impl serde::Serialize) -> PyResult<Bound<'py
     Ok(to_py(py, &v)?.cast_into::<PyDict>()?)
 }
 
-/// A trajectory as `t` (T,) and `x` (T, n, d).
-fn trajectory<'py>(
-    py: Python<'py>,
+/// A trajectory into `dict` as `t` (T,) and `x` (T, n, d).
+fn set_trajectory(
+    py: Python<'_>,
+    dict: &Bound<'_, PyDict>,
     times: &[f64],
     states: &[Vec<f64>],
     dim: usize,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let t = PyArray1::from_vec(py, times.to_vec()).into_any();
+) -> PyResult<()> {
     let nd = states.first().map_or(0, Vec::len);
     let flat: Vec<f64> = states.iter().flatten().copied().collect();
-    let x = PyArray1::from_vec(py, flat)
-        .reshape([states.len(), nd / dim.max(1), dim])?
-        .into_any();
-    Ok((t, x))
+    let x = PyArray1::from_vec(py, flat).reshape([states.len(), nd / dim.max(1), dim])?;
+    dict.set_item("t", PyArray1::from_vec(py, times.to_vec()))?;
+    dict.set_item("x", x)
+}
+
+/// A motion's trajectory into the report's sub-dict `key`, when the report has one.
+fn attach(
+    py: Python<'_>,
+    out: &Bound<'_, PyDict>,
+    key: &str,
+    times: &[f64],
+    states: &[Vec<f64>],
+    dim: usize,
+) -> PyResult<()> {
+    match out.get_item(key)? {
+        Some(d) => set_trajectory(py, &d.cast_into::<PyDict>()?, times, states, dim),
+        None => Ok(()),
+    }
 }
 
 /// An (n, d) array of positions as a formation.
@@ -353,9 +367,7 @@ fn flow<'py>(
         .detach(|| controller.flow(&start))
         .map_err(|e| g.bad(&e))?;
     let out = report(py, &flow.report)?;
-    let (times, x) = trajectory(py, &flow.times, &flow.states, t.model.dim)?;
-    out.set_item("t", times)?;
-    out.set_item("x", x)?;
+    set_trajectory(py, &out, &flow.times, &flow.states, t.model.dim)?;
     Ok(out)
 }
 
@@ -380,17 +392,11 @@ fn pipeline<'py>(
                 .map_err(|e: PipelineError| g.bad(&e))?;
             let out = report(py, &run.report)?;
             let dim = t.model.dim;
-            if let (Some(f), Ok(Some(d))) = (&run.flow, out.get_item("flow")) {
-                let d = d.cast_into::<PyDict>()?;
-                let (times, x) = trajectory(py, &f.times, &f.states, dim)?;
-                d.set_item("t", times)?;
-                d.set_item("x", x)?;
+            if let Some(f) = &run.flow {
+                attach(py, &out, "flow", &f.times, &f.states, dim)?;
             }
-            if let (Some(m), Ok(Some(d))) = (&run.direct, out.get_item("direct")) {
-                let d = d.cast_into::<PyDict>()?;
-                let (times, x) = trajectory(py, &m.times, &m.states, dim)?;
-                d.set_item("t", times)?;
-                d.set_item("x", x)?;
+            if let Some(m) = &run.direct {
+                attach(py, &out, "direct", &m.times, &m.states, dim)?;
             }
             Ok(out)
         }
@@ -402,13 +408,8 @@ fn pipeline<'py>(
                 .detach(|| stages::run_objective(t, None, &settings, &design))
                 .map_err(|e| g.bad(&e))?;
             let out = report(py, &run.report)?;
-            if let Ok(Some(d)) = out.get_item("direct") {
-                let d = d.cast_into::<PyDict>()?;
-                let (times, x) =
-                    trajectory(py, &run.direct.times, &run.direct.states, t.model.dim)?;
-                d.set_item("t", times)?;
-                d.set_item("x", x)?;
-            }
+            let d = t.model.dim;
+            attach(py, &out, "direct", &run.direct.times, &run.direct.states, d)?;
             Ok(out)
         }
     }

@@ -226,8 +226,6 @@ pub struct Decentralized {
 
 /// One robot's view after the message passing of a step.
 struct Local {
-    /// Its neighbours and the weights of its links.
-    links: Vec<(usize, f64)>,
     /// Its rows `(A^p)_{i·}`, `p = 0..s−1`, as sorted `(j, value)`.
     rows: Vec<Vec<(usize, f64)>>,
     /// Its closed walks `[A^k]_ii`, `k = 1..s`.
@@ -437,11 +435,7 @@ fn walk_rows(links: &[Vec<(usize, f64)>], s: usize) -> (Vec<Local>, Vec<usize>) 
                     l.iter().map(|&(j, a)| a * entry(row, j)).sum::<f64>()
                 })
                 .collect();
-            Local {
-                links: l.clone(),
-                rows,
-                walks,
-            }
+            Local { rows, walks }
         })
         .collect();
     (locals, bytes)
@@ -600,7 +594,7 @@ impl<'a> DecentralizedController<'a> {
             let mut dm = vec![0.0; s * d];
             let mut dir = [0.0; 3];
             let local = &locals[i];
-            for &(j, a) in &local.links {
+            for &(j, a) in &links[i] {
                 let xj = &x[j * d..(j + 1) * d];
                 let slope = -model.c * model.rate(model.metric.distance(xi, xj), a);
                 model.metric.distance_gradient(xi, xj, &mut dir[..d]);

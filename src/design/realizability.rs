@@ -844,7 +844,6 @@ pub(crate) fn measure_conditions(
 /// `a_ij ≥ e^{−cD}`, `D` the box's diameter), and whether the spacing fits in the box.
 fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Condition>) {
     let n = target.n;
-    let c = target.model.c;
     let Constraints { spacing, workspace } = &target.constraints;
     let m = &ts.moments;
     let tol = &ts.moments_tolerance;
@@ -907,7 +906,6 @@ fn constraint_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<
     } else {
         ""
     };
-    let _ = c;
     if *spacing > 0.0 {
         let q = target.model.weight_at(*spacing);
         bound(

@@ -267,6 +267,18 @@ impl NetworkModel {
         }
     }
 
+    /// [`NetworkModel::rate`] for the pair `(i, j)` at `xi`, `xj`, its weight read off the
+    /// spectral matrix `m`: the weight itself without a range, so that the paper's model
+    /// takes no distance here.
+    #[inline]
+    fn rate_in(&self, m: &DMatrix<f64>, i: usize, j: usize, xi: &[f64], xj: &[f64]) -> f64 {
+        let a = self.weight_in(m, i, j);
+        match self.range {
+            None => a,
+            Some(_) => self.rate(self.metric.distance(xi, xj), a),
+        }
+    }
+
     /// The edge weight between two robots, `exp(-c‖x_i − x_j‖)` (times the cutoff within a
     /// communication range).
     ///
@@ -378,13 +390,7 @@ impl NetworkModel {
                 // The pair term is shared by i and j with opposite signs, so it is
                 // computed once per unordered pair.
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
-                let a = self.weight_in(m, i, j);
-                let a = if self.range.is_some() {
-                    self.rate(self.metric.distance(xi, xj), a)
-                } else {
-                    a
-                };
-                let s = -self.c * a * self.pair_derivative(g, i, j);
+                let s = -self.c * self.rate_in(m, i, j, xi, xj) * self.pair_derivative(g, i, j);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
                 for r in 0..d {
                     grad[i * d + r] += s * dir[r];
@@ -476,13 +482,7 @@ impl NetworkModel {
             for i in (j + 1)..n {
                 let (xi, xj) = (&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
                 self.metric.distance_gradient(xi, xj, &mut dir[..d]);
-                let a = self.weight_in(m, i, j);
-                let a = if self.range.is_some() {
-                    self.rate(self.metric.distance(xi, xj), a)
-                } else {
-                    a
-                };
-                let w = scale * a;
+                let w = scale * self.rate_in(m, i, j, xi, xj);
                 for (r, br) in b.iter_mut().enumerate() {
                     br[(i, j)] = w * dir[r];
                     br[(j, i)] = -(w * dir[r]);
