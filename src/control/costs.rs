@@ -827,11 +827,4 @@ pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, D
     (value, g)
 }
 
-/// `V diag(h) Vᵀ`.
-fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
-    let mut vh = v.clone();
-    for (j, hj) in h.iter().enumerate() {
-        vh.column_mut(j).scale_mut(*hj);
-    }
-    crate::model::spectrum::symmetric_product(&vh, v)
-}
+use crate::model::spectrum::weighted_outer;

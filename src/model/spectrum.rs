@@ -165,6 +165,9 @@ pub struct EigenWorkspace {
     par: faer::Par,
     with_vectors: bool,
     mem: faer::dyn_stack::MemBuffer,
+    /// LAPACK's `dsyevd` scratch, sized on first use ([`EigenWorkspace::lapack`]).
+    lapack_work: Vec<f64>,
+    lapack_iwork: Vec<i32>,
 }
 
 impl EigenWorkspace {
@@ -193,6 +196,8 @@ impl EigenWorkspace {
             par,
             with_vectors,
             mem,
+            lapack_work: Vec::new(),
+            lapack_iwork: Vec::new(),
         }
     }
 
@@ -225,7 +230,8 @@ impl EigenWorkspace {
     }
 
     /// The decomposition, eigenvalues ascending, with this workspace's scratch and
-    /// threads: nalgebra below 32 robots, faer from there on, on `a / 2^k` for a matrix
+    /// threads: nalgebra below 32 robots, faer from there on (LAPACK's `dsyevd` where
+    /// eigenvectors are wanted on several threads, [`openblas_threads`]), on `a / 2^k` for a matrix
     /// far from unit scale (the QR iterations underflow otherwise). Without eigenvectors `vectors` is
     /// empty. Panics on a matrix of another size.
     pub fn decompose(&mut self, a: &DMatrix<f64>) -> Spectrum {
@@ -233,6 +239,13 @@ impl EigenWorkspace {
         if let Some(p) = rescaling(a) {
             let mut s = self.decompose(&(a / p));
             s.values *= p;
+            return s;
+        }
+        if self.with_vectors
+            && self.n >= FAER_FROM
+            && let Some(threads) = openblas_threads(self.par)
+            && let Some(s) = self.lapack(a, threads)
+        {
             return s;
         }
         if self.n >= FAER_FROM {
@@ -248,6 +261,65 @@ impl EigenWorkspace {
             values: DVector::from_vec(v),
             vectors: DMatrix::zeros(0, 0),
         }
+    }
+
+    /// `dsyevd` (divide and conquer, eigenvalues ascending) on a copy of `a`, on as many
+    /// OpenBLAS threads as faer would have used; `None` if LAPACK reports a failure, and
+    /// faer decomposes instead.
+    fn lapack(&mut self, a: &DMatrix<f64>, threads: std::ffi::c_int) -> Option<Spectrum> {
+        let n = self.n;
+        let ni = i32::try_from(n).ok()?;
+        let mut v = a.clone();
+        let mut w = vec![0.0; n];
+        let mut info = 0;
+        if self.lapack_work.is_empty() {
+            // The workspace query: sizes come back in the first entries.
+            let (mut work, mut iwork) = ([0.0f64], [0i32]);
+            unsafe {
+                lapack::dsyevd(
+                    b'V',
+                    b'L',
+                    ni,
+                    v.as_mut_slice(),
+                    ni,
+                    &mut w,
+                    &mut work,
+                    -1,
+                    &mut iwork,
+                    -1,
+                    &mut info,
+                );
+            }
+            if info != 0 {
+                return None;
+            }
+            self.lapack_work = vec![0.0; work[0] as usize];
+            self.lapack_iwork = vec![0; iwork[0].max(1) as usize];
+        }
+        let (lwork, liwork) = (
+            i32::try_from(self.lapack_work.len()).ok()?,
+            i32::try_from(self.lapack_iwork.len()).ok()?,
+        );
+        unsafe {
+            set_openblas_threads(threads);
+            lapack::dsyevd(
+                b'V',
+                b'L',
+                ni,
+                v.as_mut_slice(),
+                ni,
+                &mut w,
+                &mut self.lapack_work,
+                lwork,
+                &mut self.lapack_iwork,
+                liwork,
+                &mut info,
+            );
+        }
+        (info == 0 && w.iter().all(|l| l.is_finite())).then(|| Spectrum {
+            values: DVector::from_vec(w),
+            vectors: v,
+        })
     }
 
     /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
@@ -280,6 +352,49 @@ impl EigenWorkspace {
             vectors: v,
         }
     }
+}
+
+unsafe extern "C" {
+    /// OpenBLAS's own call (the system OpenBLAS, linked through `openblas-src`); the
+    /// thread count is process-wide, and it only stores the number for later calls.
+    safe fn openblas_set_num_threads(threads: std::ffi::c_int);
+}
+
+/// Sets the OpenBLAS thread count for the calls that follow. Every caller sets its own
+/// before its calls: the large decompositions here want every thread, Clarabel's small
+/// PSD cones one.
+pub(crate) fn set_openblas_threads(threads: std::ffi::c_int) {
+    openblas_set_num_threads(threads);
+}
+
+/// The OpenBLAS threads for work that faer would run on `par`, or `None` when faer
+/// should run it: the system OpenBLAS (linked already for Clarabel's PSD cone) takes an
+/// eigendecomposition with eigenvectors, and the product `V diag(h) Vᵀ` after it, when
+/// they may use more than one thread and the call is not made from inside a rayon task.
+///
+/// Why: OpenBLAS's blocked reduction to tridiagonal form is what faer lacks. At n = 1000
+/// on two threads `dsyevd` takes 103–127 ms against faer's 136–170 ms (docs/performance.md),
+/// while on one thread the two are even (166–168 ms). The product goes with it because
+/// OpenBLAS's threads spin for a while after a call, and a faer product on rayon's
+/// threads right after it ran 50% slower against them. OpenBLAS's threads would compete
+/// with rayon's in the same way when the call is one of several running side by side
+/// (the designer's parallel starts); there faer, which shares rayon's pool, stays.
+fn openblas_threads(par: faer::Par) -> Option<std::ffi::c_int> {
+    match par {
+        faer::Par::Rayon(k) if rayon::current_thread_index().is_none() && !faer_only() => {
+            std::ffi::c_int::try_from(k.get()).ok()
+        }
+        _ => None,
+    }
+}
+
+/// `SPECTRAL_DESIGN_LINALG=faer` keeps every decomposition and product on faer, to compare
+/// the two routes (docs/performance.md); read once.
+fn faer_only() -> bool {
+    static FAER_ONLY: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FAER_ONLY.get_or_init(|| {
+        std::env::var("SPECTRAL_DESIGN_LINALG").is_ok_and(|v| v.eq_ignore_ascii_case("faer"))
+    })
 }
 
 /// The largest of some errors, NaN when any is NaN: a failed evaluation must never read
@@ -697,6 +812,73 @@ pub(crate) fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<
     product_impl(p, q, true, Parallelism::Auto)
 }
 
+/// `V diag(h) Vᵀ` for orthonormal columns `V` (the chain rule of a spectral function,
+/// `∂F/∂M = V diag(∂F/∂λ) Vᵀ`). Where OpenBLAS decomposes ([`openblas_threads`]) it is
+/// two rank-k updates, `W₊W₊ᵀ − W₋W₋ᵀ` with `W± = V_± √|h_±|` the columns of positive
+/// and negative `h`, each computing one triangle (`dsyrk`): half the work of a full
+/// product; elsewhere faer's triangular product.
+pub(crate) fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
+    let n = v.nrows();
+    if n >= FAER_FROM
+        && let Some(threads) = openblas_threads(Parallelism::Auto.par(n))
+        && let Some(out) = weighted_outer_blas(v, h, threads)
+    {
+        return out;
+    }
+    weighted_outer_faer(v, h)
+}
+
+/// [`weighted_outer`] through OpenBLAS's `dsyrk` on `threads` threads; `None` for sizes
+/// beyond LAPACK's 32-bit indices.
+fn weighted_outer_blas(
+    v: &DMatrix<f64>,
+    h: &[f64],
+    threads: std::ffi::c_int,
+) -> Option<DMatrix<f64>> {
+    let n = v.nrows();
+    let ni = i32::try_from(n).ok()?;
+    let mut out = DMatrix::<f64>::zeros(n, n);
+    set_openblas_threads(threads);
+    for (sign, beta) in [(1.0, 0.0), (-1.0, 1.0)] {
+        let columns: Vec<usize> = (0..h.len()).filter(|&j| sign * h[j] > 0.0).collect();
+        let mut w = DMatrix::<f64>::zeros(n, columns.len());
+        for (dst, &j) in columns.iter().enumerate() {
+            w.column_mut(dst)
+                .axpy((sign * h[j]).sqrt(), &v.column(j), 0.0);
+        }
+        let k = i32::try_from(columns.len()).ok()?;
+        // SAFETY: column-major buffers of the sizes given (`w`: n × k, `out`: n × n).
+        unsafe {
+            blas::dsyrk(
+                b'L',
+                b'N',
+                ni,
+                k,
+                sign,
+                w.as_slice(),
+                ni,
+                beta,
+                out.as_mut_slice(),
+                ni,
+            );
+        }
+    }
+    for j in 0..n {
+        for i in (j + 1)..n {
+            out[(j, i)] = out[(i, j)];
+        }
+    }
+    Some(out)
+}
+
+fn weighted_outer_faer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
+    let mut vh = v.clone();
+    for (j, hj) in h.iter().enumerate() {
+        vh.column_mut(j).scale_mut(*hj);
+    }
+    symmetric_product(&vh, v)
+}
+
 /// `p · qᵀ` when the product is known to be symmetric (`V diag(h) Vᵀ`): from
 /// [`FAER_FROM`] on only the lower triangle is computed, which halves the work, and it is
 /// mirrored; from [`PARALLEL_FROM`] on with the threads of [`Parallelism::Auto`].
@@ -824,5 +1006,38 @@ mod faer_tests {
         assert!((p - &a * &a).norm() < 1e-12);
         let b = DMatrix::from_fn(n, n, |i, j| (i as f64 - 2.0 * j as f64).sin());
         assert!((product_transposed(&a, &b) - &a * b.transpose()).norm() < 1e-12);
+    }
+
+    /// The OpenBLAS route and faer's give the same decomposition and the same
+    /// `V diag(h) Vᵀ`, on one thread and on two.
+    #[test]
+    fn openblas_and_faer_agree() {
+        let n = FAER_FROM + 17;
+        let a = DMatrix::from_fn(n, n, |i, j| {
+            if i == j {
+                0.0
+            } else {
+                (-((i as f64 - j as f64).abs() * 0.21 + ((i * j) % 5) as f64 * 0.3)).exp()
+            }
+        });
+        let mut ws = EigenWorkspace::new(n, Parallelism::Sequential);
+        let reference = ws.faer(&a);
+        let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
+        for threads in [1, 2] {
+            let blas = ws.lapack(&a, threads).expect("dsyevd converges");
+            assert!((&blas.values - &reference.values).amax() < 1e-12);
+            for i in 0..n {
+                let v = blas.vectors.column(i);
+                assert!((&a * v - v * blas.values[i]).norm() < 1e-12);
+            }
+            assert!(
+                (blas.vectors.transpose() * &blas.vectors - DMatrix::identity(n, n)).amax() < 1e-12
+            );
+            // Through the same eigenvectors: the two routes' vectors may differ in sign.
+            let same = weighted_outer_faer(&blas.vectors, &h);
+            let fast = weighted_outer_blas(&blas.vectors, &h, threads).expect("small sizes");
+            assert!((&fast - &same).amax() < 1e-12);
+            assert!((&fast - fast.transpose()).amax() == 0.0);
+        }
     }
 }

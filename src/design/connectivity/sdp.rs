@@ -243,24 +243,16 @@ fn triangle_index(i: usize, j: usize) -> usize {
 }
 
 /// Limits OpenBLAS, which Clarabel's PSD cone calls for its eigendecompositions and
-/// products, to one thread, once per process, unless `OPENBLAS_NUM_THREADS` says
-/// otherwise. The cone's matrices are at most 63 × 63, too small for threads to pay, and
-/// the starts already run in parallel: on the 2 shared cores the default 19-robot design
-/// took 2.0–2.4 s with one OpenBLAS thread and 3.6 s with two (docs/connectivity.md). The
-/// setting is process-wide; nothing else in the crate calls BLAS.
+/// products, to one thread, unless `OPENBLAS_NUM_THREADS` says otherwise. The cone's
+/// matrices are at most 63 × 63, too small for threads to pay, and the starts already
+/// run in parallel: on the 2 shared cores the default 19-robot design took 2.0–2.4 s with
+/// one OpenBLAS thread and 3.6 s with two (docs/connectivity.md). The setting is
+/// process-wide and the large eigendecompositions set their own
+/// ([`crate::model::spectrum`]), so it is made before every solve.
 fn single_threaded_blas() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        if std::env::var_os("OPENBLAS_NUM_THREADS").is_none() {
-            openblas_set_num_threads(1);
-        }
-    });
-}
-
-unsafe extern "C" {
-    /// OpenBLAS's thread count (system OpenBLAS, linked through `openblas-src`); it only
-    /// stores the number for later calls.
-    safe fn openblas_set_num_threads(threads: std::ffi::c_int);
+    if std::env::var_os("OPENBLAS_NUM_THREADS").is_none() {
+        crate::model::spectrum::set_openblas_threads(1);
+    }
 }
 
 /// `sgn z`, 0 at 0, as the model's distance gradient has it.
