@@ -397,7 +397,9 @@ pub struct PipelineRun {
 }
 
 /// The pipeline's random start, from `seed`: uniform in the workspace when the target
-/// has one, else in the unit square or cube as in the paper. With a safety radius `r` the
+/// has one, else in the unit square or cube as in the paper (beyond 10 robots the larger
+/// box of the paper's density, [`start_box_side`](crate::model::network::start_box_side)).
+/// With a safety radius `r` the
 /// robots are at least `r` apart (Euclidean): the uniform draw when it already is, else
 /// random sequential addition from the same seed; without a workspace, the box grows by
 /// 25% steps until the robots fit.
@@ -419,7 +421,10 @@ pub fn random_safe_start(
     use rand::SeedableRng;
     let (lo, mut side): (Vec<f64>, Vec<f64>) = match workspace {
         Some(w) => (w.min.clone(), w.sides()),
-        None => (vec![0.0; dim], vec![1.0; dim]),
+        None => (
+            vec![0.0; dim],
+            vec![crate::model::network::start_box_side(n, dim); dim],
+        ),
     };
     let plain = uniform_in_box(
         &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),

@@ -4,8 +4,8 @@
 mod common;
 
 use common::*;
-use spectral_design::control::Integrator;
 use spectral_design::control::flow::{Controller, CostKind, FlowSettings, random_start};
+use spectral_design::control::{Ending, Integrator};
 use spectral_design::design::TargetSpectrum;
 use spectral_design::{Formation, Target};
 
@@ -251,6 +251,53 @@ fn auto_hands_a_sliding_l1_flow_to_dopri5_at_a_short_horizon() {
   }
 }
 "#;
+}
+
+/// Robots that meet move on together. 50 robots from the default random start, against
+/// the spectrum of 50 others at the paper's density (s = 4): the flow brings robots
+/// together (their weight's cone pulls them in finite time). Following the flipping pair
+/// term, BDF crawled at steps the size of the gap (64 000 steps in one time unit from the
+/// unit square, short of t = 20 after a minute); as a cluster moving with its mean
+/// velocity, the flow reaches its end in a few thousand steps.
+#[test]
+fn robots_that_meet_move_on_together() {
+    use rand::{Rng, SeedableRng};
+    use spectral_design::model::spectrum::eigenvalues;
+    use spectral_design::{Metric, NetworkModel};
+    let n = 50;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7050);
+    let side = (n as f64 / 10.0).sqrt();
+    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+    let l = eigenvalues(&model.adjacency(&x));
+    let json =
+        serde_json::json!({"name": "50", "dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": l});
+    let t = Target::from_json(&json.to_string()).unwrap();
+    let ts = TargetSpectrum::of(&t).unwrap();
+    let settings = FlowSettings::default()
+        .with_moments(4)
+        .unwrap()
+        .with_max_steps(20_000)
+        .unwrap();
+    let controller = Controller::new(&t, &ts, settings).unwrap();
+    let mut met = 0;
+    for seed in 1..=3 {
+        let flow = controller.flow(&random_start(n, 2, seed)).unwrap();
+        let m = &flow.report.motion;
+        assert!(
+            matches!(m.ended_by, Ending::Horizon | Ending::Converged),
+            "seed {seed}: {} after {} steps",
+            m.stop_reason,
+            m.steps
+        );
+        if m.path.min_distance < 1e-6 {
+            met += 1;
+        }
+    }
+    assert!(
+        met >= 1,
+        "no run brought two robots together: the test lost its case"
+    );
 }
 
 #[test]

@@ -55,8 +55,8 @@ struct Cli {
 /// Options of one pipeline run.
 #[derive(Args, Clone)]
 struct RunArgs {
-    /// Seed of the random start (uniform in the workspace, else in the unit square/cube)
-    /// and of the design.
+    /// Seed of the random start (uniform in the workspace, else in the unit square/cube,
+    /// beyond 10 robots in the box of the paper's density) and of the design.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Start formation (array of rows, or an object with `formation`); default: random.
@@ -150,7 +150,8 @@ struct FlowArgs {
     /// Start formation (array of rows, or an object with `formation`); default: random.
     #[arg(long, value_name = "START.json")]
     from: Option<PathBuf>,
-    /// Seed of the random start, uniform in the unit square/cube as in the paper.
+    /// Seed of the random start, uniform in the unit square/cube as in the paper (beyond
+    /// 10 robots in the box that keeps its density, 10 robots per unit area).
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Number of moments matched, 1..=n [default: the target's `moments_to_match`, else

@@ -375,7 +375,13 @@ impl VelocityField for GradientField<'_> {
         let norm = e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
         *self.last.borrow_mut() = (x.to_vec(), e.value, norm);
         if e.value.is_finite() {
-            Velocity::Move(e.gradient.iter().map(|g| -g).collect())
+            let mut u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
+            if let Some(merged) =
+                Merged::find(&self.controller.model, x, &u, self.controller.merge_gap())
+            {
+                merged.average_rows(&mut u, 1);
+            }
+            Velocity::Move(u)
         } else {
             Velocity::Outside
         }
@@ -425,9 +431,134 @@ impl VelocityField for GradientField<'_> {
         match h {
             Some(h) => {
                 *out = -h;
+                // The merged robots' velocity is their mean (`velocity`), so is its
+                // derivative; the pairs' own cone terms, opposite in the two rows, cancel.
+                let gap = self.controller.merge_gap();
+                if Merged::any_close(model, x, gap) {
+                    let e = evaluate(model, x, self.cost);
+                    let u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
+                    if let Some(merged) = Merged::find(model, x, &u, gap) {
+                        let columns = out.ncols();
+                        merged.average_rows(out.as_mut_slice(), columns);
+                    }
+                }
                 true
             }
             None => false,
+        }
+    }
+}
+
+/// Robots that have met and move on as one.
+///
+/// Under ℓ2 (and ℓ1) the weight `exp(−c‖x_i − x_j‖)` has a cone at `x_i = x_j`: when the
+/// cost gains from a stronger link, the pair's term pulls the two robots together at a
+/// speed that does not vanish as they meet, so they meet in finite time, and from then on
+/// the term's direction flips with every crossing. The paper's law is then Filippov's:
+/// the two move together with the mean of their velocities (the pair's own term,
+/// antisymmetric, cancels in the mean). An integrator that follows the flipping field
+/// instead takes steps of the size of the gap: a 50-robot flow made 64 000 BDF steps in
+/// one unit of time after two robots met at t = 12.6, and did not reach its horizon.
+///
+/// So robots closer than a gap that the integration cannot resolve
+/// ([`Controller::merge_gap`]) and approaching each other are one cluster, and each
+/// cluster's robots get the mean of their velocities. They stay at the gap they met at,
+/// and part again as soon as their velocities would pull them apart.
+struct Merged {
+    dim: usize,
+    /// The clusters of more than one robot.
+    clusters: Vec<Vec<usize>>,
+}
+
+impl Merged {
+    /// Whether two robots are closer than `gap` at `x`.
+    fn any_close(model: &NetworkModel, x: &[f64], gap: f64) -> bool {
+        let d = model.dim;
+        let n = x.len() / d;
+        (0..n).any(|i| {
+            ((i + 1)..n).any(|j| {
+                model
+                    .metric
+                    .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d])
+                    <= gap
+            })
+        })
+    }
+
+    /// The clusters at `x` under the velocities `u` of robots closer than `gap`, or `None`
+    /// when no robots have met.
+    fn find(model: &NetworkModel, x: &[f64], u: &[f64], gap: f64) -> Option<Self> {
+        let d = model.dim;
+        let n = x.len() / d;
+        if !x.iter().chain(u).all(|v| v.is_finite()) {
+            // diffsol's sparsity probe (NaN states): nothing to merge.
+            return None;
+        }
+        let mut parent: Vec<usize> = (0..n).collect();
+        fn root(parent: &mut [usize], mut i: usize) -> usize {
+            while parent[i] != i {
+                parent[i] = parent[parent[i]];
+                i = parent[i];
+            }
+            i
+        }
+        let mut any = false;
+        for i in 0..n {
+            let xi = &x[i * d..(i + 1) * d];
+            for j in (i + 1)..n {
+                let xj = &x[j * d..(j + 1) * d];
+                // Coordinates first: most pairs are far apart in one of them.
+                if xi.iter().zip(xj).any(|(p, q)| (p - q).abs() > gap) {
+                    continue;
+                }
+                if model.metric.distance(xi, xj) > gap {
+                    continue;
+                }
+                // Approaching (or at rest relative to each other): the pair's pull wins
+                // over the rest of the field, which differs by O(gap) between them.
+                let closing: f64 = (0..d)
+                    .map(|r| (xi[r] - xj[r]) * (u[i * d + r] - u[j * d + r]))
+                    .sum();
+                if closing <= 0.0 {
+                    let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                    parent[a.max(b)] = a.min(b);
+                    any = true;
+                }
+            }
+        }
+        if !any {
+            return None;
+        }
+        let mut by_root: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+        for i in 0..n {
+            let r = root(&mut parent, i);
+            by_root.entry(r).or_default().push(i);
+        }
+        Some(Merged {
+            dim: d,
+            clusters: by_root.into_values().filter(|c| c.len() > 1).collect(),
+        })
+    }
+
+    /// Replaces, in a column-major matrix of `columns` columns whose rows are the stacked
+    /// coordinates (a velocity: one column), each cluster's rows by their mean.
+    fn average_rows(&self, m: &mut [f64], columns: usize) {
+        let rows = m.len() / columns;
+        let d = self.dim;
+        for cluster in &self.clusters {
+            let k = cluster.len() as f64;
+            for col in 0..columns {
+                for r in 0..d {
+                    let mean = cluster
+                        .iter()
+                        .map(|&i| m[col * rows + i * d + r])
+                        .sum::<f64>()
+                        / k;
+                    for &i in cluster {
+                        m[col * rows + i * d + r] = mean;
+                    }
+                }
+            }
         }
     }
 }
@@ -804,6 +935,16 @@ impl Controller {
         })
     }
 
+    /// Robots closer than this have met ([`Merged`]): 100 times the integrator's absolute
+    /// tolerance. Where the pair's pull flips with every crossing, BDF's steps leave the
+    /// two robots wherever its error test allows, which is `atol` and a little more (a
+    /// 50-robot flow's pair chattered at 2–6·10⁻⁸ with `atol` = 10⁻⁸): a smaller gap is
+    /// never entered. At the default `atol` the gap is 10⁻⁶, which moves the merged
+    /// pair's weight from 1 by at most `10⁻⁶·c`.
+    fn merge_gap(&self) -> f64 {
+        100.0 * self.settings.atol
+    }
+
     /// The barrier needs a start in `F`. Every `m_k`, `k ≥ 2`, increases strictly with
     /// every weight (closed walks have positive weight), and contracting a formation about
     /// its centroid increases every weight, towards the complete graph whose moments
@@ -952,7 +1093,8 @@ pub(crate) fn check_start_shape(
 }
 
 /// A random start as in the paper: `n` robots uniform in the unit square (cube, segment),
-/// reproducible from `seed`.
+/// reproducible from `seed`; beyond 10 robots in the larger box that keeps the paper's
+/// density ([`start_box_side`](crate::model::network::start_box_side)).
 ///
 /// ```
 /// use spectral_design::control::flow::random_start;
@@ -963,7 +1105,8 @@ pub(crate) fn check_start_shape(
 pub fn random_start(n: usize, dim: usize, seed: u64) -> Formation {
     use rand::SeedableRng;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let side = crate::model::network::start_box_side(n, dim);
     let coords =
-        crate::model::network::uniform_in_box(&mut rng, n, &vec![0.0; dim], &vec![1.0; dim]);
+        crate::model::network::uniform_in_box(&mut rng, n, &vec![0.0; dim], &vec![side; dim]);
     Formation::new(dim, coords).expect("n ≥ 2 and 1 ≤ dim ≤ 3 are the caller's to ensure")
 }

@@ -614,6 +614,27 @@ impl Formation {
     }
 }
 
+/// The side of the default random start box for `n` robots in `dim` dimensions: the unit
+/// square (cube, segment) of the paper, which places 10 robots in it, for up to 10 robots,
+/// and beyond that the box that keeps the paper's density of 10 robots per unit volume,
+/// `(n/10)^{1/dim}`.
+///
+/// Why not the unit box for every `n`: 200 robots in the unit square are 0.07 apart on
+/// average, five times closer than the paper's. A safety radius of 0.1 then does not fit
+/// at all, and at 0.01 each robot has about 70 neighbours within the filter's binding
+/// distance, so each of its QPs had thousands of pair rows (100 ms each; a 200-robot
+/// pipeline run had not reached t = 0.01 of its flow after 28 s).
+///
+/// ```
+/// use spectral_design::model::network::start_box_side;
+/// assert_eq!(start_box_side(7, 2), 1.0);
+/// assert!((start_box_side(1000, 2) - 10.0).abs() < 1e-12);
+/// assert!((start_box_side(80, 3) - 2.0).abs() < 1e-12);
+/// ```
+pub fn start_box_side(n: usize, dim: usize) -> f64 {
+    (n as f64 / 10.0).powf(1.0 / dim as f64).max(1.0)
+}
+
 /// `n` points drawn uniformly from the box `[lo, lo + side)`, coordinate after coordinate
 /// from `rng`: the one way random starts are drawn (the paper's unit square, the designer's
 /// start boxes, a workspace).
