@@ -194,19 +194,16 @@ proptest! {
 proptest! {
     #![proptest_config(common::property_cases(24))]
 
-    /// A Laplacian target built from a random formation (n = 5–12, d = 2–3, both metrics,
+    /// A Laplacian target built from a random formation (n = 5–12, d = 1–3, both metrics,
     /// with and without constraints) is designed to 1e-8 with every constraint met,
-    /// certified, and its export re-checks as realizable. One dimension below.
+    /// certified, and its export re-checks as realizable, with the default settings.
     #[test]
     fn random_laplacian_targets_are_designed_and_certified((model, f, constrained) in laplacian_case()) {
         let extra = if constrained { constraints_of(&model, &f) } else { String::new() };
         let (t, _) = target_of(&model, &f, &extra);
         let ts = TargetSpectrum::resolve(&t);
-        // On a line a few targets are found from only a small share of the starts (see
-        // the one-dimensional test below), so random 1-D draws are left to that test.
-        prop_assume!(model.dim >= 2);
-        let starts = 16;
-        let settings = DesignSettings::default().with_starts(starts).unwrap().with_seed(1);
+        // The default settings: 16 starts, and on a line more rounds while none succeeds.
+        let settings = DesignSettings::default().with_seed(1);
         let r = Designer::new(&t, &ts, settings).unwrap().run(&check(&t));
         prop_assert!(
             r.max_error <= 1e-8 && r.violation <= 1e-9,
@@ -220,21 +217,24 @@ proptest! {
     }
 }
 
-/// One dimension, on a fixed sample: 40 random 1-D Laplacian targets (n = 5–12, both
+/// One dimension, on a fixed sample: random 1-D Laplacian targets (n = 5–12, both
 /// metrics, every other one with the spacing and workspace of its formation), designed
-/// with 64 starts. On a line robots cannot pass each other without meeting, and a start
-/// succeeds less often: of 181 random 1-D targets 16 starts missed 2 and 64 none, and 16
-/// starts missed 1 of 42 constrained ones; but the tail is real, the hardest seen (n = 8,
-/// two robots 0.05 apart with the spacing at that) succeeds from 13 of 512 starts, which
-/// is why random 1-D draws are not left to the property test above (docs/optimizer.md,
-/// "Laplacian targets").
+/// with the default settings. On a line robots cannot pass each other without meeting,
+/// and a start succeeds less often: the hardest seen (n = 8, two robots 0.05 apart with
+/// the spacing at that) succeeds from 13 of 512 starts. The designer's extra rounds of
+/// starts on a line ([`spectral_design::design::LINE_ROUNDS`]) are what designs those;
+/// `LINE_SAMPLE` sets the sample's size (default 40).
 #[test]
-fn one_dimensional_laplacian_targets_are_mostly_designed_with_64_starts() {
+fn one_dimensional_laplacian_targets_are_designed_with_the_default_settings() {
     use rand::{Rng, SeedableRng};
+    let sample: usize = std::env::var("LINE_SAMPLE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(40);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut misses = Vec::new();
-    let mut made = 0;
-    while made < 40 {
+    let (mut made, mut starts, mut beyond_one_round) = (0, 0, 0);
+    while made < sample {
         let n = rng.random_range(5..=12);
         let metric = if rng.random::<bool>() {
             Metric::L1
@@ -260,21 +260,25 @@ fn one_dimensional_laplacian_targets_are_mostly_designed_with_64_starts() {
         made += 1;
         let (t, _) = target_of(&model, &f, &extra);
         let ts = TargetSpectrum::resolve(&t);
-        let settings = DesignSettings::default().with_starts(64).unwrap();
-        let r = Designer::new(&t, &ts, settings).unwrap().run(&check(&t));
+        let r = Designer::new(&t, &ts, DesignSettings::default())
+            .unwrap()
+            .run(&check(&t));
+        starts += r.starts;
+        beyond_one_round += usize::from(r.starts > 16);
         if r.max_error > 1e-8 || r.violation > 1e-9 || r.verdict != Verdict::Realizable {
             misses.push(format!(
-                "n = {n}, {metric:?}, c = {c:.2}, constrained {}: error {:.2e}",
+                "n = {n}, {metric:?}, c = {c:.2}, constrained {}: error {:.2e} after {} starts",
                 !extra.is_empty(),
-                r.max_error
+                r.max_error,
+                r.starts
             ));
         }
     }
-    // Measured: one miss in the 40, n = 11, ℓ1, constrained (error 9.2e-4 after 64
-    // starts; it was found with more). The target was none: this guards against the
-    // rate getting worse, and the miss is reported in docs/optimizer.md.
-    eprintln!("missed: {misses:#?}");
-    assert!(misses.len() <= 1, "{misses:#?}");
+    eprintln!(
+        "{made} targets, {starts} starts in all, {beyond_one_round} needed more than one round; \
+         missed: {misses:#?}"
+    );
+    assert!(misses.is_empty(), "{misses:#?}");
 }
 
 /// From 32 robots on the designer takes Levenberg–Marquardt steps, whose Jacobian rows

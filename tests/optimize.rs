@@ -50,9 +50,9 @@ fn random_targets() -> Vec<Target> {
 #[test]
 fn random_realizable_targets_are_solved_by_16_starts() {
     let mut failures = Vec::new();
-    // Four seeds: which 1-D targets a seed misses varies from seed to seed, so a single
-    // seed's count is too noisy to guard against a regression.
-    for seed in 1..=4 {
+    // Two seeds: with one round of 16 starts, which 1-D targets a seed missed varied from
+    // seed to seed.
+    for seed in 1..=2 {
         for t in random_targets() {
             let r = design(&t, 16, seed);
             let solved = r.max_error <= 1e-8 && r.violation <= 1e-9;
@@ -78,12 +78,10 @@ fn random_realizable_targets_are_solved_by_16_starts() {
             }
         }
     }
-    // Measured: every 2-D and 3-D target is solved by every seed. Of the 32 runs on the
-    // eight 1-D targets, 11 are not, all with n ≥ 14 (docs/optimizer.md); 11 also before
-    // targets with c > 1 were searched at c = 1 (Designer::SEARCH_C). The target was all.
-    eprintln!("unsolved: {failures:#?}");
-    assert!(failures.iter().all(|(d, _)| *d == 1), "{failures:#?}");
-    assert!(failures.len() <= 11, "{failures:#?}");
+    // Every 2-D and 3-D target was always solved. On the eight 1-D targets one round of
+    // 16 starts missed 11 of 32 runs over seeds 1–4, all with n ≥ 14; with the rounds on
+    // a line (LINE_ROUNDS) seeds 1–4 solve all 96 (docs/optimizer.md).
+    assert!(failures.is_empty(), "{failures:#?}");
 }
 
 #[test]

@@ -13,5 +13,5 @@ mod levenberg;
 pub mod optimizer;
 pub mod realizability;
 
-pub use optimizer::{DesignError, DesignReport, DesignSettings, Designer, SearchCost};
+pub use optimizer::{DesignError, DesignReport, DesignSettings, Designer, LINE_ROUNDS, SearchCost};
 pub use realizability::{CheckReport, Condition, TargetSpectrum, Verdict, check, check_spectrum};

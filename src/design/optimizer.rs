@@ -111,7 +111,20 @@ pub struct DesignSettings {
     max_iters: u64,
     outer_rounds: usize,
     parallelism: Parallelism,
+    line_rounds: usize,
 }
+
+/// On a line (`d = 1`), when none of a design's starts succeeds, up to this many rounds of
+/// as many starts run in all, until one does ([`DesignSettings::with_line_rounds`]).
+///
+/// Why on a line only: there robots cannot pass each other without meeting, so a start
+/// keeps its order, and only starts near a right order succeed. Measured on random 1-D
+/// Laplacian targets (docs/optimizer.md, "Laplacian targets"): the hardest seen succeeds
+/// from 2.5–3% of its starts, so 16 starts miss it about half the time, and 512
+/// (32 rounds) with probability below 10⁻⁵. In 2-D and 3-D 16 starts missed none of
+/// 1000 random targets, and the rounds would only lengthen runs on targets that are not
+/// realizable.
+pub const LINE_ROUNDS: usize = 32;
 
 impl Default for DesignSettings {
     fn default() -> Self {
@@ -123,6 +136,7 @@ impl Default for DesignSettings {
             max_iters: 400,
             outer_rounds: 6,
             parallelism: Parallelism::Auto,
+            line_rounds: LINE_ROUNDS,
         }
     }
 }
@@ -131,6 +145,19 @@ impl DesignSettings {
     /// Number of random starts (≥ 1).
     pub fn with_starts(mut self, starts: usize) -> Result<Self, DesignError> {
         self.starts = SettingError::at_least("the number of starts", starts, 1)?;
+        Ok(self)
+    }
+
+    /// On a line, the most rounds of [`DesignSettings::starts`] starts that run while none
+    /// succeeds (≥ 1; 1 runs the starts once, as in 2-D and 3-D; default [`LINE_ROUNDS`]).
+    ///
+    /// ```
+    /// use spectral_design::design::DesignSettings;
+    /// assert!(DesignSettings::default().with_line_rounds(0).is_err());
+    /// assert!(DesignSettings::default().with_line_rounds(1).is_ok());
+    /// ```
+    pub fn with_line_rounds(mut self, rounds: usize) -> Result<Self, DesignError> {
+        self.line_rounds = SettingError::at_least("the number of rounds on a line", rounds, 1)?;
         Ok(self)
     }
 
@@ -836,8 +863,9 @@ impl<'a> Designer<'a> {
     /// Every start runs, except on the Levenberg–Marquardt path ([`LEVENBERG_FROM`]),
     /// where a start at n = 1000 takes 10–25 s: there the starts run in waves of as many
     /// as the rayon pool has threads, and the run stops after the first wave that brings
-    /// the successes to the number of solutions to keep. The report's `starts` says how
-    /// many ran.
+    /// the successes to the number of solutions to keep. On a line, rounds of as many
+    /// starts again follow while none has succeeded ([`LINE_ROUNDS`]). The report's
+    /// `starts` says how many ran.
     pub fn run(&self, check: &crate::design::realizability::CheckReport) -> DesignReport {
         let clock = Instant::now();
         let total = self.settings.starts;
@@ -848,15 +876,29 @@ impl<'a> Designer<'a> {
         };
         let mut runs: Vec<StartResult> = Vec::new();
         let mut next = 0;
-        while next < total && runs.iter().filter(|r| r.success).count() < self.settings.keep {
-            let end = (next + wave).min(total);
-            runs.extend(
-                (next..end)
-                    .into_par_iter()
-                    .map(|i| self.search_start(i))
-                    .collect::<Vec<_>>(),
-            );
-            next = end;
+        let run_until = |runs: &mut Vec<StartResult>, next: &mut usize, last: usize, keep| {
+            while *next < last && runs.iter().filter(|r| r.success).count() < keep {
+                let end = (*next + wave).min(last);
+                runs.extend(
+                    (*next..end)
+                        .into_par_iter()
+                        .map(|i| self.search_start(i))
+                        .collect::<Vec<_>>(),
+                );
+                *next = end;
+            }
+        };
+        run_until(&mut runs, &mut next, total, self.settings.keep);
+        if self.target.model.dim == 1 {
+            // On a line, more rounds while none succeeds (LINE_ROUNDS says why); each
+            // start keeps its own index, so the result does not depend on the rounds.
+            for _ in 1..self.settings.line_rounds {
+                if runs.iter().any(|r| r.success) {
+                    break;
+                }
+                let last = next + total;
+                run_until(&mut runs, &mut next, last, 1);
+            }
         }
         runs.sort_by_key(|r| r.start);
         let mut order: Vec<usize> = (0..runs.len()).collect();
