@@ -78,7 +78,8 @@ struct PipelineArgs {
     #[arg(long, value_name = "T", allow_negative_numbers = true, value_parser = positive)]
     horizon: Option<f64>,
     /// Random starts of the design [default: 16; for a connectivity objective 4, besides
-    /// the start from the best lattice patch].
+    /// the start from the best lattice patch]. On a line, up to 31 more rounds of as many
+    /// run while none succeeds.
     #[arg(long, value_parser = count)]
     starts: Option<usize>,
     /// Turn the safety filter on with this Euclidean radius [default: on when the target
@@ -198,7 +199,8 @@ enum CostArg {
 #[derive(Args, Clone)]
 struct OptimizeArgs {
     /// Number of random starts, run in parallel [default: 16; for a connectivity
-    /// objective 4, besides the start from the best lattice patch].
+    /// objective 4, besides the start from the best lattice patch]. On a line (d = 1), up
+    /// to 31 more rounds of as many run while none succeeds.
     #[arg(long, value_parser = count)]
     starts: Option<usize>,
     /// Seed of the random starts.
