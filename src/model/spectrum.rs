@@ -230,10 +230,11 @@ impl EigenWorkspace {
     }
 
     /// The decomposition, eigenvalues ascending, with this workspace's scratch and
-    /// threads: nalgebra below 32 robots, faer from there on (LAPACK's `dsyevd` where
-    /// eigenvectors are wanted on several threads, [`openblas_threads`]), on `a / 2^k` for a matrix
-    /// far from unit scale (the QR iterations underflow otherwise). Without eigenvectors `vectors` is
-    /// empty. Panics on a matrix of another size.
+    /// threads: nalgebra below 32 robots, faer from there on, and LAPACK's `dsyevd` from the
+    /// system OpenBLAS where eigenvectors are wanted on several threads outside a rayon
+    /// task (its blocked tridiagonalization is faster than faer's there); on `a / 2^k` for
+    /// a matrix far from unit scale (the QR iterations underflow otherwise). Without
+    /// eigenvectors `vectors` is empty. Panics on a matrix of another size.
     pub fn decompose(&mut self, a: &DMatrix<f64>) -> Spectrum {
         assert_eq!(a.nrows(), self.n, "workspace of another size");
         if let Some(p) = rescaling(a) {
