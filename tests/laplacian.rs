@@ -223,14 +223,15 @@ proptest! {
 /// and a start succeeds less often: the hardest seen (n = 8, two robots 0.05 apart with
 /// the spacing at that) succeeds from 13 of 512 starts. The designer's extra rounds of
 /// starts on a line ([`spectral_design::design::LINE_ROUNDS`]) are what designs those;
-/// `LINE_SAMPLE` sets the sample's size (default 40).
+/// `LINE_SAMPLE` sets the sample's size (default 30, for CI's time; 200 were run, see
+/// docs/optimizer.md).
 #[test]
 fn one_dimensional_laplacian_targets_are_designed_with_the_default_settings() {
     use rand::{Rng, SeedableRng};
     let sample: usize = std::env::var("LINE_SAMPLE")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(40);
+        .unwrap_or(30);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut misses = Vec::new();
     let (mut made, mut starts, mut beyond_one_round) = (0, 0, 0);

@@ -50,9 +50,13 @@ fn random_targets() -> Vec<Target> {
 #[test]
 fn random_realizable_targets_are_solved_by_16_starts() {
     let mut failures = Vec::new();
-    // Two seeds: with one round of 16 starts, which 1-D targets a seed missed varied from
-    // seed to seed.
-    for seed in 1..=2 {
+    // One seed in CI: the rounds on a line made it slower (11 s), and with them seeds 1–4
+    // all solve every target (`RANDOM_SEEDS=4` runs them).
+    let seeds: u64 = std::env::var("RANDOM_SEEDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    for seed in 1..=seeds {
         for t in random_targets() {
             let r = design(&t, 16, seed);
             let solved = r.max_error <= 1e-8 && r.violation <= 1e-9;
