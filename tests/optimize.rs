@@ -232,6 +232,28 @@ fn unrealizable_targets_are_never_reported_realizable() {
     }
 }
 
+/// On a line the designer adds rounds of starts while none succeeds, but not when the
+/// check has proved that none can: a spectrum of 8 robots on a line with its extreme
+/// eigenvalues pushed 7 apart (λ_max beyond n − 1, which entries below 1 forbid) runs one
+/// round. With the rounds such targets took 512 starts (2.7 s at n = 8, 7.2 s at n = 12)
+/// to say what the check had said.
+#[test]
+fn a_proved_unrealizable_line_target_runs_one_round_of_starts() {
+    let x: Vec<f64> = (0..8)
+        .map(|i| 0.9 * i as f64 + 0.1 * (i * i % 3) as f64)
+        .collect();
+    let model = spectral_design::NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+    let mut l = eigenvalues(&model.adjacency(&x));
+    l[7] += 7.0;
+    l[0] -= 7.0;
+    let json_text = format!(r#"{{"dim": 1, "c": 1, "metric": "l2", "eigenvalues": {l:?}}}"#);
+    let t = Target::from_json(&json_text).unwrap();
+    assert_eq!(check(&t).verdict, Verdict::Unrealizable);
+    let r = design(&t, 16, 1);
+    assert_eq!(r.verdict, Verdict::Unrealizable);
+    assert_eq!(r.starts, 16);
+}
+
 #[test]
 fn a_fixed_seed_gives_identical_output() {
     let args = [

@@ -864,7 +864,8 @@ impl<'a> Designer<'a> {
     /// where a start at n = 1000 takes 10–25 s: there the starts run in waves of as many
     /// as the rayon pool has threads, and the run stops after the first wave that brings
     /// the successes to the number of solutions to keep. On a line, rounds of as many
-    /// starts again follow while none has succeeded ([`LINE_ROUNDS`]). The report's
+    /// starts again follow while none has succeeded ([`LINE_ROUNDS`]), unless the check
+    /// proved the target unrealizable. The report's
     /// `starts` says how many ran.
     pub fn run(&self, check: &crate::design::realizability::CheckReport) -> DesignReport {
         let clock = Instant::now();
@@ -889,9 +890,12 @@ impl<'a> Designer<'a> {
             }
         };
         run_until(&mut runs, &mut next, total, self.settings.keep);
-        if self.target.model.dim == 1 {
-            // On a line, more rounds while none succeeds (LINE_ROUNDS says why); each
-            // start keeps its own index, so the result does not depend on the rounds.
+        if self.target.model.dim == 1
+            && check.verdict != crate::design::realizability::Verdict::Unrealizable
+        {
+            // On a line, more rounds while none succeeds (LINE_ROUNDS says why), unless the
+            // check has proved that none can; each start keeps its own index, so a run is
+            // reproducible from its seed.
             for _ in 1..self.settings.line_rounds {
                 if runs.iter().any(|r| r.success) {
                     break;
