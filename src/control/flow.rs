@@ -376,9 +376,9 @@ impl VelocityField for GradientField<'_> {
         *self.last.borrow_mut() = (x.to_vec(), e.value, norm);
         if e.value.is_finite() {
             let mut u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
-            if let Some(merged) =
-                Merged::find(&self.controller.model, x, &u, self.controller.merge_gap())
-            {
+            let model = &self.controller.model;
+            let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
+            if let Some(merged) = Merged::find(model.dim, x, &u, &pairs) {
                 merged.average_rows(&mut u, 1);
             }
             Velocity::Move(u)
@@ -433,11 +433,14 @@ impl VelocityField for GradientField<'_> {
                 *out = -h;
                 // The merged robots' velocity is their mean (`velocity`), so is its
                 // derivative; the pairs' own cone terms, opposite in the two rows, cancel.
-                let gap = self.controller.merge_gap();
-                if Merged::any_close(model, x, gap) {
-                    let e = evaluate(model, x, self.cost);
-                    let u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
-                    if let Some(merged) = Merged::find(model, x, &u, gap) {
+                let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
+                if !pairs.is_empty() {
+                    let u: Vec<f64> = evaluate(model, x, self.cost)
+                        .gradient
+                        .iter()
+                        .map(|g| -g)
+                        .collect();
+                    if let Some(merged) = Merged::find(model.dim, x, &u, &pairs) {
                         let columns = out.ncols();
                         merged.average_rows(out.as_mut_slice(), columns);
                     }
@@ -471,27 +474,33 @@ struct Merged {
 }
 
 impl Merged {
-    /// Whether two robots are closer than `gap` at `x`.
-    fn any_close(model: &NetworkModel, x: &[f64], gap: f64) -> bool {
+    /// The pairs of robots at most `gap` apart at `x` (none for diffsol's sparsity probe,
+    /// whose states are NaN).
+    fn met_pairs(model: &NetworkModel, x: &[f64], gap: f64) -> Vec<(usize, usize)> {
         let d = model.dim;
-        let n = x.len() / d;
-        (0..n).any(|i| {
-            ((i + 1)..n).any(|j| {
-                model
-                    .metric
-                    .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d])
-                    <= gap
-            })
-        })
+        let mut pairs = Vec::new();
+        if !x.iter().all(|v| v.is_finite()) {
+            return pairs;
+        }
+        // Euclidean ≤ ℓ1, so twice the gap in Euclidean distance finds every pair.
+        crate::model::neighbours::for_each_pair_within(x, d, 2.0 * gap, |i, j| {
+            if model
+                .metric
+                .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d])
+                <= gap
+            {
+                pairs.push((i, j));
+            }
+        });
+        pairs
     }
 
-    /// The clusters at `x` under the velocities `u` of robots closer than `gap`, or `None`
-    /// when no robots have met.
-    fn find(model: &NetworkModel, x: &[f64], u: &[f64], gap: f64) -> Option<Self> {
-        let d = model.dim;
+    /// The clusters that the met `pairs` form under the velocities `u`, or `None` when no
+    /// pair is approaching.
+    fn find(dim: usize, x: &[f64], u: &[f64], pairs: &[(usize, usize)]) -> Option<Self> {
+        let d = dim;
         let n = x.len() / d;
-        if !x.iter().chain(u).all(|v| v.is_finite()) {
-            // diffsol's sparsity probe (NaN states): nothing to merge.
+        if !u.iter().all(|v| v.is_finite()) {
             return None;
         }
         let mut parent: Vec<usize> = (0..n).collect();
@@ -503,27 +512,16 @@ impl Merged {
             i
         }
         let mut any = false;
-        for i in 0..n {
-            let xi = &x[i * d..(i + 1) * d];
-            for j in (i + 1)..n {
-                let xj = &x[j * d..(j + 1) * d];
-                // Coordinates first: most pairs are far apart in one of them.
-                if xi.iter().zip(xj).any(|(p, q)| (p - q).abs() > gap) {
-                    continue;
-                }
-                if model.metric.distance(xi, xj) > gap {
-                    continue;
-                }
-                // Approaching (or at rest relative to each other): the pair's pull wins
-                // over the rest of the field, which differs by O(gap) between them.
-                let closing: f64 = (0..d)
-                    .map(|r| (xi[r] - xj[r]) * (u[i * d + r] - u[j * d + r]))
-                    .sum();
-                if closing <= 0.0 {
-                    let (a, b) = (root(&mut parent, i), root(&mut parent, j));
-                    parent[a.max(b)] = a.min(b);
-                    any = true;
-                }
+        for &(i, j) in pairs {
+            // Approaching (or at rest relative to each other): the pair's pull wins over
+            // the rest of the field, which differs by O(gap) between them.
+            let closing: f64 = (0..d)
+                .map(|r| (x[i * d + r] - x[j * d + r]) * (u[i * d + r] - u[j * d + r]))
+                .sum();
+            if closing <= 0.0 {
+                let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                parent[a.max(b)] = a.min(b);
+                any = true;
             }
         }
         if !any {

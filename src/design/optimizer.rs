@@ -896,13 +896,7 @@ impl<'a> Designer<'a> {
             // On a line, more rounds while none succeeds (LINE_ROUNDS says why), unless the
             // check has proved that none can; each start keeps its own index, so a run is
             // reproducible from its seed.
-            for _ in 1..self.settings.line_rounds {
-                if runs.iter().any(|r| r.success) {
-                    break;
-                }
-                let last = next + total;
-                run_until(&mut runs, &mut next, last, 1);
-            }
+            run_until(&mut runs, &mut next, total * self.settings.line_rounds, 1);
         }
         runs.sort_by_key(|r| r.start);
         let mut order: Vec<usize> = (0..runs.len()).collect();

@@ -272,10 +272,20 @@ impl EigenWorkspace {
         let ni = i32::try_from(n).ok()?;
         let mut v = a.clone();
         let mut w = vec![0.0; n];
-        let mut info = 0;
-        if self.lapack_work.is_empty() {
-            // The workspace query: sizes come back in the first entries.
-            let (mut work, mut iwork) = ([0.0f64], [0i32]);
+        // `dsyevd` on `v`, eigenvalues into `w`; a negative length is LAPACK's workspace
+        // query, whose sizes come back in the first entries.
+        let mut call = |v: &mut DMatrix<f64>, work: &mut [f64], iwork: &mut [i32], query| {
+            let (lwork, liwork) = if query {
+                (-1, -1)
+            } else {
+                (
+                    i32::try_from(work.len()).ok()?,
+                    i32::try_from(iwork.len()).ok()?,
+                )
+            };
+            let mut info = 0;
+            // SAFETY: `v` is n × n column-major, `w` holds n values, and the work arrays
+            // have the lengths given (one entry for the query).
             unsafe {
                 lapack::dsyevd(
                     b'V',
@@ -284,40 +294,24 @@ impl EigenWorkspace {
                     v.as_mut_slice(),
                     ni,
                     &mut w,
-                    &mut work,
-                    -1,
-                    &mut iwork,
-                    -1,
+                    work,
+                    lwork,
+                    iwork,
+                    liwork,
                     &mut info,
                 );
             }
-            if info != 0 {
-                return None;
-            }
+            (info == 0).then_some(())
+        };
+        if self.lapack_work.is_empty() {
+            let (mut work, mut iwork) = ([0.0f64], [0i32]);
+            call(&mut v, &mut work, &mut iwork, true)?;
             self.lapack_work = vec![0.0; work[0] as usize];
             self.lapack_iwork = vec![0; iwork[0].max(1) as usize];
         }
-        let (lwork, liwork) = (
-            i32::try_from(self.lapack_work.len()).ok()?,
-            i32::try_from(self.lapack_iwork.len()).ok()?,
-        );
-        unsafe {
-            set_openblas_threads(threads);
-            lapack::dsyevd(
-                b'V',
-                b'L',
-                ni,
-                v.as_mut_slice(),
-                ni,
-                &mut w,
-                &mut self.lapack_work,
-                lwork,
-                &mut self.lapack_iwork,
-                liwork,
-                &mut info,
-            );
-        }
-        (info == 0 && w.iter().all(|l| l.is_finite())).then(|| Spectrum {
+        set_openblas_threads(threads);
+        call(&mut v, &mut self.lapack_work, &mut self.lapack_iwork, false)?;
+        w.iter().all(|l| l.is_finite()).then(|| Spectrum {
             values: DVector::from_vec(w),
             vectors: v,
         })
@@ -864,12 +858,18 @@ fn weighted_outer_blas(
             );
         }
     }
+    mirror_lower(&mut out);
+    Some(out)
+}
+
+/// Copies the lower triangle of a square matrix onto its upper one.
+fn mirror_lower(m: &mut DMatrix<f64>) {
+    let n = m.nrows();
     for j in 0..n {
         for i in (j + 1)..n {
-            out[(j, i)] = out[(i, j)];
+            m[(j, i)] = m[(i, j)];
         }
     }
-    Some(out)
 }
 
 fn weighted_outer_faer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
@@ -902,11 +902,7 @@ pub(crate) fn symmetric_product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f
         1.0,
         Parallelism::Auto.par(n),
     );
-    for j in 0..n {
-        for i in (j + 1)..n {
-            out[(j, i)] = out[(i, j)];
-        }
-    }
+    mirror_lower(&mut out);
     out
 }
 
@@ -971,6 +967,17 @@ fn product_impl(
 mod faer_tests {
     use super::*;
 
+    /// A symmetric matrix with zero diagonal and weights `exp(−(rate|i − j| + step·(ij mod m)))`.
+    fn test_matrix(n: usize, rate: f64, m: usize, step: f64) -> DMatrix<f64> {
+        DMatrix::from_fn(n, n, |i, j| {
+            if i == j {
+                0.0
+            } else {
+                (-((i as f64 - j as f64).abs() * rate + ((i * j) % m) as f64 * step)).exp()
+            }
+        })
+    }
+
     #[test]
     fn the_symmetric_product_is_the_full_one() {
         let n = FAER_FROM + 5;
@@ -983,13 +990,7 @@ mod faer_tests {
     #[test]
     fn faer_and_nalgebra_agree_above_the_threshold() {
         let n = FAER_FROM + 9;
-        let a = DMatrix::from_fn(n, n, |i, j| {
-            if i == j {
-                0.0
-            } else {
-                (-((i as f64 - j as f64).abs() * 0.37 + ((i * j) % 7) as f64 * 0.1)).exp()
-            }
-        });
+        let a = test_matrix(n, 0.37, 7, 0.1);
         let fast = Spectrum::of(&a);
         let mut reference: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
         reference.sort_by(f64::total_cmp);
@@ -1014,13 +1015,7 @@ mod faer_tests {
     #[test]
     fn openblas_and_faer_agree() {
         let n = FAER_FROM + 17;
-        let a = DMatrix::from_fn(n, n, |i, j| {
-            if i == j {
-                0.0
-            } else {
-                (-((i as f64 - j as f64).abs() * 0.21 + ((i * j) % 5) as f64 * 0.3)).exp()
-            }
-        });
+        let a = test_matrix(n, 0.21, 5, 0.3);
         let mut ws = EigenWorkspace::new(n, Parallelism::Sequential);
         let reference = ws.faer(&a);
         let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
