@@ -265,3 +265,135 @@ fn at_scale_the_nearby_pairs_give_a_velocity_safe_for_every_pair() {
     let far = filter.binding_distance();
     assert!(far > 0.25 && far < 1.0, "binding distance {far}");
 }
+
+#[test]
+fn filtered_flows_stay_in_the_barriers_set_and_reach_their_end() {
+    // 30 robots at the paper's density, radius 0.1. The filter cuts the barrier's push
+    // wherever it would bring robots too close; without the control-barrier rows of F in
+    // its QP these flows were driven onto F's wall (margin 10⁻¹¹) within t = 0.2 and
+    // stopped there, every step leaving F.
+    use rand::{Rng, SeedableRng};
+    use spectral_design::control::Ending;
+    use spectral_design::design::realizability::TargetSpectrum;
+    use spectral_design::model::spectrum::{eigenvalues, moments_of_matrix};
+    use spectral_design::{Controller, FlowSettings, Metric, NetworkModel};
+    let (n, r) = (30, 0.1);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(30);
+    let side = (n as f64 / 10.0).sqrt();
+    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+    let json = serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2",
+        "eigenvalues": eigenvalues(&model.adjacency(&x))});
+    let t = Target::from_json(&json.to_string()).unwrap();
+    let ts = TargetSpectrum::of(&t).unwrap();
+    let controller = Controller::new(&t, &ts, FlowSettings::default().with_moments(4).unwrap())
+        .unwrap()
+        .with_safety(SafetyFilter::new(r, 2).unwrap())
+        .unwrap();
+    for seed in 1..=3 {
+        let start = pipeline::random_safe_start(n, 2, seed, Some(r), None).unwrap();
+        let flow = controller.flow(&start).unwrap();
+        let m = &flow.report.motion;
+        assert!(
+            matches!(m.ended_by, Ending::Horizon | Ending::Converged),
+            "seed {seed}: {} at t = {}",
+            m.stop_reason,
+            m.t_final
+        );
+        assert!(m.safety.as_ref().unwrap().min_euclidean_distance >= r);
+        assert!(min_along(&flow.states, 2) >= r);
+        // Every recorded state after the entry into F is inside it.
+        let target = &flow.report.target_moments;
+        let entered = flow.report.start.flow_started_at;
+        for (time, state) in flow.times.iter().zip(&flow.states) {
+            if *time < entered {
+                continue;
+            }
+            let moments = moments_of_matrix(&model.adjacency(state), 4);
+            for k in 1..4 {
+                assert!(
+                    moments[k] > target[k],
+                    "seed {seed}: m_{} = {} not above {} at t = {time}",
+                    k + 1,
+                    moments[k],
+                    target[k]
+                );
+            }
+        }
+        assert!(
+            flow.report.final_cost < 1e-3,
+            "seed {seed}: cost {}",
+            flow.report.final_cost
+        );
+    }
+}
+
+#[test]
+fn a_controllers_row_is_kept_and_enters_the_jacobian() {
+    use spectral_design::control::safety::HalfSpace;
+    // Two robots far apart (no pair can bind), no speed limit in reach, and one row of the
+    // controller's on robot 0, u_0x ≤ x_0/2, with the field û = M x.
+    let f = SafetyFilter::new(0.1, 2)
+        .unwrap()
+        .with_max_speed(100.0)
+        .unwrap();
+    let m = nalgebra::DMatrix::from_row_slice(
+        4,
+        4,
+        &[
+            0.8, 0.1, 0.0, 0.0, //
+            0.0, 0.3, 0.2, 0.0, //
+            0.1, 0.0, -0.5, 0.0, //
+            0.0, 0.0, 0.0, 0.2,
+        ],
+    );
+    let row = |x: &[f64]| HalfSpace {
+        normal: vec![1.0, 0.0, 0.0, 0.0],
+        bound: 0.5 * x[0],
+        bound_gradient: vec![0.5, 0.0, 0.0, 0.0],
+    };
+    let field = |x: &[f64]| {
+        let u_hat = (&m * nalgebra::DVector::from_column_slice(x))
+            .as_slice()
+            .to_vec();
+        f.filter_keeping(x, &u_hat, &[row(x)]).unwrap()
+    };
+    let x = [0.6, 0.4, 5.0, 0.1];
+    let (u, solved) = field(&x);
+    // û_0x = 0.52 > 0.3: the row binds and only that coordinate changes.
+    assert!(solved);
+    assert!((u[0] - 0.3).abs() < 1e-7, "{u:?}");
+    let u_hat = (&m * nalgebra::DVector::from_column_slice(&x))
+        .as_slice()
+        .to_vec();
+    for k in 1..4 {
+        assert!((u[k] - u_hat[k]).abs() < 1e-7, "{u:?} against {u_hat:?}");
+    }
+    // A row that holds at û changes nothing and solves no QP.
+    let loose = HalfSpace {
+        bound: 1.0,
+        ..row(&x)
+    };
+    assert_eq!(
+        f.filter_keeping(&x, &u_hat, &[loose]).unwrap(),
+        (u_hat.clone(), false)
+    );
+    // The Jacobian on the active set, against central differences of the filtered field.
+    let jac = f.jacobian_keeping(&x, &u_hat, &m, &[row(&x)]).unwrap();
+    let step = 1e-5;
+    for j in 0..4 {
+        let (mut p, mut q) = (x, x);
+        p[j] += step;
+        q[j] -= step;
+        let (up, uq) = (field(&p).0, field(&q).0);
+        for i in 0..4 {
+            let fd = (up[i] - uq[i]) / (2.0 * step);
+            assert!(
+                (jac[(i, j)] - fd).abs() < 1e-4,
+                "∂u_{i}/∂x_{j}: {} against {fd}",
+                jac[(i, j)]
+            );
+        }
+    }
+    assert!((jac[(0, 0)] - 0.5).abs() < 1e-9 && jac[(0, 1)].abs() < 1e-9);
+}

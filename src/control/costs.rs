@@ -788,6 +788,53 @@ pub fn gauss_newton_hessian(
     h.iter().all(|v| v.is_finite()).then_some(h)
 }
 
+/// The moments `m_1..m_s` of the spectral matrix at stacked positions `x` and their
+/// gradients `∇_x m_k`, by the same two routes as [`evaluate`]: `∂m_k/∂M = (k/n) M^{k−1}`
+/// from the powers up to [`POWERS_UP_TO`] moments, `(k/n) V diag(λ^{k−1}) Vᵀ` beyond.
+///
+/// ```
+/// use spectral_design::control::costs::moment_gradients;
+/// use spectral_design::{Metric, NetworkModel};
+/// let model = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
+/// let (m, g) = moment_gradients(&model, &[0.0, 1.0], 2);
+/// // m_2 = 2a²/2 = e^-2, and moving robot 1 away (+x) lowers it at the rate 2e^-2.
+/// let e2 = (-2.0f64).exp();
+/// assert!((m[1] - e2).abs() < 1e-15 && (g[1][1] + 2.0 * e2).abs() < 1e-15);
+/// ```
+pub fn moment_gradients(model: &NetworkModel, x: &[f64], s: usize) -> (Vec<f64>, Vec<Vec<f64>>) {
+    let a = model.spectral_matrix(x);
+    let n = a.nrows();
+    let nf = n as f64;
+    let derivatives: Vec<DMatrix<f64>> = if s <= POWERS_UP_TO {
+        let mut power = DMatrix::identity(n, n);
+        let mut out = Vec::with_capacity(s);
+        for k in 1..=s {
+            if k > 1 {
+                power = crate::model::spectrum::product(&power, &a);
+            }
+            out.push(&power * (k as f64 / nf));
+        }
+        out
+    } else {
+        let spectrum = Spectrum::of(&a);
+        (1..=s)
+            .map(|k| {
+                let h: Vec<f64> = spectrum
+                    .values
+                    .iter()
+                    .map(|l| k as f64 * l.powi(k as i32 - 1) / nf)
+                    .collect();
+                weighted_outer(&spectrum.vectors, &h)
+            })
+            .collect()
+    };
+    let gradients = derivatives
+        .iter()
+        .map(|g| model.pull_back(x, &a, g))
+        .collect();
+    (crate::model::spectrum::moments_of_matrix(&a, s), gradients)
+}
+
 /// `(F, ∂F/∂M)` through one symmetric eigendecomposition of the spectral matrix `M`.
 #[doc(hidden)] // Public for the route-agreement property test only.
 pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {

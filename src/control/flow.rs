@@ -19,7 +19,7 @@ use crate::control::motion::{
     DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport, Velocity,
     VelocityField, integrate,
 };
-use crate::control::safety::{SafetyError, SafetyFilter};
+use crate::control::safety::{HalfSpace, SafetyError, SafetyFilter};
 use crate::design::realizability::TargetSpectrum;
 use crate::model::error::{SettingError, SpectrumError};
 use crate::model::network::{Formation, NetworkModel};
@@ -418,6 +418,35 @@ impl VelocityField for GradientField<'_> {
 
     fn contains(&self, x: &[f64]) -> bool {
         !self.barred || self.controller.in_feasible_set(x)
+    }
+
+    /// The control-barrier rows of `F`: `−∇m_kᵀu ≤ γ_F (m_k − m*_k)` for `k = 2..s`, so
+    /// that along the filtered flow every margin decays at most as `e^{−γ_F t}` and `F`
+    /// stays invariant. The barrier alone keeps the unfiltered flow in `F`, but the filter
+    /// cuts its push wherever that push would bring robots too close, and a 200-robot flow
+    /// was driven onto the wall of `F` (margin 7·10⁻¹¹) within t = 0.05, from where every
+    /// step left `F`.
+    fn invariance_rows(&self, x: &[f64], gain: f64) -> Vec<HalfSpace> {
+        if !self.barred {
+            return Vec::new();
+        }
+        let c = self.controller;
+        let (m, gradients) = crate::control::costs::moment_gradients(&c.model, x, c.s);
+        let mut rows = Vec::new();
+        for k in 2..=c.s {
+            let margin = m[k - 1] - c.target_moments[k - 1];
+            if margin <= 0.0 {
+                // Outside F: the field refuses `x` anyway.
+                return Vec::new();
+            }
+            let g = &gradients[k - 1];
+            rows.push(HalfSpace {
+                normal: g.iter().map(|v| -v).collect(),
+                bound: gain * margin,
+                bound_gradient: g.iter().map(|v| gain * v).collect(),
+            });
+        }
+        rows
     }
 
     /// `∂u/∂x = −∇²(f_s + b_s)`, in closed form for the moment costs

@@ -26,7 +26,9 @@ use diffsol::{
 use nalgebra::DMatrix;
 use serde::Serialize;
 
-use crate::control::safety::{SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE};
+use crate::control::safety::{
+    HalfSpace, SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE,
+};
 use crate::model::network::{Metric, NetworkModel};
 use crate::model::target::Workspace;
 
@@ -104,6 +106,14 @@ pub trait VelocityField {
     /// integrator take forward differences of [`VelocityField::velocity`].
     fn jacobian(&self, _x: &[f64], _out: &mut DMatrix<f64>) -> bool {
         false
+    }
+
+    /// Rows the safety filter must add to its QP at `x` to keep the controller's own
+    /// domain invariant ([`SafetyFilter::filter_keeping`]), given the filter's gain `γ`.
+    /// The filter changes the velocity, and a field that keeps its domain by itself (a
+    /// barrier's gradient) need not keep it once filtered. None by default.
+    fn invariance_rows(&self, _x: &[f64], _gain: f64) -> Vec<HalfSpace> {
+        Vec::new()
     }
 }
 
@@ -630,7 +640,8 @@ impl ClosedLoop<'_> {
         let Some(filter) = self.safety else {
             return Some(u);
         };
-        match filter.filter_counted(x, &u) {
+        let keep = self.field.invariance_rows(x, filter.gain);
+        match filter.filter_keeping(x, &u, &keep) {
             Ok((v, solved)) => {
                 let counter = if solved {
                     &self.qp_solves
@@ -717,7 +728,8 @@ impl ClosedLoop<'_> {
             && let Velocity::Move(u_hat) = self.field.velocity(x)
         {
             self.evaluations.set(self.evaluations.get() + 1);
-            match f.jacobian(x, &u_hat, jac) {
+            let keep = self.field.invariance_rows(x, f.gain);
+            match f.jacobian_keeping(x, &u_hat, jac, &keep) {
                 Some(filtered) => *jac = filtered,
                 None => jac.fill(f64::NAN),
             }
@@ -834,6 +846,10 @@ pub fn integrate(
             )
             .init(move |_p, _t, y| y.copy_from_slice(&start), nd)
             .build()
+            .map(|mut p| {
+                p.ode_options.max_nonlinear_solver_failures = NEWTON_FAILURES;
+                p
+            })
     };
     let mut run = Run::new(&loop_, model, workspace, t0, x0, settings);
     let method = match settings.integrator {
@@ -856,6 +872,15 @@ pub fn integrate(
     }
     run.finish(safety)
 }
+
+/// Newton failures within one implicit step before the integrator gives up (diffsol's
+/// default is 10). Each failure cuts the step by 0.3, so 10 end at 6·10⁻⁶ of the step
+/// that failed first, and a filtered 50-robot flow gave up at t = 1.33 with steps of 10⁻⁸
+/// where its field changes by 10⁷ per unit of length (the barrier near its equilibrium,
+/// held by the filter). At 40 (`0.3⁴⁰ ≈ 10⁻²¹`) a step shrinks below the resolution of the
+/// time axis before the integrator gives up, so this loop's own test says where a motion
+/// is blocked; that flow now converges at t = 293.
+const NEWTON_FAILURES: usize = 40;
 
 /// How often (in accepted steps) the loop projects how many steps the horizon is away.
 const PACE_CHECK: usize = 20_000;

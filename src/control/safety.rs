@@ -218,7 +218,20 @@ impl SafetyFilter {
         x: &[f64],
         u_hat: &[f64],
     ) -> Result<(Vec<f64>, bool), SafetyError> {
-        let rows = self.rows(x, u_hat)?;
+        self.filter_keeping(x, u_hat, &[])
+    }
+
+    /// As [`SafetyFilter::filter_counted`], with the controller's own rows `keep` in the
+    /// QP besides the filter's: half-spaces of velocities that keep a set the controller
+    /// needs invariant (the gradient flow keeps its barrier's set `F` so). Each must hold
+    /// at `u = 0` (a non-negative bound), so that the QP stays feasible.
+    pub fn filter_keeping(
+        &self,
+        x: &[f64],
+        u_hat: &[f64],
+        keep: &[HalfSpace],
+    ) -> Result<(Vec<f64>, bool), SafetyError> {
+        let rows = self.rows(x, u_hat, keep)?;
         if rows.satisfied {
             return Ok((u_hat.to_vec(), false));
         }
@@ -252,7 +265,12 @@ impl SafetyFilter {
     }
 
     /// The constraint rows at `x` that can bind, and whether `u_hat` satisfies them all.
-    fn rows(&self, x: &[f64], u_hat: &[f64]) -> Result<Rows, SafetyError> {
+    fn rows<'k>(
+        &self,
+        x: &[f64],
+        u_hat: &[f64],
+        keep: &'k [HalfSpace],
+    ) -> Result<Rows<'k>, SafetyError> {
         let d = self.dim;
         let n = x.len() / d;
         let r2 = self.radius * self.radius;
@@ -339,9 +357,13 @@ impl SafetyFilter {
                 }
             }
         }
+        for row in keep {
+            satisfied &= dot(&row.normal, u_hat) <= row.bound;
+        }
         Ok(Rows {
             pairs,
             faces,
+            keep,
             satisfied,
         })
     }
@@ -400,6 +422,23 @@ impl SafetyFilter {
             b.push(f.bound / sigma);
             m += 1;
         }
+        for row in rows.keep {
+            // Normalised, as the pair and face rows are: the caller's normals can be of
+            // any size (a moment's gradient grows with n and k).
+            let norm = dot(&row.normal, &row.normal).sqrt();
+            if norm == 0.0 || !keep(row.bound, norm) {
+                continue;
+            }
+            for (k, &a) in row.normal.iter().enumerate() {
+                if a != 0.0 {
+                    ri.push(m);
+                    ci.push(k);
+                    vals.push(a / norm);
+                }
+            }
+            b.push(row.bound / norm / sigma);
+            m += 1;
+        }
         // Speed limits as second-order cones: s = (v, u_i) = b − A u.
         let mut cones: Vec<SupportedConeT<f64>> = Vec::new();
         if m > 0 {
@@ -447,7 +486,21 @@ impl SafetyFilter {
     /// directions the filter holds still, and finite differences of the filter straddle its
     /// kinks (a robot held `10⁻⁶` from a face). `None` when `x` is unsafe.
     pub fn jacobian(&self, x: &[f64], u_hat: &[f64], j_hat: &DMatrix<f64>) -> Option<DMatrix<f64>> {
-        let rows = self.rows(x, u_hat).ok()?;
+        self.jacobian_keeping(x, u_hat, j_hat, &[])
+    }
+
+    /// As [`SafetyFilter::jacobian`], with the controller's rows `keep` in the QP
+    /// ([`SafetyFilter::filter_keeping`]). An active row enters with its
+    /// `bound_gradient`; the change of its normal with `x` is left out, as the Newton
+    /// matrix need not be exact.
+    pub fn jacobian_keeping(
+        &self,
+        x: &[f64],
+        u_hat: &[f64],
+        j_hat: &DMatrix<f64>,
+        keep: &[HalfSpace],
+    ) -> Option<DMatrix<f64>> {
+        let rows = self.rows(x, u_hat, keep).ok()?;
         if rows.satisfied {
             return Some(j_hat.clone());
         }
@@ -507,6 +560,13 @@ impl SafetyFilter {
                 g[f.k] = -f.sign * self.gain;
                 a_rows.push(a);
                 rhs_rows.push(g);
+            }
+        }
+        for row in rows.keep {
+            let norm = dot(&row.normal, &row.normal).sqrt();
+            if norm > 0.0 && tight(dot(&row.normal, u) / norm, row.bound / norm) {
+                a_rows.push(row.normal.iter().map(|a| a / norm).collect());
+                rhs_rows.push(row.bound_gradient.iter().map(|g| g / norm).collect());
             }
         }
         let mut saturated = Vec::new();
@@ -584,11 +644,30 @@ struct FaceRow {
     bound: f64,
 }
 
+/// A row `normalᵀu ≤ bound` on the stacked velocities `u` that a controller adds to the
+/// filter's QP ([`SafetyFilter::filter_keeping`]): a control-barrier row of a set the
+/// controller keeps invariant, with `bound_gradient = ∂bound/∂x` for the filter's
+/// Jacobian.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HalfSpace {
+    /// The row's normal, one entry per stacked velocity coordinate.
+    pub normal: Vec<f64>,
+    /// Its bound; non-negative, so that `u = 0` meets it.
+    pub bound: f64,
+    /// `∂bound/∂x`, one entry per stacked coordinate.
+    pub bound_gradient: Vec<f64>,
+}
+
 /// The rows of one QP.
-struct Rows {
+struct Rows<'k> {
     pairs: Vec<PairRow>,
     faces: Vec<FaceRow>,
+    keep: &'k [HalfSpace],
     satisfied: bool,
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(p, q)| p * q).sum()
 }
 
 /// The smallest Euclidean distance between two robots of stacked positions `x`, with the
