@@ -396,4 +396,20 @@ fn a_controllers_row_is_kept_and_enters_the_jacobian() {
         }
     }
     assert!((jac[(0, 0)] - 0.5).abs() < 1e-9 && jac[(0, 1)].abs() < 1e-9);
+    // Rows that do not fit are refused with a reason, not a panic.
+    let short = HalfSpace {
+        normal: vec![1.0; 3],
+        ..row(&x)
+    };
+    let negative = HalfSpace {
+        bound: -0.1,
+        ..row(&x)
+    };
+    for (bad, says) in [(short, "3 normal"), (negative, "bound -0.1")] {
+        let e = f.filter_keeping(&x, &u_hat, &[row(&x), bad]).unwrap_err();
+        assert!(
+            e.to_string().starts_with("row 1 of") && e.to_string().contains(says),
+            "{e}"
+        );
+    }
 }

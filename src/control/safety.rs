@@ -68,6 +68,16 @@ pub enum SafetyError {
     /// Clarabel did not solve the QP: it ended with this status.
     #[error("the safety QP was not solved (Clarabel status {0:?})")]
     Unsolved(SolverStatus),
+    /// A row a controller passed ([`SafetyFilter::filter_keeping`]) does not fit: its
+    /// vectors are not one entry per stacked coordinate, or its bound is negative or not
+    /// finite (`u = 0` must meet every row, or the QP could be infeasible).
+    #[error("row {row} of the controller's constraints: {problem}")]
+    InvalidRow {
+        /// The row (0-based).
+        row: usize,
+        /// What is wrong with it.
+        problem: String,
+    },
     /// Clarabel refused the QP's data.
     #[error("the safety QP could not be set up")]
     Setup(#[source] clarabel::solver::SolverError),
@@ -231,6 +241,7 @@ impl SafetyFilter {
         u_hat: &[f64],
         keep: &[HalfSpace],
     ) -> Result<(Vec<f64>, bool), SafetyError> {
+        check_rows(keep, x.len())?;
         let rows = self.rows(x, u_hat, keep)?;
         if rows.satisfied {
             return Ok((u_hat.to_vec(), false));
@@ -500,6 +511,7 @@ impl SafetyFilter {
         j_hat: &DMatrix<f64>,
         keep: &[HalfSpace],
     ) -> Option<DMatrix<f64>> {
+        check_rows(keep, x.len()).ok()?;
         let rows = self.rows(x, u_hat, keep).ok()?;
         if rows.satisfied {
             return Some(j_hat.clone());
@@ -664,6 +676,33 @@ struct Rows<'k> {
     faces: Vec<FaceRow>,
     keep: &'k [HalfSpace],
     satisfied: bool,
+}
+
+/// Every row has one normal and one bound-gradient entry per stacked coordinate, and a
+/// finite non-negative bound.
+fn check_rows(keep: &[HalfSpace], nd: usize) -> Result<(), SafetyError> {
+    for (row, h) in keep.iter().enumerate() {
+        let problem = if h.normal.len() != nd || h.bound_gradient.len() != nd {
+            format!(
+                "{} normal and {} bound-gradient entries for {nd} coordinates",
+                h.normal.len(),
+                h.bound_gradient.len()
+            )
+        } else if !(h.bound >= 0.0 && h.bound.is_finite()) {
+            format!("bound {} is not finite and non-negative", h.bound)
+        } else if h
+            .normal
+            .iter()
+            .chain(&h.bound_gradient)
+            .any(|v| !v.is_finite())
+        {
+            "an entry is not finite".to_string()
+        } else {
+            continue;
+        };
+        return Err(SafetyError::InvalidRow { row, problem });
+    }
+    Ok(())
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
