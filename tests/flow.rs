@@ -261,19 +261,8 @@ fn auto_hands_a_sliding_l1_flow_to_dopri5_at_a_short_horizon() {
 /// velocity, the flow reaches its end in a few thousand steps.
 #[test]
 fn robots_that_meet_move_on_together() {
-    use rand::{Rng, SeedableRng};
-    use spectral_design::model::spectrum::eigenvalues;
-    use spectral_design::{Metric, NetworkModel};
     let n = 50;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7050);
-    let side = (n as f64 / 10.0).sqrt();
-    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
-    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
-    let l = eigenvalues(&model.adjacency(&x));
-    let json =
-        serde_json::json!({"name": "50", "dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": l});
-    let t = Target::from_json(&json.to_string()).unwrap();
-    let ts = TargetSpectrum::of(&t).unwrap();
+    let (t, ts) = density_target(n, 7050);
     let settings = FlowSettings::default()
         .with_moments(4)
         .unwrap()
@@ -284,12 +273,7 @@ fn robots_that_meet_move_on_together() {
     for seed in 1..=3 {
         let flow = controller.flow(&random_start(n, 2, seed)).unwrap();
         let m = &flow.report.motion;
-        assert!(
-            matches!(m.ended_by, Ending::Horizon | Ending::Converged),
-            "seed {seed}: {} after {} steps",
-            m.stop_reason,
-            m.steps
-        );
+        assert_reached_its_end(m, &format!("seed {seed}"));
         if m.path.min_distance < 1e-6 {
             met += 1;
         }

@@ -272,20 +272,11 @@ fn filtered_flows_stay_in_the_barriers_set_and_reach_their_end() {
     // wherever it would bring robots too close; without the control-barrier rows of F in
     // its QP these flows were driven onto F's wall (margin 10⁻¹¹) within t = 0.2 and
     // stopped there, every step leaving F.
-    use rand::{Rng, SeedableRng};
-    use spectral_design::control::Ending;
-    use spectral_design::design::realizability::TargetSpectrum;
-    use spectral_design::model::spectrum::{eigenvalues, moments_of_matrix};
+    use spectral_design::model::spectrum::moments_of_matrix;
     use spectral_design::{Controller, FlowSettings, Metric, NetworkModel};
     let (n, r) = (30, 0.1);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(30);
-    let side = (n as f64 / 10.0).sqrt();
-    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+    let (t, ts) = density_target(n, 30);
     let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
-    let json = serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2",
-        "eigenvalues": eigenvalues(&model.adjacency(&x))});
-    let t = Target::from_json(&json.to_string()).unwrap();
-    let ts = TargetSpectrum::of(&t).unwrap();
     let controller = Controller::new(&t, &ts, FlowSettings::default().with_moments(4).unwrap())
         .unwrap()
         .with_safety(SafetyFilter::new(r, 2).unwrap())
@@ -294,12 +285,7 @@ fn filtered_flows_stay_in_the_barriers_set_and_reach_their_end() {
         let start = pipeline::random_safe_start(n, 2, seed, Some(r), None).unwrap();
         let flow = controller.flow(&start).unwrap();
         let m = &flow.report.motion;
-        assert!(
-            matches!(m.ended_by, Ending::Horizon | Ending::Converged),
-            "seed {seed}: {} at t = {}",
-            m.stop_reason,
-            m.t_final
-        );
+        assert_reached_its_end(m, &format!("seed {seed}"));
         assert!(m.safety.as_ref().unwrap().min_euclidean_distance >= r);
         assert!(min_along(&flow.states, 2) >= r);
         // Every recorded state after the entry into F is inside it.

@@ -147,3 +147,38 @@ pub fn own_constraints(
         0.999 * f.min_distance(metric).0
     )
 }
+
+/// An eigenvalue target from `n` robots uniform at the paper's density (a `√(n/10)` square,
+/// c = 1, ℓ2, as `scripts/random_target.py` builds them), drawn with ChaCha8 from `seed`,
+/// with its resolved spectrum.
+pub fn density_target(
+    n: usize,
+    seed: u64,
+) -> (
+    spectral_design::Target,
+    spectral_design::design::realizability::TargetSpectrum,
+) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let side = (n as f64 / 10.0).sqrt();
+    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+    let model = spectral_design::NetworkModel::new(2, 1.0, spectral_design::Metric::L2).unwrap();
+    let l = spectral_design::model::spectrum::eigenvalues(&model.adjacency(&x));
+    let json = serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": l});
+    let t = spectral_design::Target::from_json(&json.to_string()).unwrap();
+    let ts = spectral_design::design::realizability::TargetSpectrum::of(&t).unwrap();
+    (t, ts)
+}
+
+/// Asserts that a motion reached its horizon or its stopping rule, naming `what` and how
+/// it ended otherwise.
+pub fn assert_reached_its_end(m: &spectral_design::control::MotionReport, what: &str) {
+    use spectral_design::control::Ending;
+    assert!(
+        matches!(m.ended_by, Ending::Horizon | Ending::Converged),
+        "{what}: {} at t = {} after {} steps",
+        m.stop_reason,
+        m.t_final,
+        m.steps
+    );
+}
