@@ -4,8 +4,8 @@
 mod common;
 
 use common::*;
+use spectral_design::control::Integrator;
 use spectral_design::control::flow::{Controller, CostKind, FlowSettings, random_start};
-use spectral_design::control::{Ending, Integrator};
 use spectral_design::design::TargetSpectrum;
 use spectral_design::{Formation, Target};
 

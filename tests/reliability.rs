@@ -176,7 +176,8 @@ fn collisions_between_recorded_states_are_measured() {
 
 #[test]
 fn the_flow_reports_leaving_the_workspace_and_the_filter_keeps_robots_in() {
-    // `flow` has no safety filter: line5-l1's flow leaves [0, 3.5], and says so.
+    // `flow` without `--safety-radius` has no safety filter: line5-l1's flow leaves
+    // [0, 3.5], and says so.
     let v = json(&run(&["flow", &target("line5-l1.json"), "--json"]));
     let out = v["max_workspace_violation"].as_f64().unwrap();
     assert!(out > 1e-3, "{out}");
@@ -192,6 +193,70 @@ fn the_flow_reports_leaving_the_workspace_and_the_filter_keeps_robots_in() {
         }
         assert!(v["comparison"]["has_workspace"].as_bool().unwrap());
     }
+}
+
+#[test]
+fn flow_with_a_safety_radius_keeps_the_radius_and_the_workspace() {
+    // The same flows as above through the filter: the robots stay in the box, and no two
+    // come closer than the radius along the whole path, on every seed.
+    for seed in ["1", "2", "3"] {
+        let args = ["flow", &target("line5-l1.json"), "--safety-radius", "0.5"];
+        let v = json_ok(&run(&[&args[..], &["--seed", seed, "--json"]].concat()));
+        let what = format!("seed {seed}");
+        assert!(
+            v["max_workspace_violation"].as_f64().unwrap() <= 1e-8,
+            "{what}"
+        );
+        let safety = &v["safety"];
+        assert!(safety["failure"].is_null(), "{what}: {safety}");
+        assert_eq!(safety["filter"]["radius"], 0.5, "{what}");
+        assert_eq!(safety["filter"]["workspace"]["max"][0], 3.5, "{what}");
+        for d in [&v["min_distance"], &safety["min_euclidean_distance"]] {
+            assert!(d.as_f64().unwrap() >= 0.5, "{what}: {d}");
+        }
+        assert!(
+            matches!(v["ended_by"].as_str(), Some("horizon" | "converged")),
+            "{what}"
+        );
+    }
+    // The table says what the filter did.
+    let out = run(&[
+        "flow",
+        &target("hex.json"),
+        "--safety-radius",
+        "0.3",
+        "--max-speed",
+        "0.5",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("safety filter: radius 0.3, gain 100, speed limit 0.5"),
+        "{text}"
+    );
+}
+
+#[test]
+fn flow_safety_flags_that_do_not_fit_are_refused() {
+    let hex = target("hex.json");
+    let out = run(&["flow", &hex, "--max-speed", "2"]);
+    assert_bad_input(
+        &out,
+        "--max-speed",
+        "need the safety filter (--safety-radius R)",
+    );
+    let out = run(&["flow", &hex, "--safety-radius", "0.3", "--decentralized"]);
+    assert_bad_input(&out, "--safety-radius", "has no safety filter");
+    let out = run(&["flow", &hex, "--safety-radius", "0"]);
+    assert_flag_error(&out, "--safety-radius", "must be a finite number > 0");
+    // A start closer than the radius names the start file, not the target.
+    let dir = tempfile::tempdir().unwrap();
+    let start = write(
+        &dir,
+        "close.json",
+        "[[0, 0], [0.1, 0], [1, 0], [0, 1], [1, 1], [2, 0], [0, 2]]",
+    );
+    let out = run(&["flow", &hex, "--safety-radius", "0.3", "--from", &start]);
+    assert_bad_input(&out, "close.json", "closer than the safety radius 0.3");
 }
 
 #[test]

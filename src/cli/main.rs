@@ -22,7 +22,7 @@ use spectral_design::design::{
 use spectral_design::model::error::one_line;
 use spectral_design::model::target::{Job, ObjectiveTarget, load_formation};
 use spectral_design::output::export;
-use spectral_design::pipeline::{self, PipelineError, PipelineSettings};
+use spectral_design::pipeline::{self, PipelineError, PipelineSettings, random_safe_start};
 
 mod report;
 
@@ -89,14 +89,55 @@ struct PipelineArgs {
     /// Turn the safety filter off.
     #[arg(long, conflicts_with = "safety_radius")]
     no_safety: bool,
+    #[command(flatten)]
+    filter: FilterArgs,
+    #[command(flatten)]
+    motion: MotionArgs,
+}
+
+/// The safety filter's speed limit and gain, for the pipeline and the flow.
+#[derive(Args, Clone)]
+struct FilterArgs {
     /// Per-robot speed limit of the safety filter [default: 1].
     #[arg(long, value_name = "V", allow_negative_numbers = true, value_parser = positive)]
     max_speed: Option<f64>,
     /// Barrier gain γ of the safety filter [default: 100].
     #[arg(long, value_name = "GAMMA", allow_negative_numbers = true, value_parser = positive)]
     safety_gain: Option<f64>,
-    #[command(flatten)]
-    motion: MotionArgs,
+}
+
+impl FilterArgs {
+    /// A filter of radius `radius` (keeping the robots in `workspace`, if any) with these
+    /// flags applied; errors name `path`.
+    fn filter(
+        &self,
+        path: &std::path::Path,
+        radius: f64,
+        dim: usize,
+        workspace: Option<&spectral_design::Workspace>,
+    ) -> Result<SafetyFilter> {
+        let f = SafetyFilter::new(radius, dim).and_then(|f| match workspace {
+            Some(w) => f.with_workspace(w.clone()),
+            None => Ok(f),
+        });
+        self.apply(path, f.map_err(|e| bad(path, e))?)
+    }
+
+    /// `filter` with the speed limit and gain these flags set.
+    fn apply(&self, path: &std::path::Path, mut f: SafetyFilter) -> Result<SafetyFilter> {
+        if let Some(v) = self.max_speed {
+            f = f.with_max_speed(v).map_err(|e| bad(path, e))?;
+        }
+        if let Some(g) = self.safety_gain {
+            f = f.with_gain(g).map_err(|e| bad(path, e))?;
+        }
+        Ok(f)
+    }
+
+    /// Whether either flag was given.
+    fn any(&self) -> bool {
+        self.max_speed.is_some() || self.safety_gain.is_some()
+    }
 }
 
 /// How motions are integrated and recorded.
@@ -171,6 +212,13 @@ struct FlowArgs {
     /// Write the trajectory, final formation and plots into this directory.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// Pass the velocities through the safety filter with this Euclidean radius, which
+    /// also keeps the robots in the target's workspace [default: off]. The random start
+    /// is then drawn with no two robots closer (and inside the workspace).
+    #[arg(long, value_name = "R", allow_negative_numbers = true, value_parser = positive)]
+    safety_radius: Option<f64>,
+    #[command(flatten)]
+    filter: FilterArgs,
     #[command(flatten)]
     motion: MotionArgs,
     /// Run the decentralized controller: every robot computes its velocity from messages
@@ -416,14 +464,40 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         settings = settings.with_moments(s).map_err(|e| bad(path, e))?;
     }
     let settings_horizon = settings.horizon();
-    let controller = Controller::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
+    let mut controller = Controller::new(&target, &spectrum, settings).map_err(|e| bad(path, e))?;
+    let workspace = target.constraints.workspace.as_ref();
+    match args.safety_radius {
+        Some(_) if args.decentralized => {
+            return Err(BadInput(
+                "--safety-radius is for the centralized flow: the decentralized controller \
+                 has no safety filter"
+                    .into(),
+            )
+            .into());
+        }
+        Some(r) => {
+            let filter = args.filter.filter(path, r, target.model.dim, workspace)?;
+            controller = controller.with_safety(filter).map_err(|e| bad(path, e))?;
+        }
+        None if args.filter.any() => {
+            return Err(BadInput(
+                "--max-speed and --safety-gain need the safety filter (--safety-radius R)".into(),
+            )
+            .into());
+        }
+        None => {}
+    }
     let start = match &args.from {
         Some(p) => {
             let f = load_formation(p).map_err(|e| BadInput(one_line(&e)))?;
             controller.check_start(&f).map_err(|e| bad(p, e))?;
             f
         }
-        None => random_start(target.n, target.model.dim, args.seed),
+        None => match args.safety_radius {
+            Some(r) => random_safe_start(target.n, target.model.dim, args.seed, Some(r), workspace)
+                .map_err(|e| bad(path, e))?,
+            None => random_start(target.n, target.model.dim, args.seed),
+        },
     };
     if args.decentralized {
         return run_decentralized(path, &target, &controller, &start, args, out);
@@ -432,7 +506,11 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     let bar = FlowProgress::new(settings_horizon, out.json);
     let flow = controller
         .flow_with_progress(&start, &|t| bar.at(t))
-        .map_err(|e| bad(path, e))?;
+        .map_err(|e| match (&e, &args.from) {
+            // An unsafe start is the start file's fault.
+            (FlowError::UnsafeStart(_), Some(p)) => bad(p, e),
+            _ => bad(path, e),
+        })?;
     bar.finish();
     if let Some(dir) = &args.out {
         write_output(dir, &export::flow_files(&target, &flow, ""))?;
@@ -618,24 +696,18 @@ fn pipeline_settings_for(
     let wants_filter =
         args.safety_radius.is_some() || (!args.no_safety && settings.safety().is_some());
     let filter = if wants_filter {
-        let base = match args.safety_radius {
+        Some(match args.safety_radius {
             // The filter keeps the robots in the target's workspace too.
-            Some(r) => SafetyFilter::new(r, model.dim).and_then(|f| match &constraints.workspace {
-                Some(w) => f.with_workspace(w.clone()),
-                None => Ok(f),
-            }),
-            None => Ok(settings.safety().expect("on by the target").clone()),
-        };
-        let mut f = base.map_err(|e| bad(path, e))?;
-        if let Some(v) = args.max_speed {
-            f = f.with_max_speed(v).map_err(|e| bad(path, e))?;
-        }
-        if let Some(g) = args.safety_gain {
-            f = f.with_gain(g).map_err(|e| bad(path, e))?;
-        }
-        Some(f)
+            Some(r) => args
+                .filter
+                .filter(path, r, model.dim, constraints.workspace.as_ref())?,
+            None => {
+                let on = settings.safety().expect("on by the target").clone();
+                args.filter.apply(path, on)?
+            }
+        })
     } else {
-        if args.max_speed.is_some() || args.safety_gain.is_some() {
+        if args.filter.any() {
             return Err(bad(
                 path,
                 "--max-speed and --safety-gain need the safety filter (--safety-radius R, or a \

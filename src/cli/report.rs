@@ -126,6 +126,22 @@ pub fn flow_table(
         "min distance along path: {:.4}",
         r.motion.path.min_distance
     );
+    if let Some(f) = &r.motion.safety {
+        let _ = writeln!(
+            s,
+            "safety filter: radius {}, gain {}, speed limit {}; closest pair {:.4}; {} QPs \
+             solved, {} velocities passed unchanged",
+            f.filter.radius,
+            f.filter.gain,
+            f.filter.max_speed,
+            f.min_euclidean_distance,
+            f.qp_solves,
+            f.passed_unchanged
+        );
+        if let Some(failure) = &f.failure {
+            let _ = writeln!(s, "SAFETY FILTER FAILED, robots stopped: {failure}");
+        }
+    }
     let (total, max) = (
         r.motion.path.total_path_length,
         r.motion.path.max_path_length,
@@ -155,7 +171,7 @@ pub fn flow_table(
             let _ = writeln!(
                 s,
                 "WORKSPACE LEFT: robots went up to {most:.4} outside the workspace ({last:.4} at \
-                 the end); the pipeline's safety filter keeps them inside"
+                 the end); the safety filter (--safety-radius) keeps them inside"
             );
         } else {
             let _ = writeln!(
