@@ -399,3 +399,66 @@ fn a_controllers_row_is_kept_and_enters_the_jacobian() {
         );
     }
 }
+
+#[test]
+fn the_jacobian_weights_a_robot_held_by_its_speed_limit() {
+    // Robot 0 is asked for 50 times its speed limit, past robot 1, which the pair row
+    // stops; robot 1 is asked for little. The Newton matrix must say that moving robot 0
+    // barely changes its velocity (the cone holds it) and that robot 1 takes up what the
+    // pair row demands, as central differences of the filtered field do.
+    let f = SafetyFilter::new(0.2, 2).unwrap();
+    let m = nalgebra::DMatrix::from_row_slice(
+        4,
+        4,
+        &[
+            30.0, 5.0, -20.0, 0.0, //
+            -4.0, 25.0, 0.0, 10.0, //
+            0.5, 0.0, -0.4, 0.1, //
+            0.0, 0.3, 0.2, -0.5,
+        ],
+    );
+    let c = [3.0, 50.0, 0.1, 0.2];
+    let u_hat = |x: &[f64]| -> Vec<f64> {
+        let mx = &m * nalgebra::DVector::from_column_slice(x);
+        (0..4).map(|k| mx[k] + c[k]).collect()
+    };
+    let x = [0.0, 0.0, 0.25, 0.05];
+    let u = f.filter(&x, &u_hat(&x)).unwrap();
+    let speed = |w: &[f64], i: usize| (w[2 * i].powi(2) + w[2 * i + 1].powi(2)).sqrt();
+    assert!(
+        (speed(&u, 0) - 1.0).abs() < 1e-6,
+        "robot 0 at its limit: {u:?}"
+    );
+    assert!(speed(&u, 1) < 0.9, "robot 1 below it: {u:?}");
+    let h: f64 = 0.25f64.powi(2) + 0.05f64.powi(2) - 0.04;
+    let lhs = -2.0 * (-0.25 * (u[0] - u[2]) - 0.05 * (u[1] - u[3]));
+    // Binding, to the QP's accuracy at the scale of the velocity asked for (50).
+    assert!(
+        (lhs - 100.0 * h.powi(3)).abs() < 1e-4,
+        "the pair row binds: {lhs}"
+    );
+    let jac = f.jacobian(&x, &u_hat(&x), &m).unwrap();
+    let step = 1e-5;
+    let mut worst = 0.0f64;
+    for j in 0..4 {
+        let (mut p, mut q) = (x, x);
+        p[j] += step;
+        q[j] -= step;
+        let (up, uq) = (
+            f.filter(&p, &u_hat(&p)).unwrap(),
+            f.filter(&q, &u_hat(&q)).unwrap(),
+        );
+        for i in 0..4 {
+            let fd = (up[i] - uq[i]) / (2.0 * step);
+            worst = worst.max((jac[(i, j)] - fd).abs() / (1.0 + fd.abs()));
+        }
+    }
+    // The interior-point solution leaves the pair row about 1% short of binding (slack
+    // 1.5e-5 of 1.6e-3), so its derivatives differ from the active set's by about that:
+    // 4.7e-3 here. Scaling robot 0's rows by v/‖û_0‖ after an unweighted projection was
+    // 0.73 off.
+    assert!(
+        worst < 2e-2,
+        "Newton matrix against central differences: {worst:.3e}\n{jac}"
+    );
+}

@@ -390,13 +390,7 @@ impl SafetyFilter {
         let n = nd / d;
         // The inward speeds that faces with a negative bound demand (a robot a little
         // outside the box).
-        let push: f64 = rows
-            .faces
-            .iter()
-            .map(|f| f.bound.min(0.0).powi(2))
-            .sum::<f64>()
-            .sqrt();
-        let sigma = u_hat.iter().fold(push, |a, u| a.max(u.abs())).max(1e-300);
+        let (sigma, push) = scale(rows, u_hat);
         let v = self.max_speed / sigma;
         // With w a feasible velocity (0 at a safe formation, the push back inside
         // otherwise) the optimum is within ‖û − w‖ of û, so ‖u*‖ ≤ 2(‖û‖ + ‖w‖) and a row
@@ -491,8 +485,10 @@ impl SafetyFilter {
     ///
     /// On a fixed active set `A u = b` the QP's solution is `u = P û + Aᵀ(AAᵀ)⁻¹ b` with
     /// `P = I − Aᵀ(AAᵀ)⁻¹A`, so `du = P dû + Aᵀ(AAᵀ)⁻¹(db − dA·u) − P dAᵀλ`, with `λ` the
-    /// multipliers. A saturated speed limit is linearised along the velocity's direction
-    /// and scales what is left by `v/‖û_i‖`. This is what an implicit integrator needs as
+    /// multipliers. A saturated speed limit `‖u_i‖ = v` is a row along `u_i` that holds the
+    /// speed, and its cone's curvature weights robot `i`'s response by
+    /// `1/(1 + μ_i/v)` (`μ_i` its multiplier; `v/‖û_i‖` for a robot held by its speed
+    /// alone). This is what an implicit integrator needs as
     /// its Newton matrix: the controller's Jacobian alone would be stiff in the very
     /// directions the filter holds still, and finite differences of the filter straddle its
     /// kinks (a robot held `10⁻⁶` from a face). `None` when `x` is unsafe.
@@ -530,7 +526,13 @@ impl SafetyFilter {
         let d = self.dim;
         let nd = u.len();
         let n = nd / d;
-        let tight = |lhs: f64, bound: f64| lhs >= bound - 1e-6 * (1.0 + bound.abs());
+        // Active: within 1e-6 of binding, relative to the row's size and to the QP's
+        // scale σ. The QP is solved for u/σ to about 1e-8, so where the controller asks
+        // for far more than the speed limit (σ = 7·10³ in a 200-robot flow) a saturated
+        // speed or a binding row is met only to about 1e-8·σ. A test without σ missed
+        // them, and left the unfiltered Jacobian in those directions.
+        let (sigma, _) = scale(rows, u_hat);
+        let tight = |lhs: f64, bound: f64| lhs >= bound - 1e-6 * (1.0 + bound.abs() + sigma);
         let speed = |w: &[f64], i: usize| {
             w[i * d..(i + 1) * d]
                 .iter()
@@ -584,7 +586,7 @@ impl SafetyFilter {
         let mut saturated = Vec::new();
         for i in 0..n {
             let s = speed(u, i);
-            if s >= self.max_speed * (1.0 - 1e-6) && s > 0.0 {
+            if s >= self.max_speed - 1e-6 * (self.max_speed + sigma) && s > 0.0 {
                 let mut a = vec![0.0; nd];
                 for k in 0..d {
                     a[i * d + k] = u[i * d + k] / s;
@@ -600,43 +602,98 @@ impl SafetyFilter {
         }
         let a = DMatrix::from_fn(m, nd, |r, c| a_rows[r][c]);
         let g = DMatrix::from_fn(m, nd, |r, c| rhs_rows[r][c]);
-        // (AAᵀ)⁻¹ by SVD: weakly active rows can make it nearly singular.
-        let aat = &a * a.transpose();
-        let Some(svd) = crate::model::spectrum::bounded_svd(aat) else {
+        // The multipliers: û − u = Aᵀν on the active set (the QP's stationarity, with a
+        // saturated speed's row normal u_i/v carrying its cone's multiplier), so
+        // ν = (AAᵀ)⁺A(û − u).
+        let Some(pinv) =
+            symmetric_pseudo_inverse(&crate::model::spectrum::product_transposed(&a, &a))
+        else {
             return j_hat.clone();
         };
-        let cutoff = 1e-12 * svd.singular_values.max().max(1e-300);
-        let Ok(pinv) = svd.pseudo_inverse(cutoff) else {
-            return j_hat.clone();
-        };
-        let at_pinv = a.transpose() * &pinv;
-        let projector = DMatrix::identity(nd, nd) - &at_pinv * &a;
-        // λ = (AAᵀ)⁻¹(Aû − b) = (AAᵀ)⁻¹ A (û − u): û − u = Aᵀλ on the active set.
         let diff = nalgebra::DVector::from_iterator(nd, u_hat.iter().zip(u).map(|(p, q)| p - q));
-        let lambda = &pinv * (&a * diff);
-        // ∂(Aᵀλ)/∂x for the pair rows: block i holds −2λx_ij, block j +2λx_ij.
-        let mut dat = DMatrix::<f64>::zeros(nd, nd);
+        let nu = &pinv * (&a * diff);
+        // A saturated robot's cone adds the curvature of ‖u_i‖ to the stationarity:
+        // (1 + μ_i/v) du_i along its own coordinates. Its response is therefore weighted by
+        // w_i = 1/(1 + μ_i/v) (for a robot held by its speed limit alone, v/‖û_i‖). Scaling
+        // the rows afterwards instead was exact only for such a robot: with its neighbours'
+        // pair rows active too, the Newton matrix was 50 times the filtered field's
+        // derivative at 200 robots (robots asked for 7000 times their speed limit).
+        let mut w = vec![1.0; nd];
+        let first_speed_row = m - saturated.len();
+        for (r, &i) in saturated.iter().enumerate() {
+            let mu = nu[first_speed_row + r].max(0.0);
+            w[i * d..(i + 1) * d].fill(1.0 / (1.0 + mu / self.max_speed));
+        }
+        // J − ∂(Aᵀν)/∂x for the pair rows (block i of Aᵀν holds −2ν x_ij, block j +2ν x_ij);
+        // a speed row's turning normal is the curvature above.
+        let mut base = j_hat.clone();
         for (row, p) in active_pairs.iter().enumerate() {
-            let l = lambda[row];
+            let l = nu[row];
             for k in 0..d {
                 let (ik, jk) = (p.i * d + k, p.j * d + k);
-                dat[(ik, ik)] -= 2.0 * l;
-                dat[(ik, jk)] += 2.0 * l;
-                dat[(jk, ik)] += 2.0 * l;
-                dat[(jk, jk)] -= 2.0 * l;
+                base[(ik, ik)] += 2.0 * l;
+                base[(ik, jk)] -= 2.0 * l;
+                base[(jk, ik)] -= 2.0 * l;
+                base[(jk, jk)] += 2.0 * l;
             }
         }
-        let mut jac = &projector * j_hat + &at_pinv * g - &projector * dat;
-        // A saturated robot moves at v along û's direction: its tangential response to û
-        // is scaled by v/‖û_i‖.
-        for i in saturated {
-            let scale = (self.max_speed / speed(u_hat, i).max(1e-300)).min(1.0);
-            for k in 0..d {
-                jac.row_mut(i * d + k).scale_mut(scale);
-            }
+        // With W = diag(w) and R = J − ∂(Aᵀν)/∂x, the active-set response solves
+        // W⁻¹du + Aᵀdν = R dx, A du = G dx:
+        // du = W R − W Aᵀ(A W Aᵀ)⁺(A W R − G). Two products of m × nd by nd × nd (m active
+        // rows, nd coordinates), and no nd × nd projector.
+        for (mut row, &wk) in base.row_iter_mut().zip(&w) {
+            row *= wk;
         }
-        jac
+        let mut aw = a.clone();
+        for (mut column, &wk) in aw.column_iter_mut().zip(&w) {
+            column *= wk;
+        }
+        let Some(pinv_w) =
+            symmetric_pseudo_inverse(&crate::model::spectrum::product_transposed(&aw, &a))
+        else {
+            return j_hat.clone();
+        };
+        let correction = g - crate::model::spectrum::product(&a, &base);
+        let wat_pinv = aw.transpose() * &pinv_w;
+        base + crate::model::spectrum::product(&wat_pinv, &correction)
     }
+}
+
+/// `M⁺` of a symmetric positive semi-definite `M` from its eigendecomposition, with the
+/// eigenvalues below `1e-12` of the largest taken as zero (weakly active rows can make
+/// `AAᵀ` nearly singular). nalgebra's SVD did the same at 200 robots in a fifth of a
+/// filtered flow's time. `None` for a zero or non-finite `M`.
+fn symmetric_pseudo_inverse(m: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let spectrum = crate::model::spectrum::Spectrum::of(m);
+    let top = spectrum.values.iter().fold(0.0f64, |t, v| t.max(v.abs()));
+    if !(top.is_finite() && top > 0.0) {
+        return None;
+    }
+    let inverse: Vec<f64> = spectrum
+        .values
+        .iter()
+        .map(|&mu| if mu > 1e-12 * top { 1.0 / mu } else { 0.0 })
+        .collect();
+    Some(crate::model::spectrum::weighted_outer(
+        &spectrum.vectors,
+        &inverse,
+    ))
+}
+
+/// The scale `σ` the QP is solved in (`u/σ`): the largest velocity asked for, or the
+/// inward speed the faces with a negative bound demand (a robot a little outside the box),
+/// and that speed.
+fn scale(rows: &Rows, u_hat: &[f64]) -> (f64, f64) {
+    let push: f64 = rows
+        .faces
+        .iter()
+        .map(|f| f.bound.min(0.0).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    (
+        u_hat.iter().fold(push, |a, u| a.max(u.abs())).max(1e-300),
+        push,
+    )
 }
 
 /// A pair row of the QP: robots `i < j`, `x_ij = x_i − x_j`, `h = ‖x_ij‖² − r²`, and its
