@@ -648,10 +648,16 @@ impl SafetyFilter {
         for (mut column, &wk) in aw.column_iter_mut().zip(&w) {
             column *= wk;
         }
-        let Some(pinv_w) =
-            symmetric_pseudo_inverse(&crate::model::spectrum::product_transposed(&aw, &a))
-        else {
-            return j_hat.clone();
+        // With no robot saturated W = I, and (AWAᵀ)⁺ is the (AAᵀ)⁺ above: not decomposed twice.
+        let pinv_w = if saturated.is_empty() {
+            pinv
+        } else {
+            let Some(p) =
+                symmetric_pseudo_inverse(&crate::model::spectrum::product_transposed(&aw, &a))
+            else {
+                return j_hat.clone();
+            };
+            p
         };
         let correction = g - crate::model::spectrum::product(&a, &base);
         let wat_pinv = aw.transpose() * &pinv_w;
