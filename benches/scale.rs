@@ -23,18 +23,17 @@
 
 #[path = "common/crowd.rs"]
 mod crowd;
+#[path = "common/density.rs"]
+mod density;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use rand::{Rng, SeedableRng};
 use spectral_design::control::costs::{EigenvalueCost, SpectralCost, evaluate};
 use spectral_design::control::flow::{Controller, FlowSettings, random_start};
 use spectral_design::control::safety::SafetyFilter;
 use spectral_design::design::{DesignSettings, Designer, TargetSpectrum, check};
-use spectral_design::model::spectrum::eigenvalues;
-use spectral_design::{Metric, NetworkModel, Target};
 
 /// Step budget of the timed flows: the flows that reach the horizon take 600–2 800 steps;
 /// one that needs more is crawling (see docs/performance.md) and is reported as such
@@ -43,22 +42,6 @@ const FLOW_STEPS: usize = 5_000;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
-}
-
-/// The eigenvalue target of `n` random robots, written to `dir`.
-fn target(n: usize, dir: &Path) -> (Target, PathBuf) {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7000 + n as u64);
-    let side = (n as f64 / 10.0).sqrt();
-    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
-    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
-    let l = eigenvalues(&model.adjacency(&x));
-    let json = serde_json::json!({
-        "name": format!("{n} random robots"), "dim": 2, "c": 1.0, "metric": "l2",
-        "eigenvalues": l,
-    });
-    let file = dir.join(format!("target{n}.json"));
-    std::fs::write(&file, json.to_string()).unwrap();
-    (Target::load(&file).unwrap(), file)
 }
 
 /// The QP case: `n` robots on a jittered grid ([`crowd::crowd`]), as close to square as
@@ -145,7 +128,7 @@ fn main() {
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for n in sizes {
-        let (t, target_file) = target(n, dir.path());
+        let (t, target_file) = density::target(n, dir.path());
         let ts = TargetSpectrum::of(&t).unwrap();
         let report = check(&t);
         let (design_s, design) = timed(1, || {

@@ -236,6 +236,45 @@ fn flow_with_a_safety_radius_keeps_the_radius_and_the_workspace() {
 }
 
 #[test]
+fn a_filtered_flow_by_projected_euler_ends_where_bdf_ends() {
+    // `--integrator projected-euler`: one safety QP per step, its velocity held over the
+    // step. The hexagon through the filter ends at the same state as with BDF (the
+    // barrier's equilibrium) and keeps the radius along the whole polygon.
+    let hex = target("hex.json");
+    let args = ["flow", &hex, "--safety-radius", "0.3", "--json"];
+    let bdf = json_ok(&run(&[&args[..], &["--integrator", "bdf"]].concat()));
+    let pe = json_ok(&run(
+        &[&args[..], &["--integrator", "projected-euler"]].concat()
+    ));
+    assert_eq!(pe["integrator"], "projected-euler", "{pe}");
+    for v in [&bdf, &pe] {
+        assert!(
+            matches!(v["ended_by"].as_str(), Some("horizon" | "converged")),
+            "{v}"
+        );
+        assert!(v["safety"]["min_euclidean_distance"].as_f64().unwrap() >= 0.3);
+        assert!(v["safety"]["failure"].is_null());
+    }
+    let (a, b) = (
+        bdf["final_cost"].as_f64().unwrap(),
+        pe["final_cost"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() <= 0.05 * a, "BDF {a}, projected Euler {b}");
+    let (fa, fb) = (&bdf["final_formation"], &pe["final_formation"]);
+    let gap = fa
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(fb.as_array().unwrap())
+        .flat_map(|(p, q)| {
+            let (p, q) = (p.as_array().unwrap(), q.as_array().unwrap());
+            (0..p.len()).map(move |k| (p[k].as_f64().unwrap() - q[k].as_f64().unwrap()).abs())
+        })
+        .fold(0.0, f64::max);
+    assert!(gap < 1e-2, "the two final formations differ by {gap}");
+}
+
+#[test]
 fn flow_safety_flags_that_do_not_fit_are_refused() {
     let hex = target("hex.json");
     let out = run(&["flow", &hex, "--max-speed", "2"]);

@@ -266,21 +266,56 @@ fn at_scale_the_nearby_pairs_give_a_velocity_safe_for_every_pair() {
     assert!(far > 0.25 && far < 1.0, "binding distance {far}");
 }
 
+/// The paper's flow (`s = 4`) on `density_target(n, seed)` through a filter of radius
+/// `r`, with the target's model.
+fn filtered_controller(
+    n: usize,
+    seed: u64,
+    r: f64,
+) -> (spectral_design::Controller, spectral_design::NetworkModel) {
+    use spectral_design::{Controller, FlowSettings, Metric, NetworkModel};
+    let (t, ts) = density_target(n, seed);
+    let controller = Controller::new(&t, &ts, FlowSettings::default().with_moments(4).unwrap())
+        .unwrap()
+        .with_safety(SafetyFilter::new(r, 2).unwrap())
+        .unwrap();
+    (controller, NetworkModel::new(2, 1.0, Metric::L2).unwrap())
+}
+
+/// Every recorded state of `flow` after its entry into F is inside it (`s = 4`).
+fn assert_inside_f_after_entry(
+    flow: &spectral_design::control::flow::Flow,
+    model: &spectral_design::NetworkModel,
+    what: &str,
+) {
+    use spectral_design::model::spectrum::moments_of_matrix;
+    let target = &flow.report.target_moments;
+    let entered = flow.report.start.flow_started_at;
+    for (time, state) in flow.times.iter().zip(&flow.states) {
+        if *time < entered {
+            continue;
+        }
+        let moments = moments_of_matrix(&model.adjacency(state), 4);
+        for k in 1..4 {
+            assert!(
+                moments[k] > target[k],
+                "{what}: m_{} = {} not above {} at t = {time}",
+                k + 1,
+                moments[k],
+                target[k]
+            );
+        }
+    }
+}
+
 #[test]
 fn filtered_flows_stay_in_the_barriers_set_and_reach_their_end() {
     // 30 robots at the paper's density, radius 0.1. The filter cuts the barrier's push
     // wherever it would bring robots too close; without the control-barrier rows of F in
     // its QP these flows were driven onto F's wall (margin 10⁻¹¹) within t = 0.2 and
     // stopped there, every step leaving F.
-    use spectral_design::model::spectrum::moments_of_matrix;
-    use spectral_design::{Controller, FlowSettings, Metric, NetworkModel};
     let (n, r) = (30, 0.1);
-    let (t, ts) = density_target(n, 30);
-    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
-    let controller = Controller::new(&t, &ts, FlowSettings::default().with_moments(4).unwrap())
-        .unwrap()
-        .with_safety(SafetyFilter::new(r, 2).unwrap())
-        .unwrap();
+    let (controller, model) = filtered_controller(n, 30, r);
     for seed in 1..=3 {
         let start = pipeline::random_safe_start(n, 2, seed, Some(r), None).unwrap();
         let flow = controller.flow(&start).unwrap();
@@ -288,24 +323,7 @@ fn filtered_flows_stay_in_the_barriers_set_and_reach_their_end() {
         assert_reached_its_end(m, &format!("seed {seed}"));
         assert!(m.safety.as_ref().unwrap().min_euclidean_distance >= r);
         assert!(min_along(&flow.states, 2) >= r);
-        // Every recorded state after the entry into F is inside it.
-        let target = &flow.report.target_moments;
-        let entered = flow.report.start.flow_started_at;
-        for (time, state) in flow.times.iter().zip(&flow.states) {
-            if *time < entered {
-                continue;
-            }
-            let moments = moments_of_matrix(&model.adjacency(state), 4);
-            for k in 1..4 {
-                assert!(
-                    moments[k] > target[k],
-                    "seed {seed}: m_{} = {} not above {} at t = {time}",
-                    k + 1,
-                    moments[k],
-                    target[k]
-                );
-            }
-        }
+        assert_inside_f_after_entry(&flow, &model, &format!("seed {seed}"));
         assert!(
             flow.report.final_cost < 1e-3,
             "seed {seed}: cost {}",
@@ -461,4 +479,130 @@ fn the_jacobian_weights_a_robot_held_by_its_speed_limit() {
         worst < 2e-2,
         "Newton matrix against central differences: {worst:.3e}\n{jac}"
     );
+}
+
+/// The smallest Euclidean distance between two robots along a step that moves `x` with
+/// the velocity `u` held for `tau` (robots in `d` dimensions).
+fn min_along_step(x: &[f64], u: &[f64], tau: f64, d: usize) -> f64 {
+    use spectral_design::control::motion::segment_distance;
+    let end: Vec<f64> = x.iter().zip(u).map(|(x, u)| x + tau * u).collect();
+    let n = x.len() / d;
+    let mut best = f64::INFINITY;
+    for i in 0..n {
+        for j in (i + 1)..n {
+            let (a, b) = (i * d..(i + 1) * d, j * d..(j + 1) * d);
+            best = best.min(segment_distance(
+                spectral_design::Metric::L2,
+                &x[a.clone()],
+                &end[a],
+                &x[b.clone()],
+                &end[b],
+            ));
+        }
+    }
+    best
+}
+
+#[test]
+fn a_held_step_keeps_the_radius_along_the_whole_step() {
+    use spectral_design::control::safety::Curvature;
+    // Two robots 0.3 apart, radius 0.2, driven into each other. The filter's velocity is
+    // safe for an instant; held for τ = 5 it runs them through each other's radius. The
+    // held step's velocity keeps the radius over the whole step.
+    let f = SafetyFilter::new(0.2, 1).unwrap();
+    let (x, u_hat, tau) = ([0.0, 0.3], [1.0, -1.0], 5.0);
+    let instant = f.filter(&x, &u_hat).unwrap();
+    assert!(min_along_step(&x, &instant, tau, 1) < 0.2);
+    let (u, solved) = f
+        .step_keeping(&x, &u_hat, &Curvature::none(2), tau, &[], f64::INFINITY)
+        .unwrap();
+    assert!(solved);
+    assert!(min_along_step(&x, &u, tau, 1) >= 0.2, "{u:?}");
+    // And it closes in as far as the radius allows: h/τ binds, not γh³.
+    assert!(u[0] - u[1] > 0.0, "{u:?}");
+    // Over a vanishing step it is the filter's velocity.
+    let (short, _) = f
+        .step_keeping(&x, &u_hat, &Curvature::none(2), 1e-12, &[], f64::INFINITY)
+        .unwrap();
+    for (a, b) in short.iter().zip(&instant) {
+        assert!((a - b).abs() < 1e-7, "{short:?} against {instant:?}");
+    }
+}
+
+#[test]
+fn a_held_step_finds_the_pairs_beyond_its_speed_hint() {
+    use spectral_design::control::safety::Curvature;
+    // 400 robots on the crowd grid, and two more far off heading into each other at full
+    // speed. A hint of 10⁻³ looks up only the pairs within the binding distance, which
+    // leaves the far pair out; the solution moves faster than the hint, so the step is
+    // solved again with the far pairs in. The result keeps every pair safe over the step
+    // and is the same as with no hint.
+    let (mut x, mut u_hat) = crowd::crowd(20, 20, 1);
+    x.extend([20.0, 0.0, 21.0, 0.0]);
+    u_hat.extend([1.0, 0.0, -1.0, 0.0]);
+    let f = SafetyFilter::new(0.25, 2).unwrap();
+    let curvature = Curvature::none(x.len());
+    let tau = 0.5;
+    let (hinted, _) = f
+        .step_keeping(&x, &u_hat, &curvature, tau, &[], 1e-3)
+        .unwrap();
+    let (plain, _) = f
+        .step_keeping(&x, &u_hat, &curvature, tau, &[], f64::INFINITY)
+        .unwrap();
+    for (a, b) in hinted.iter().zip(&plain) {
+        assert!((a - b).abs() < 1e-6, "{a} against {b}");
+    }
+    assert!(min_along_step(&x, &plain, tau, 2) >= 0.25);
+    // Held unfiltered, the far pair would meet.
+    let far = [20.0, 0.0, 21.0, 0.0];
+    assert!(min_along_step(&far, &[1.0, 0.0, -1.0, 0.0], tau, 2) < 0.25);
+}
+
+#[test]
+fn a_held_step_at_an_equilibrium_the_filter_holds_stays_at_rest() {
+    use nalgebra::DMatrix;
+    use spectral_design::control::safety::Curvature;
+    // Two robots exactly at the radius pushed together: the filtered flow is at rest.
+    // The step projects in the metric I + τH of its curvature, so it rests too, for any
+    // step. An implicit step followed by the filter's own projection would not: with the
+    // anisotropic curvature below it damps the two pushes differently, and the projected
+    // velocity moves the pair sideways.
+    let r = 0.3;
+    let f = SafetyFilter::new(r, 1).unwrap();
+    let (x, u_hat) = ([0.0, r], [1.0, -1.0]);
+    let curvature = Curvature::of(&DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![
+        -100.0, -1.0,
+    ])));
+    for tau in [1e-3, 1.0, 100.0] {
+        let (u, _) = f
+            .step_keeping(&x, &u_hat, &curvature, tau, &[], f64::INFINITY)
+            .unwrap();
+        assert!(u.iter().all(|v| v.abs() < 1e-7), "τ = {tau}: {u:?}");
+        let free = curvature.free_step(&u_hat, tau);
+        let split = f.filter(&x, &free).unwrap();
+        if tau >= 1.0 {
+            assert!(split[0].abs() > 1e-3, "τ = {tau}: {split:?}");
+        }
+    }
+}
+
+#[test]
+fn a_filtered_flow_of_fifty_robots_keeps_the_radius_and_f_with_the_default_method() {
+    // From 30 robots `auto` integrates a filtered flow by projected Euler (one QP per
+    // step, the velocity held over the step): the radius holds along the whole polygon,
+    // every state after the entry is inside F, and the flow reaches its end.
+    let (n, r) = (50, 0.1);
+    let (controller, model) = filtered_controller(n, 50, r);
+    let start = pipeline::random_safe_start(n, 2, 1, Some(r), None).unwrap();
+    let flow = controller.flow(&start).unwrap();
+    let m = &flow.report.motion;
+    assert_reached_its_end(m, "50 robots");
+    assert_eq!(
+        m.integrator,
+        spectral_design::control::Integrator::ProjectedEuler
+    );
+    assert!(m.safety.as_ref().unwrap().min_euclidean_distance >= r);
+    assert!(min_along(&flow.states, 2) >= r);
+    assert_inside_f_after_entry(&flow, &model, "50 robots");
+    assert!(flow.report.final_cost < 1e-3, "{}", flow.report.final_cost);
 }

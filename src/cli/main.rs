@@ -144,8 +144,9 @@ impl FilterArgs {
 #[derive(Args, Clone)]
 struct MotionArgs {
     /// Integration method of the motions: auto (BDF, handing over to Dormand–Prince where
-    /// the velocity field is not smooth), BDF, ESDIRK34 or TR-BDF2 (implicit), or the
-    /// explicit Dormand–Prince 5(4).
+    /// the velocity field is not smooth), BDF, ESDIRK34 or TR-BDF2 (implicit), the
+    /// explicit Dormand–Prince 5(4), or projected Euler (one safety QP per step, the
+    /// velocity held over the step).
     #[arg(long, value_enum, default_value_t = IntegratorArg::Auto)]
     integrator: IntegratorArg,
     /// Trajectory samples kept per motion (log-spaced early, uniform later), besides the
@@ -161,6 +162,7 @@ enum IntegratorArg {
     Esdirk34,
     TrBdf2,
     Dopri5,
+    ProjectedEuler,
 }
 
 impl IntegratorArg {
@@ -171,6 +173,7 @@ impl IntegratorArg {
             IntegratorArg::Esdirk34 => Integrator::Esdirk34,
             IntegratorArg::TrBdf2 => Integrator::TrBdf2,
             IntegratorArg::Dopri5 => Integrator::Dopri5,
+            IntegratorArg::ProjectedEuler => Integrator::ProjectedEuler,
         }
     }
 }

@@ -420,6 +420,13 @@ impl VelocityField for GradientField<'_> {
         !self.barred || self.controller.in_feasible_set(x)
     }
 
+    /// The barrier's curvature grows without bound towards the wall of `F`: along a
+    /// filtered 200-robot flow its largest eigenvalues reach 10⁷ while the rest stay
+    /// below 10² (docs/safety.md, "Steps that hold a velocity").
+    fn stiff(&self) -> bool {
+        true
+    }
+
     /// The control-barrier rows of `F`: `−∇m_kᵀu ≤ γ_F (m_k − m*_k)` for `k = 2..s`, so
     /// that along the filtered flow every margin decays at most as `e^{−γ_F t}` and `F`
     /// stays invariant. The barrier alone keeps the unfiltered flow in `F`, but the filter

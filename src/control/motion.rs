@@ -27,7 +27,7 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 
 use crate::control::safety::{
-    HalfSpace, SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE,
+    Curvature, HalfSpace, SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE,
 };
 use crate::model::network::{Metric, NetworkModel};
 use crate::model::target::Workspace;
@@ -108,6 +108,15 @@ pub trait VelocityField {
         false
     }
 
+    /// Whether the field is stiff through the safety filter: its curvature spread over
+    /// many orders of magnitude (the paper's barrier), so that the filtered field's kinks
+    /// defeat Newton's iterations at scale and [`Integrator::Auto`] runs it by
+    /// [`Integrator::ProjectedEuler`] from [`PROJECTED_FROM`] robots. `false` by default:
+    /// a smooth field (go-to-goal) is integrated faster by BDF's higher orders.
+    fn stiff(&self) -> bool {
+        false
+    }
+
     /// Rows the safety filter must add to its QP at `x` to keep the controller's own
     /// domain invariant ([`SafetyFilter::filter_keeping`]), given the filter's gain `γ`.
     /// The filter changes the velocity, and a field that keeps its domain by itself (a
@@ -125,8 +134,10 @@ pub enum Integrator {
     /// [`Integrator::Bdf`], handing over to [`Integrator::Dopri5`] for the rest of the
     /// motion if BDF stalls (its Newton iterations failing step after step while the time
     /// barely advances): a velocity field that jumps, such as the ℓ1 gradient where two
-    /// robots share a coordinate, has no implicit step that converges across the jump. The
-    /// default.
+    /// robots share a coordinate, has no implicit step that converges across the jump. A
+    /// stiff motion ([`VelocityField::stiff`]) through the safety filter of
+    /// [`PROJECTED_FROM`] robots or more runs with [`Integrator::ProjectedEuler`] instead.
+    /// The default.
     Auto,
     /// diffsol's variable-order BDF (NDF variant, orders 1–5), Newton with a
     /// finite-difference or analytic Jacobian reused across steps. The default: the
@@ -145,6 +156,16 @@ pub enum Integrator {
     /// the period times the velocity. Not an ODE method: [`integrate`] runs it as
     /// [`Integrator::Dopri5`].
     SampledData,
+    /// Linearly implicit Euler on the filtered flow, as robots with a control period run
+    /// it: each step holds one velocity, the solution of one QP, the safety filter's with
+    /// the controller's curvature over the step and rows that keep the radius along the
+    /// whole step ([`SafetyFilter::step_keeping`]). First order, its step chosen from the
+    /// difference between the held velocity and the filtered velocity at the step's
+    /// start. The filtered field has a kink wherever a constraint becomes active, and a
+    /// 200-robot field has them 10⁻⁷ apart: the QP takes each in its stride, where
+    /// Newton's iterations on the field itself do not converge (docs/safety.md, "Steps
+    /// that hold a velocity").
+    ProjectedEuler,
 }
 
 impl Integrator {
@@ -157,6 +178,7 @@ impl Integrator {
             Integrator::TrBdf2 => "tr-bdf2",
             Integrator::Dopri5 => "dopri5",
             Integrator::SampledData => "sampled-data",
+            Integrator::ProjectedEuler => "projected-euler",
         }
     }
 
@@ -641,7 +663,14 @@ impl ClosedLoop<'_> {
             return Some(u);
         };
         let keep = self.field.invariance_rows(x, filter.gain);
-        match filter.filter_keeping(x, &u, &keep) {
+        self.counted(filter.filter_keeping(x, &u, &keep))
+    }
+
+    /// A filter's answer, counted: its velocity, or `None` with the failure kept for the
+    /// report (a point closer than the radius or outside the workspace gets no velocity,
+    /// but is no failure of the QP).
+    fn counted(&self, answer: Result<(Vec<f64>, bool), SafetyError>) -> Option<Vec<f64>> {
+        match answer {
             Ok((v, solved)) => {
                 let counter = if solved {
                     &self.qp_solves
@@ -682,9 +711,28 @@ impl ClosedLoop<'_> {
         if cache.0.as_slice() == x {
             return;
         }
+        let jac = &mut cache.1;
+        self.controller_jacobian(x, jac);
+        // Through the safety filter: its active constraints hold some directions still.
+        if let Some(f) = self.safety
+            && let Velocity::Move(u_hat) = self.field.velocity(x)
+        {
+            self.evaluations.set(self.evaluations.get() + 1);
+            let keep = self.field.invariance_rows(x, f.gain);
+            match f.jacobian_keeping(x, &u_hat, jac, &keep) {
+                Some(filtered) => *jac = filtered,
+                None => jac.fill(f64::NAN),
+            }
+        }
+        cache.0 = x.to_vec();
+    }
+
+    /// The Jacobian of the controller's own velocity at `x` into `jac`: analytic when the
+    /// controller has one, else by forward differences, backward where a forward point
+    /// leaves the domain; NaN where neither is defined.
+    fn controller_jacobian(&self, x: &[f64], jac: &mut DMatrix<f64>) {
         self.jacobians.set(self.jacobians.get() + 1);
         let nd = x.len();
-        let jac = &mut cache.1;
         if jac.nrows() != nd {
             *jac = DMatrix::zeros(nd, nd);
         }
@@ -723,18 +771,6 @@ impl ClosedLoop<'_> {
                 }
             }
         }
-        // Through the safety filter: its active constraints hold some directions still.
-        if let Some(f) = self.safety
-            && let Velocity::Move(u_hat) = self.field.velocity(x)
-        {
-            self.evaluations.set(self.evaluations.get() + 1);
-            let keep = self.field.invariance_rows(x, f.gain);
-            match f.jacobian_keeping(x, &u_hat, jac, &keep) {
-                Some(filtered) => *jac = filtered,
-                None => jac.fill(f64::NAN),
-            }
-        }
-        cache.0 = x.to_vec();
     }
 }
 
@@ -851,12 +887,27 @@ pub fn integrate(
                 p
             })
     };
-    let mut run = Run::new(&loop_, model, workspace, t0, x0, settings);
     let method = match settings.integrator {
+        Integrator::Auto
+            if safety.is_some() && field.stiff() && nd / model.dim >= PROJECTED_FROM =>
+        {
+            Integrator::ProjectedEuler
+        }
         Integrator::Auto => Integrator::Bdf,
         Integrator::SampledData => Integrator::Dopri5,
         other => other,
     };
+    // The report names the method that ran where `auto` chose projected Euler (BDF with
+    // its fallback stays `auto`).
+    let recorded = Integration {
+        integrator: if method == Integrator::ProjectedEuler {
+            method
+        } else {
+            settings.integrator
+        },
+        ..settings
+    };
+    let mut run = Run::new(&loop_, model, workspace, t0, x0, recorded);
     let stalled = run.drive_with(
         &problem_from,
         method,
@@ -881,6 +932,22 @@ pub fn integrate(
 /// time axis before the integrator gives up, so this loop's own test says where a motion
 /// is blocked; that flow now converges at t = 293.
 const NEWTON_FAILURES: usize = 40;
+
+/// From this many robots [`Integrator::Auto`] runs a stiff filtered motion with
+/// [`Integrator::ProjectedEuler`] instead of BDF. Measured on filtered flows at the
+/// paper's density (radius 0.1; `benches/filtered_flow.rs` and docs/safety.md): at 20
+/// robots BDF is 1.3–3× faster; at 30 the two are on par on three targets and projected
+/// Euler 2.5× faster on a fourth; at 50 BDF has outliers (46 s and a 97 s run stopped by
+/// its step limit, where projected Euler took 10.6 and 9.1 s); at 200 BDF does not reach
+/// its horizon, where projected Euler takes 74 s.
+pub const PROJECTED_FROM: usize = 30;
+
+/// The share of each of the controller's own margins (the moments' above their targets)
+/// that one [`Integrator::ProjectedEuler`] step may use up at first order: its rows over
+/// a step of `τ` get the gain `min(γ, KEEP_SHARE/τ)`, and the rest of the margin is left
+/// for the moments' curvature, which the rows leave out. A step that leaves `F` anyway is
+/// rejected and retried shorter.
+const KEEP_SHARE: f64 = 0.5;
 
 /// How often (in accepted steps) the loop projects how many steps the horizon is away.
 const PACE_CHECK: usize = 20_000;
@@ -964,6 +1031,10 @@ impl<'a, 'b> Run<'a, 'b> {
                 C = diffsol::FaerContext,
             > + 'p,
     {
+        if method == Integrator::ProjectedEuler {
+            self.drive_projected(progress);
+            return false;
+        }
         self.loop_
             .refused
             .set(if method.is_implicit() { f64::NAN } else { 1e30 });
@@ -978,7 +1049,7 @@ impl<'a, 'b> Run<'a, 'b> {
             }
         };
         match method {
-            Integrator::Bdf | Integrator::Auto => {
+            Integrator::Bdf | Integrator::Auto | Integrator::ProjectedEuler => {
                 self.drive(problem.bdf::<FaerLU<f64>>(), watch_stall, progress)
             }
             Integrator::Esdirk34 => self.drive(problem.esdirk34::<FaerLU<f64>>(), false, progress),
@@ -1080,40 +1151,7 @@ impl<'a, 'b> Run<'a, 'b> {
         let mut retries = 0;
         let mut y = diffsol::FaerVec::zeros(self.x.len(), Default::default());
         while self.ending.is_none() {
-            if self.steps >= self.settings.max_steps {
-                let why = format!(
-                    "the step limit ({} steps) was reached at t = {} before the horizon",
-                    self.settings.max_steps,
-                    Time(self.t)
-                );
-                self.fail(Ending::StepLimit, why);
-                break;
-            }
-            // A motion whose steps have shrunk so far that the horizon lies a thousand
-            // step limits away at the present pace is stopped now rather than after the
-            // limit: it would not get there anyway.
-            if self.steps > 0 && self.steps.is_multiple_of(PACE_CHECK) {
-                let done = self.t - self.t_start;
-                let pace = self.steps as f64 / done.max(f64::MIN_POSITIVE);
-                let ahead = pace * (self.t_end - self.t);
-                if ahead > 1e3 * self.settings.max_steps as f64 {
-                    let why = format!(
-                        "the steps have shrunk to about {:.1e} time units at t = {}: at this \
-                         pace the horizon is about {ahead:.0e} steps away, beyond any step \
-                         limit, so the flow stops here",
-                        done / self.steps as f64,
-                        Time(self.t)
-                    );
-                    self.fail(Ending::StepLimit, why);
-                    break;
-                }
-            }
-            if let Some(e) = self.loop_.failure.borrow().clone() {
-                let why = format!(
-                    "the safety filter failed at t = {}: {e}; the robots stopped",
-                    Time(self.t)
-                );
-                self.fail(Ending::SafetyStop, why);
+            if self.halted() {
                 break;
             }
             let saved = solver.state_clone();
@@ -1154,29 +1192,7 @@ impl<'a, 'b> Run<'a, 'b> {
                 retries += 1;
                 self.rejected += 1;
                 if retries > MAX_RETRIES {
-                    if let Some(e) = self.loop_.trial_failure.borrow().clone() {
-                        let why = format!(
-                            "the safety filter could not be solved near t = {}: {e}; the \
-                             robots stopped",
-                            Time(self.t)
-                        );
-                        self.loop_.failure.borrow_mut().get_or_insert(e);
-                        self.fail(Ending::SafetyStop, why);
-                        break;
-                    }
-                    let why = if t_new <= self.t {
-                        format!(
-                            "the steps fell below the resolution of the time axis at t = {}",
-                            Time(self.t)
-                        )
-                    } else {
-                        format!(
-                            "every step from t = {} left the controller's domain or the safe \
-                             set, however short: the motion cannot go on from there",
-                            Time(self.t)
-                        )
-                    };
-                    self.fail(Ending::Blocked, why);
+                    self.give_up(t_new);
                     break;
                 }
                 let h = saved.as_ref().h;
@@ -1191,33 +1207,8 @@ impl<'a, 'b> Run<'a, 'b> {
                 .field
                 .arrived(&x_new)
                 .then(|| self.locate_arrival(&solver, t_new, &x_new));
-            let t_end = arrival.as_ref().map_or(t_new, |a| a.0);
-            while self
-                .samples
-                .get(self.next_sample)
-                .is_some_and(|&ts| ts <= t_new)
-            {
-                self.next_sample += 1;
-            }
-            for (ts, xs) in inside.into_iter().filter(|(ts, _)| *ts < t_end) {
-                self.meter.add_segment(&self.x, &xs);
-                self.x = xs.clone();
-                self.times.push(ts);
-                self.states.push(xs);
-            }
-            if let Some((ta, xa)) = arrival {
-                self.accept(ta, xa);
-                self.fail(Ending::Converged, format!("arrived at t = {}", Time(ta)));
-                break;
-            }
-            self.accept(t_new, x_new.clone());
-            progress(t_new);
-            if let Some((why, ending)) = self.loop_.field.done(&x_new, &applied) {
-                self.fail(ending, why);
-                break;
-            }
-            if matches!(reason, OdeSolverStopReason::TstopReached) || t_new >= self.t_end {
-                self.fail(Ending::Horizon, "horizon reached".into());
+            let stop = matches!(reason, OdeSolverStopReason::TstopReached);
+            if self.record(t_new, x_new, inside, arrival, &applied, stop, progress) {
                 break;
             }
             if watch_stall {
@@ -1249,6 +1240,280 @@ impl<'a, 'b> Run<'a, 'b> {
         false
     }
 
+    /// Whether the motion must stop before its next step: the step limit, a pace that
+    /// will not reach the horizon, or a safety failure at an accepted state.
+    fn halted(&mut self) -> bool {
+        if self.steps >= self.settings.max_steps {
+            let why = format!(
+                "the step limit ({} steps) was reached at t = {} before the horizon",
+                self.settings.max_steps,
+                Time(self.t)
+            );
+            self.fail(Ending::StepLimit, why);
+            return true;
+        }
+        // A motion whose steps have shrunk so far that the horizon lies a thousand
+        // step limits away at the present pace is stopped now rather than after the
+        // limit: it would not get there anyway.
+        if self.steps > 0 && self.steps.is_multiple_of(PACE_CHECK) {
+            let done = self.t - self.t_start;
+            let pace = self.steps as f64 / done.max(f64::MIN_POSITIVE);
+            let ahead = pace * (self.t_end - self.t);
+            if ahead > 1e3 * self.settings.max_steps as f64 {
+                let why = format!(
+                    "the steps have shrunk to about {:.1e} time units at t = {}: at this \
+                     pace the horizon is about {ahead:.0e} steps away, beyond any step \
+                     limit, so the flow stops here",
+                    done / self.steps as f64,
+                    Time(self.t)
+                );
+                self.fail(Ending::StepLimit, why);
+                return true;
+            }
+        }
+        if let Some(e) = self.loop_.failure.borrow().clone() {
+            let why = format!(
+                "the safety filter failed at t = {}: {e}; the robots stopped",
+                Time(self.t)
+            );
+            self.fail(Ending::SafetyStop, why);
+            return true;
+        }
+        false
+    }
+
+    /// Give up after `MAX_RETRIES` rejected retries in a row, saying why.
+    fn give_up(&mut self, t_new: f64) {
+        if let Some(e) = self.loop_.trial_failure.borrow().clone() {
+            let why = format!(
+                "the safety filter could not be solved near t = {}: {e}; the robots stopped",
+                Time(self.t)
+            );
+            self.loop_.failure.borrow_mut().get_or_insert(e);
+            self.fail(Ending::SafetyStop, why);
+            return;
+        }
+        let why = if t_new <= self.t {
+            format!(
+                "the steps fell below the resolution of the time axis at t = {}",
+                Time(self.t)
+            )
+        } else {
+            format!(
+                "every step from t = {} left the controller's domain or the safe set, \
+                 however short: the motion cannot go on from there",
+                Time(self.t)
+            )
+        };
+        self.fail(Ending::Blocked, why);
+    }
+
+    /// Record an accepted step to `(t_new, x_new)` with the samples `inside` it, cut at
+    /// `arrival` when the field arrived within it; `applied` is the velocity at `x_new`,
+    /// `stop` whether the integrator reached its stop time. Returns whether the motion
+    /// ended.
+    #[allow(clippy::too_many_arguments)]
+    fn record(
+        &mut self,
+        t_new: f64,
+        x_new: Vec<f64>,
+        inside: Vec<(f64, Vec<f64>)>,
+        arrival: Option<(f64, Vec<f64>)>,
+        applied: &[f64],
+        stop: bool,
+        progress: &dyn Fn(f64),
+    ) -> bool {
+        let t_end = arrival.as_ref().map_or(t_new, |a| a.0);
+        while self
+            .samples
+            .get(self.next_sample)
+            .is_some_and(|&ts| ts <= t_new)
+        {
+            self.next_sample += 1;
+        }
+        for (ts, xs) in inside.into_iter().filter(|(ts, _)| *ts < t_end) {
+            self.meter.add_segment(&self.x, &xs);
+            self.x = xs.clone();
+            self.times.push(ts);
+            self.states.push(xs);
+        }
+        if let Some((ta, xa)) = arrival {
+            self.accept(ta, xa);
+            self.fail(Ending::Converged, format!("arrived at t = {}", Time(ta)));
+            return true;
+        }
+        self.accept(t_new, x_new.clone());
+        progress(t_new);
+        if let Some((why, ending)) = self.loop_.field.done(&x_new, applied) {
+            self.fail(ending, why);
+            return true;
+        }
+        if stop || t_new >= self.t_end {
+            self.fail(Ending::Horizon, "horizon reached".into());
+            return true;
+        }
+        false
+    }
+
+    /// [`Integrator::ProjectedEuler`]: each step holds the velocity of one QP
+    /// ([`SafetyFilter::step_keeping`], or the unconstrained step `(I + τH₊)⁻¹û` without
+    /// a filter) over `τ`, so the path is a polygon, checked and measured segment by
+    /// segment. The local error of a first-order step is about `τ/2` times the change of
+    /// velocity over it; here that is the held velocity against the filtered one at the
+    /// step's start, in the integrator's weighted RMS norm.
+    fn drive_projected(&mut self, progress: &dyn Fn(f64)) {
+        let loop_ = self.loop_;
+        let field = loop_.field;
+        let Some(mut applied) = loop_.applied_at_state(&self.x) else {
+            self.fail(
+                Ending::Blocked,
+                format!(
+                    "the start at t = {} is outside the controller's domain or the safe set",
+                    self.t
+                ),
+            );
+            return;
+        };
+        let nd = self.x.len();
+        let norm = |w: &[f64]| w.iter().map(|v| v * v).sum::<f64>().sqrt();
+        // The first step as for the other methods: it moves the robots by about 1% of
+        // the formation's size.
+        let size = 1.0 + norm(&self.x);
+        let mut tau = (self.settings.horizon * 1e-6)
+            .min(1e-2 * size / norm(&applied).max(1e-300))
+            .max(1e-300);
+        let (rtol, atol) = (self.settings.rtol, self.settings.atol);
+        // The controller's velocity and curvature at the current state, kept across the
+        // retries from it.
+        let mut here: Option<(Vec<f64>, Curvature)> = None;
+        let mut jac = DMatrix::zeros(nd, nd);
+        let mut speed_hint = f64::INFINITY;
+        let mut retries = 0;
+        while self.ending.is_none() {
+            if self.halted() {
+                break;
+            }
+            if here.is_none() {
+                loop_.evaluations.set(loop_.evaluations.get() + 1);
+                let u_hat = match field.velocity(&self.x) {
+                    Velocity::Move(u) if u.iter().all(|v| v.is_finite()) => u,
+                    _ => {
+                        self.fail(
+                            Ending::Blocked,
+                            format!(
+                                "the state at t = {} is outside the controller's domain",
+                                Time(self.t)
+                            ),
+                        );
+                        break;
+                    }
+                };
+                loop_.controller_jacobian(&self.x, &mut jac);
+                here = Some((u_hat, Curvature::of(&jac)));
+            }
+            let (u_hat, curvature) = here.as_ref().expect("set above");
+            let left = self.t_end - self.t;
+            let step = tau.min(left);
+            // The last step ends exactly at the horizon, whatever the rounding of t + left.
+            let t_new = if step == left {
+                self.t_end
+            } else {
+                self.t + step
+            };
+            loop_.trial_failure.borrow_mut().take();
+            let held = match loop_.safety {
+                None => Some(curvature.free_step(u_hat, step)),
+                Some(f) => {
+                    let keep = field.invariance_rows(&self.x, f.gain.min(KEEP_SHARE / step));
+                    loop_
+                        .counted(f.step_keeping(&self.x, u_hat, curvature, step, &keep, speed_hint))
+                }
+            };
+            let x_new: Option<Vec<f64>> = held
+                .as_ref()
+                .map(|u| self.x.iter().zip(u).map(|(x, u)| x + step * u).collect());
+            // The error test first: it is the cheapest.
+            let error = match (&held, &x_new) {
+                (Some(u), Some(x_new)) => {
+                    let sum: f64 = (0..nd)
+                        .map(|k| {
+                            let e = 0.5 * step * (u[k] - applied[k]);
+                            let scale = atol + rtol * self.x[k].abs().max(x_new[k].abs());
+                            (e / scale).powi(2)
+                        })
+                        .sum();
+                    (sum / nd as f64).sqrt()
+                }
+                _ => f64::NAN,
+            };
+            if error > 1.0 && t_new > self.t {
+                self.rejected += 1;
+                tau = step * (0.9 / error.sqrt()).clamp(0.1, 0.9);
+                continue;
+            }
+            let inside: Vec<(f64, Vec<f64>)> = match (&held, &x_new) {
+                (Some(u), Some(_)) => self.samples[self.next_sample..]
+                    .iter()
+                    .take_while(|&&ts| ts < t_new)
+                    .map(|&ts| {
+                        let dt = ts - self.t;
+                        (ts, self.x.iter().zip(u).map(|(x, u)| x + dt * u).collect())
+                    })
+                    .collect(),
+                _ => Vec::new(),
+            };
+            let accepted = x_new
+                .filter(|_| t_new > self.t && error.is_finite())
+                .and_then(|x_new| {
+                    let mut path: Vec<Vec<f64>> = inside.iter().map(|(_, x)| x.clone()).collect();
+                    path.push(x_new.clone());
+                    match self.refuse(&path) {
+                        None => loop_.applied_at_state(&x_new).map(|a| (x_new, a)),
+                        Some(_) => None,
+                    }
+                });
+            let Some((x_new, applied_new)) = accepted else {
+                retries += 1;
+                self.rejected += 1;
+                if retries > MAX_RETRIES {
+                    self.give_up(t_new);
+                    break;
+                }
+                tau = 0.25 * step;
+                continue;
+            };
+            retries = 0;
+            self.steps += 1;
+            let u = held.expect("a held velocity moved the robots");
+            speed_hint = 2.0
+                * u.chunks(self.meter.dim)
+                    .fold(0.0f64, |t, ui| t.max(norm(ui)));
+            let arrival = field
+                .arrived(&x_new)
+                .then(|| self.locate_arrival_on_segment(&u, t_new, &x_new));
+            applied = applied_new;
+            here = None;
+            tau = step * (0.9 / error.max(1e-10).sqrt()).clamp(0.2, 5.0);
+            if self.record(t_new, x_new, inside, arrival, &applied, false, progress) {
+                break;
+            }
+        }
+    }
+
+    /// [`Self::locate_arrival`] on a segment that holds velocity `u` from the last
+    /// accepted state to `(t_new, x_new)`.
+    fn locate_arrival_on_segment(&self, u: &[f64], t_new: f64, x_new: &[f64]) -> (f64, Vec<f64>) {
+        self.bisect_arrival(t_new, x_new, |t| {
+            Some(
+                self.x
+                    .iter()
+                    .zip(u)
+                    .map(|(x, u)| x + (t - self.t) * u)
+                    .collect(),
+            )
+        })
+    }
+
     /// The first time in `(t, t_new]` where the field counts as arrived, by bisection on
     /// the dense output.
     fn locate_arrival<'s, Eqn, S>(&self, solver: &S, t_new: f64, x_new: &[f64]) -> (f64, Vec<f64>)
@@ -1256,15 +1521,30 @@ impl<'a, 'b> Run<'a, 'b> {
         Eqn: OdeEquations<T = f64, V = diffsol::FaerVec<f64>> + 's,
         S: OdeSolverMethod<'s, Eqn>,
     {
+        let mut y = diffsol::FaerVec::zeros(x_new.len(), Default::default());
+        self.bisect_arrival(t_new, x_new, |t| {
+            solver
+                .interpolate_inplace(t, &mut y)
+                .ok()
+                .map(|_| y.clone_as_vec())
+        })
+    }
+
+    /// The bisection of the arrival locators over `(t, t_new]`, with the state at a time
+    /// from `at` (`None` ends the search).
+    fn bisect_arrival(
+        &self,
+        t_new: f64,
+        x_new: &[f64],
+        mut at: impl FnMut(f64) -> Option<Vec<f64>>,
+    ) -> (f64, Vec<f64>) {
         let (mut lo, mut hi) = (self.t, t_new);
         let mut best = x_new.to_vec();
-        let mut y = diffsol::FaerVec::zeros(x_new.len(), Default::default());
         while hi - lo > 1e-6 * (t_new - self.t) {
             let mid = 0.5 * (lo + hi);
-            if solver.interpolate_inplace(mid, &mut y).is_err() {
+            let Some(xm) = at(mid) else {
                 break;
-            }
-            let xm = y.clone_as_vec();
+            };
             if self.loop_.field.arrived(&xm) && self.refuse(std::slice::from_ref(&xm)).is_none() {
                 hi = mid;
                 best = xm;

@@ -16,7 +16,9 @@
 //! is therefore numerical, and the caller stops the robots.
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{NonnegativeConeT, SecondOrderConeT, SolverStatus, SupportedConeT};
+use clarabel::solver::{
+    NonnegativeConeT, SecondOrderConeT, SolverStatus, SupportedConeT, ZeroConeT,
+};
 use serde::Serialize;
 use thiserror::Error;
 
@@ -242,11 +244,68 @@ impl SafetyFilter {
         keep: &[HalfSpace],
     ) -> Result<(Vec<f64>, bool), SafetyError> {
         check_rows(keep, x.len())?;
-        let rows = self.rows(x, u_hat, keep)?;
+        let rows = self.rows(x, u_hat, keep, None)?;
         if rows.satisfied {
             return Ok((u_hat.to_vec(), false));
         }
-        Ok((self.solve(&rows, x.len(), u_hat)?, true))
+        Ok((self.solve(&rows, x.len(), u_hat, None)?, true))
+    }
+
+    /// The velocity to hold over a step of length `tau` from `x`: the filter's QP with the
+    /// controller's `curvature` over the step and rows that keep the radius, the
+    /// workspace and `keep` for the whole step, not just at its start,
+    ///
+    /// ```text
+    /// min ½uᵀ(I + τH₊)u − ûᵀu  subject to  −2x_ijᵀ(u_i − u_j) ≤ min(γh_ij³, h_ij/τ),
+    ///                                       faces s·u_k ≤ min(γh, h/τ),  ‖u_i‖ ≤ v_max.
+    /// ```
+    ///
+    /// Its KKT conditions are those of implicit Euler on the filtered flow,
+    /// `u = Π(û(x + τu))`, with `û` linearized at `x`; at `τ = 0` it is
+    /// [`SafetyFilter::filter_keeping`]. Along the step `h_ij` falls by at most
+    /// `τ'·min(γh³, h/τ) ≤ h` at time `τ' ≤ τ` (the square of `τ'(u_i − u_j)` only adds),
+    /// so no pair comes closer than `r` on the whole segment (docs/safety.md, "Steps that
+    /// hold a velocity"). `keep`'s bounds are the caller's, for the step.
+    ///
+    /// Pairs further apart than `r + 4sτ` cannot bind when no robot moves faster than `s`;
+    /// `s` starts at `speed_hint` and is raised (to at most `v_max`) until the solution
+    /// moves no robot faster. Returns the velocity and whether a QP was solved (`false`:
+    /// the unconstrained step `(I + τH₊)⁻¹û` met every row).
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_keeping(
+        &self,
+        x: &[f64],
+        u_hat: &[f64],
+        curvature: &Curvature,
+        tau: f64,
+        keep: &[HalfSpace],
+        speed_hint: f64,
+    ) -> Result<(Vec<f64>, bool), SafetyError> {
+        check_rows(keep, x.len())?;
+        SettingError::positive("the step", tau)?;
+        let d = self.dim;
+        let v = self.max_speed;
+        let free = curvature.free_step(u_hat, tau);
+        let mut speed = if speed_hint.is_finite() && speed_hint > 0.0 {
+            speed_hint.min(v)
+        } else {
+            v
+        };
+        loop {
+            let held = Held { tau, speed };
+            let rows = self.rows(x, &free, keep, Some(held))?;
+            let (u, solved) = if rows.satisfied {
+                (free.clone(), false)
+            } else {
+                let step = Some((curvature, tau, free.as_slice()));
+                (self.solve(&rows, x.len(), u_hat, step)?, true)
+            };
+            let top = u.chunks(d).fold(0.0f64, |t, ui| t.max(dot(ui, ui).sqrt()));
+            if top <= speed || speed >= v {
+                return Ok((u, solved));
+            }
+            speed = (2.0 * top).min(v);
+        }
     }
 
     /// The distance `D` beyond which a pair's constraint cannot bind: the root beyond `r`
@@ -275,17 +334,33 @@ impl SafetyFilter {
         hi * (1.0 + 1e-9)
     }
 
-    /// The constraint rows at `x` that can bind, and whether `u_hat` satisfies them all.
+    /// The constraint rows at `x` that can bind, and whether `u_hat` satisfies them all:
+    /// the instantaneous filter's, or with `held` those of a velocity held over a step
+    /// ([`SafetyFilter::step_keeping`]).
     fn rows<'k>(
         &self,
         x: &[f64],
         u_hat: &[f64],
         keep: &'k [HalfSpace],
+        held: Option<Held>,
     ) -> Result<Rows<'k>, SafetyError> {
         let d = self.dim;
         let n = x.len() / d;
         let r2 = self.radius * self.radius;
         let v = self.max_speed;
+        // Over a step the rates are capped at h/τ, which the robots' positions must not
+        // overrun, and the pairs that can bind are those within r + 4sτ as well.
+        let (reach_speed, lookup) = match held {
+            None => (v, self.binding_distance()),
+            Some(Held { tau, speed }) => (
+                speed,
+                self.binding_distance().max(self.radius + 4.0 * speed * tau),
+            ),
+        };
+        let capped = |bound: f64, h: f64| match held {
+            Some(Held { tau, .. }) if h > 0.0 => bound.min(h / tau),
+            _ => bound,
+        };
         // Rows of the pair constraints −2 x_ijᵀ(u_i − u_j) ≤ γ h³. With ‖u_i‖ ≤ v a pair
         // can bind only if γh³ < 4v‖x_ij‖ (Cauchy–Schwarz), so the others are dropped:
         // the filtered velocity is the same, and the QP stays small for spread formations.
@@ -296,7 +371,7 @@ impl SafetyFilter {
         let mut satisfied = u_hat
             .chunks(d)
             .all(|ui| ui.iter().map(|c| c * c).sum::<f64>().sqrt() <= v);
-        crate::model::neighbours::for_each_pair_within(x, d, self.binding_distance(), |i, j| {
+        crate::model::neighbours::for_each_pair_within(x, d, lookup, |i, j| {
             let mut xij = [0.0; 3];
             for k in 0..d {
                 xij[k] = x[i * d + k] - x[j * d + k];
@@ -306,8 +381,8 @@ impl SafetyFilter {
                 closest = (dist2, i, j);
             }
             let h = dist2 - r2;
-            let bound = self.gain * h * h * h;
-            if bound >= 4.0 * v * dist2.sqrt() {
+            let bound = capped(self.gain * h * h * h, h);
+            if bound >= 4.0 * reach_speed * dist2.sqrt() {
                 return;
             }
             let lhs: f64 = (0..d)
@@ -360,8 +435,9 @@ impl SafetyFilter {
             }
             for (k, &xk) in x.iter().enumerate() {
                 for (sign, h) in [(-1.0, xk - lo[k % d]), (1.0, hi[k % d] - xk)] {
-                    let bound = self.gain * h;
-                    if bound < v {
+                    // A negative h (a robot a little outside) keeps its push γ|h| back.
+                    let bound = capped(self.gain * h, h);
+                    if bound < reach_speed {
                         satisfied &= sign * u_hat[k] <= bound;
                         faces.push(FaceRow { k, sign, bound });
                     }
@@ -385,18 +461,37 @@ impl SafetyFilter {
     /// are absolute (about `1e-8`), and a robot asking for `10⁻⁵` would otherwise get a
     /// velocity that is "optimal" to `1e-8` in a cost of size `10⁻¹⁰`, i.e. any velocity
     /// near zero.
-    fn solve(&self, rows: &Rows, nd: usize, u_hat: &[f64]) -> Result<Vec<f64>, SafetyError> {
+    ///
+    /// With `step = (curvature, τ, u_free)` it is the QP of a step held over `τ`
+    /// ([`SafetyFilter::step_keeping`]): `P = I + τH₊`, and `u_free = P⁻¹û` sets the scale.
+    fn solve(
+        &self,
+        rows: &Rows,
+        nd: usize,
+        u_hat: &[f64],
+        step: Option<(&Curvature, f64, &[f64])>,
+    ) -> Result<Vec<f64>, SafetyError> {
         let d = self.dim;
         let n = nd / d;
         // The inward speeds that faces with a negative bound demand (a robot a little
         // outside the box).
-        let (sigma, push) = scale(rows, u_hat);
+        let (sigma, push) = scale(rows, step.map_or(u_hat, |s| s.2));
         let v = self.max_speed / sigma;
+        let norm = |w: &[f64]| dot(w, w).sqrt();
         // With w a feasible velocity (0 at a safe formation, the push back inside
         // otherwise) the optimum is within ‖û − w‖ of û, so ‖u*‖ ≤ 2(‖û‖ + ‖w‖) and a row
         // a·u ≤ b with b beyond ‖a‖ times that (or a speed limit beyond it) cannot bind.
         // Dropping them keeps the scaled QP well conditioned when the robots barely move.
-        let reach = 2.0 * (u_hat.iter().map(|u| u * u).sum::<f64>().sqrt() + push);
+        // Over a step the distance is P's: ‖u* − u_free‖ ≤ ‖u* − u_free‖_P ≤
+        // ‖w − u_free‖_P ≤ √(ûᵀu_free) + √λ_max(P)·‖w‖, as P ⪰ I.
+        let reach = match step {
+            None => 2.0 * (norm(u_hat) + push),
+            Some((c, tau, free)) => {
+                2.0 * (norm(free)
+                    + dot(u_hat, free).max(0.0).sqrt()
+                    + (1.0 + (1.0 + tau * c.largest()).sqrt()) * push)
+            }
+        };
         let keep = |bound: f64, norm: f64| bound < norm * reach;
         let (mut ri, mut ci, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut m = 0;
@@ -463,9 +558,41 @@ impl SafetyFilter {
                 cones.push(SecondOrderConeT(d + 1));
             }
         }
-        let a = CscMatrix::new_from_triplets(m, nd, ri, ci, vals);
-        let p = CscMatrix::identity(nd);
-        let q: Vec<f64> = u_hat.iter().map(|u| -u / sigma).collect();
+        // A step's stiff curvature enters as variables z_j = v_jᵀu with the cost
+        // ½τλ_j z_j² ([`Curvature`]): rows z_j − v_jᵀu = 0 after the others.
+        let mut diagonal = vec![1.0; nd];
+        let mut q: Vec<f64> = u_hat.iter().map(|u| -u / sigma).collect();
+        if let Some((c, tau, _)) = step {
+            let k = c.stiff(tau);
+            for j in 0..k {
+                for (r, &vr) in c.vectors.column(j).iter().enumerate() {
+                    if vr != 0.0 {
+                        ri.push(m);
+                        ci.push(r);
+                        vals.push(-vr);
+                    }
+                }
+                ri.push(m);
+                ci.push(nd + j);
+                vals.push(1.0);
+                b.push(0.0);
+                m += 1;
+                diagonal.push(tau * c.values[j]);
+                q.push(0.0);
+            }
+            if k > 0 {
+                cones.push(ZeroConeT(k));
+            }
+        }
+        let columns = diagonal.len();
+        let a = CscMatrix::new_from_triplets(m, columns, ri, ci, vals);
+        let p = CscMatrix::new(
+            columns,
+            columns,
+            (0..=columns).collect(),
+            (0..columns).collect(),
+            diagonal,
+        );
         match qp::solve(
             &p,
             &q,
@@ -474,7 +601,7 @@ impl SafetyFilter {
             &cones,
             qp::settings(Some(self.max_iterations)),
         ) {
-            Ok(u) => Ok(u.iter().map(|u| u * sigma).collect()),
+            Ok(u) => Ok(u[..nd].iter().map(|u| u * sigma).collect()),
             Err(qp::Failure::Unsolved(status)) => Err(SafetyError::Unsolved(status)),
             Err(qp::Failure::Setup(e)) => Err(SafetyError::Setup(e)),
         }
@@ -508,11 +635,11 @@ impl SafetyFilter {
         keep: &[HalfSpace],
     ) -> Option<DMatrix<f64>> {
         check_rows(keep, x.len()).ok()?;
-        let rows = self.rows(x, u_hat, keep).ok()?;
+        let rows = self.rows(x, u_hat, keep, None).ok()?;
         if rows.satisfied {
             return Some(j_hat.clone());
         }
-        let u = self.solve(&rows, x.len(), u_hat).ok()?;
+        let u = self.solve(&rows, x.len(), u_hat, None).ok()?;
         Some(self.active_set_jacobian(&rows, &u, u_hat, j_hat))
     }
 
@@ -700,6 +827,111 @@ fn scale(rows: &Rows, u_hat: &[f64]) -> (f64, f64) {
         u_hat.iter().fold(push, |a, u| a.max(u.abs())).max(1e-300),
         push,
     )
+}
+
+/// A velocity held over a step of length `tau`, with no robot faster than `speed`.
+#[derive(Clone, Copy)]
+struct Held {
+    tau: f64,
+    speed: f64,
+}
+
+/// The controller's curvature at a point, for a step that holds one velocity
+/// ([`SafetyFilter::step_keeping`]): the positive part `H₊` of `H = −(J + Jᵀ)/2` with
+/// `J = ∂û/∂x`. For the paper's gradient flow `H` is the Hessian of `f_s + b_s`.
+///
+/// Over a step of `τ` only the stiff part of `H₊`, its eigenvalues with `τλ >`
+/// [`STIFF`], is taken implicitly. The rest is taken explicitly, as is the negative
+/// curvature, which grows and is not stiff (`I + τH` would lose its definiteness, and
+/// with it the QP). The paper's flow is stiff in few directions: along a 200-robot flow
+/// one to three eigenvalues of 10⁴–10⁷ (the barrier's), the others below `1/τ`. So the
+/// step's QP is the filter's with a handful of extra variables `z_j = v_jᵀu`, not a QP
+/// with a dense `nd × nd` matrix, whose factorization took most of a step's time.
+///
+/// ```
+/// use nalgebra::DMatrix;
+/// use spectral_design::control::safety::Curvature;
+/// // û = −diag(100, −1) x: one stiff decaying direction, one growing one.
+/// let c = Curvature::of(&DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![-100.0, 1.0])));
+/// let u = c.free_step(&[1.0, 1.0], 0.1);
+/// assert!((u[0] - 1.0 / 11.0).abs() < 1e-12 && (u[1] - 1.0).abs() < 1e-12);
+/// // Over a step of 10⁻⁴ no direction is stiff: the step is explicit.
+/// assert_eq!(c.free_step(&[1.0, 1.0], 1e-4), vec![1.0, 1.0]);
+/// ```
+#[derive(Debug, Clone)]
+pub struct Curvature {
+    /// The eigenvalues of `H₊` in descending order, clipped at zero, and their
+    /// eigenvectors as columns.
+    values: Vec<f64>,
+    vectors: DMatrix<f64>,
+}
+
+/// The value of `τλ` above which a direction of curvature `λ` counts as stiff over a step
+/// of `τ` and is taken implicitly ([`Curvature`]). Explicit Euler is stable up to `τλ = 2`
+/// and its error at `τλ = 1/4` (`1 − τλ` against `e^{−τλ}`) is within the error test's
+/// reach.
+pub const STIFF: f64 = 0.25;
+
+/// The most directions a step takes implicitly: each is a dense row of the step's QP.
+/// Beyond them a step is explicit, and stable only while `τλ < 2`, which the error test
+/// enforces by rejecting the steps that oscillate.
+pub const MAX_STIFF: usize = 64;
+
+impl Curvature {
+    /// From the controller's Jacobian `J` (`nd × nd`). A Jacobian with a non-finite entry
+    /// gives no curvature.
+    pub fn of(jacobian: &DMatrix<f64>) -> Curvature {
+        let nd = jacobian.nrows();
+        if jacobian.iter().any(|v| !v.is_finite()) {
+            return Curvature::none(nd);
+        }
+        let h = (jacobian + jacobian.transpose()) * -0.5;
+        let spectrum = crate::model::spectrum::Spectrum::of(&h);
+        // Descending, and only the positive part.
+        let order: Vec<usize> = (0..nd)
+            .rev()
+            .filter(|&i| spectrum.values[i] > 0.0)
+            .collect();
+        Curvature {
+            values: order.iter().map(|&i| spectrum.values[i]).collect(),
+            vectors: DMatrix::from_fn(nd, order.len(), |r, c| spectrum.vectors[(r, order[c])]),
+        }
+    }
+
+    /// No curvature: the step is explicit Euler's, through the filter.
+    pub fn none(nd: usize) -> Curvature {
+        Curvature {
+            values: Vec::new(),
+            vectors: DMatrix::zeros(nd, 0),
+        }
+    }
+
+    /// The largest eigenvalue of `H₊`.
+    pub fn largest(&self) -> f64 {
+        self.values.first().copied().unwrap_or(0.0)
+    }
+
+    /// How many directions are stiff over a step of `tau` (at most [`MAX_STIFF`]).
+    pub fn stiff(&self, tau: f64) -> usize {
+        self.values
+            .iter()
+            .take(MAX_STIFF)
+            .take_while(|&&l| tau * l > STIFF)
+            .count()
+    }
+
+    /// The unconstrained step's velocity `(I + τH_stiff)⁻¹ û`.
+    pub fn free_step(&self, u_hat: &[f64], tau: f64) -> Vec<f64> {
+        let mut u = u_hat.to_vec();
+        for j in 0..self.stiff(tau) {
+            let v = self.vectors.column(j);
+            let c = dot(v.as_slice(), u_hat) * (1.0 / (1.0 + tau * self.values[j]) - 1.0);
+            for (ui, vi) in u.iter_mut().zip(v.iter()) {
+                *ui += c * vi;
+            }
+        }
+        u
+    }
 }
 
 /// A pair row of the QP: robots `i < j`, `x_ij = x_i − x_j`, `h = ‖x_ij‖² − r²`, and its
