@@ -606,3 +606,50 @@ fn a_filtered_flow_of_fifty_robots_keeps_the_radius_and_f_with_the_default_metho
     assert_inside_f_after_entry(&flow, &model, "50 robots");
     assert!(flow.report.final_cost < 1e-3, "{}", flow.report.final_cost);
 }
+
+proptest::proptest! {
+    #![proptest_config(common::property_cases(64))]
+
+    /// A held step from any safe formation keeps every pair at least `r` apart along the
+    /// whole step (up to the QP's accuracy), keeps every speed limit, and does not depend
+    /// on the speed hint: for random formations, velocities asked for, stiff curvatures
+    /// and steps from 10⁻³ to 10.
+    #[test]
+    fn held_steps_keep_every_pair_safe_along_the_step(
+        n in 2usize..=12,
+        d in 1usize..=3,
+        seed in 0u64..1_000_000,
+        tau_log in -3.0f64..1.0,
+        stiffness_log in 0.0f64..4.0,
+    ) {
+        use nalgebra::DMatrix;
+        use rand::{Rng, SeedableRng};
+        use spectral_design::control::safety::Curvature;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>()).collect();
+        let (closest, _, _) = min_euclidean_distance(&x, d);
+        proptest::prop_assume!(closest > 0.02);
+        let r = 0.8 * closest;
+        let u_hat: Vec<f64> = (0..n * d).map(|_| 10.0 * rng.random::<f64>() - 5.0).collect();
+        let b = DMatrix::from_fn(n * d, 2, |_, _| rng.random::<f64>() - 0.5);
+        let jacobian = -(&b * b.transpose()) * 10f64.powf(stiffness_log);
+        let curvature = Curvature::of(&jacobian);
+        let tau = 10f64.powf(tau_log);
+        let f = SafetyFilter::new(r, d).unwrap();
+        let (u, _) = f
+            .step_keeping(&x, &u_hat, &curvature, tau, &[], f64::INFINITY)
+            .unwrap();
+        let along = min_along_step(&x, &u, tau, d);
+        proptest::prop_assert!(along >= r * (1.0 - 1e-9), "{along} < {r}");
+        for ui in u.chunks(d) {
+            let speed = ui.iter().map(|c| c * c).sum::<f64>().sqrt();
+            proptest::prop_assert!(speed <= f.max_speed * (1.0 + 1e-6), "speed {speed}");
+        }
+        let (hinted, _) = f
+            .step_keeping(&x, &u_hat, &curvature, tau, &[], 1e-3)
+            .unwrap();
+        for (a, b) in hinted.iter().zip(&u) {
+            proptest::prop_assert!((a - b).abs() < 1e-6, "{a} against {b}");
+        }
+    }
+}
