@@ -937,9 +937,9 @@ const NEWTON_FAILURES: usize = 40;
 /// [`Integrator::ProjectedEuler`] instead of BDF. Measured on filtered flows at the
 /// paper's density (radius 0.1; `benches/filtered_flow.rs` and docs/safety.md): at 20
 /// robots BDF is 1.3–3× faster; at 30 the two are on par on three targets and projected
-/// Euler 2.5× faster on a fourth; at 50 BDF has outliers (46 s and a 97 s run stopped by
-/// its step limit, where projected Euler took 10.6 and 9.1 s); at 200 BDF does not reach
-/// its horizon, where projected Euler takes 74 s.
+/// Euler 2.9× faster on a fourth; at 50 BDF has outliers (46 s, and 112 s stopped by its
+/// step limit, where projected Euler took 10.6 and 10.4 s); at 200 BDF does not reach its
+/// horizon, where projected Euler takes 74–82 s.
 pub const PROJECTED_FROM: usize = 30;
 
 /// The share of each of the controller's own margins (the moments' above their targets)
@@ -948,6 +948,11 @@ pub const PROJECTED_FROM: usize = 30;
 /// for the moments' curvature, which the rows leave out. A step that leaves `F` anyway is
 /// rejected and retried shorter.
 const KEEP_SHARE: f64 = 0.5;
+
+/// The relative accuracy to which [`Integrator::ProjectedEuler`]'s error test takes the
+/// filter's velocities as resolved: ten times the tolerance (`1e-8`) to which Clarabel
+/// solves the filter's QP in its scale.
+const QP_RESOLUTION: f64 = 1e-7;
 
 /// How often (in accepted steps) the loop projects how many steps the horizon is away.
 const PACE_CHECK: usize = 20_000;
@@ -1432,12 +1437,20 @@ impl<'a, 'b> Run<'a, 'b> {
             let x_new: Option<Vec<f64>> = held
                 .as_ref()
                 .map(|u| self.x.iter().zip(u).map(|(x, u)| x + step * u).collect());
-            // The error test first: it is the cheapest.
+            // The error test first: it is the cheapest. Both velocities come from QPs
+            // solved to about 1e-8 of their scale σ = ‖û‖_∞, and a difference below ten
+            // times that is the solver's, not the method's: a robot held 10⁻⁹ from a face
+            // got held and instantaneous velocities 10⁻⁸ apart, which against a go-to-goal
+            // motion's absolute tolerance of 10⁻¹² cut the steps to 10⁻⁴ for good.
+            let floor = match loop_.safety {
+                Some(_) => QP_RESOLUTION * u_hat.iter().fold(0.0f64, |m, v| m.max(v.abs())),
+                None => 0.0,
+            };
             let error = match (&held, &x_new) {
                 (Some(u), Some(x_new)) => {
                     let sum: f64 = (0..nd)
                         .map(|k| {
-                            let e = 0.5 * step * (u[k] - applied[k]);
+                            let e = 0.5 * step * ((u[k] - applied[k]).abs() - floor).max(0.0);
                             let scale = atol + rtol * self.x[k].abs().max(x_new[k].abs());
                             (e / scale).powi(2)
                         })
