@@ -275,6 +275,30 @@ fn a_filtered_flow_by_projected_euler_ends_where_bdf_ends() {
 }
 
 #[test]
+fn a_flow_whose_links_all_vanish_is_stationary_not_converged() {
+    // A radius of 30 keeps the hexagon's robots so far apart that every weight is below
+    // 10⁻¹³: the cost's gradient vanishes with them, far from the target (eigenvalue error
+    // 1.7). That was reported as converged.
+    let hex = target("hex.json");
+    let v = json_ok(&run(&["flow", &hex, "--safety-radius", "30", "--json"]));
+    assert_eq!(v["ended_by"], "stationary", "{}", v["stop_reason"]);
+    assert_eq!(v["converged"], false);
+    assert!(v["max_eigenvalue_error"].as_f64().unwrap() > 1.0);
+    let text =
+        String::from_utf8_lossy(&run(&["flow", &hex, "--safety-radius", "30"]).stdout).to_string();
+    assert!(
+        text.contains("the network has vanished") && text.contains("(not converged)"),
+        "{text}"
+    );
+    // The same flow at a radius the links span still converges or reaches its horizon.
+    let v = json_ok(&run(&["flow", &hex, "--safety-radius", "0.3", "--json"]));
+    assert!(matches!(
+        v["ended_by"].as_str(),
+        Some("horizon" | "converged")
+    ));
+}
+
+#[test]
 fn flow_safety_flags_that_do_not_fit_are_refused() {
     let hex = target("hex.json");
     let out = run(&["flow", &hex, "--max-speed", "2"]);

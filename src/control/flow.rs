@@ -401,10 +401,35 @@ impl VelocityField for GradientField<'_> {
             return None;
         }
         Some(if gradient_norm < settings.gradient_tolerance {
-            (
-                format!("gradient norm {gradient_norm:.3e} below tolerance"),
-                Ending::Converged,
-            )
+            // Every weight is a factor of the cost's gradient, so a formation whose
+            // links have all vanished (robots many times 1/c apart: a start far away, or
+            // a safety radius the target's links cannot span) is stationary however far
+            // its spectrum is from the target's. That is no convergence.
+            let m2 = crate::model::spectrum::moments_of_matrix(
+                &self.controller.model.spectral_matrix(x),
+                2,
+            )[1];
+            let target = self
+                .controller
+                .target_moments
+                .get(1)
+                .copied()
+                .unwrap_or(0.0);
+            if m2 < VANISHED * target {
+                (
+                    format!(
+                        "gradient norm {gradient_norm:.3e} below tolerance, but the network \
+                         has vanished (m_2 = {m2:.1e} against the target's {target:.3e}): a \
+                         stationary point of the cost, not its target"
+                    ),
+                    Ending::Stationary,
+                )
+            } else {
+                (
+                    format!("gradient norm {gradient_norm:.3e} below tolerance"),
+                    Ending::Converged,
+                )
+            }
         } else {
             (
                 format!(
@@ -487,6 +512,11 @@ impl VelocityField for GradientField<'_> {
         }
     }
 }
+
+/// How small the network's second moment must be against the target's for a stationary
+/// flow to count as one whose network has vanished ([`Ending::Stationary`]): `m_2` is the
+/// mean squared weight, so at 10⁻⁶ of the target's the links are a thousandth as strong.
+const VANISHED: f64 = 1e-6;
 
 /// Robots that have met and move on as one.
 ///

@@ -50,6 +50,9 @@ pub enum Ending {
     Converged,
     /// The robots came to rest short of the goal because the safety filter holds them.
     Deadlock,
+    /// The robots came to rest at a stationary point of the cost that is not its goal:
+    /// every link of the network has vanished, and the cost's gradient with it.
+    Stationary,
     /// The time horizon.
     Horizon,
     /// The step limit.
@@ -69,6 +72,7 @@ impl Ending {
         match self {
             Ending::Converged => "its stopping rule",
             Ending::Deadlock => "deadlock (filter)",
+            Ending::Stationary => "stationary point (no links)",
             Ending::Horizon => "horizon",
             Ending::StepLimit => "step limit",
             Ending::SafetyStop => "safety stop",
