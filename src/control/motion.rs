@@ -652,17 +652,25 @@ impl ClosedLoop<'_> {
     /// but a trial point need not be one); [`Self::applied_at_state`] is for the states
     /// the robots actually reach.
     fn applied(&self, x: &[f64]) -> Option<Vec<f64>> {
+        self.controller_velocity(x)
+            .and_then(|u| self.filtered(x, u))
+    }
+
+    /// The controller's own velocity at `x`, counted as an evaluation; `None` outside its
+    /// domain or where it is not finite.
+    fn controller_velocity(&self, x: &[f64]) -> Option<Vec<f64>> {
         self.evaluations.set(self.evaluations.get() + 1);
         if x.iter().any(|v| !v.is_finite()) {
             return None;
         }
-        let u = match self.field.velocity(x) {
-            Velocity::Outside => return None,
-            Velocity::Move(u) => u,
-        };
-        if u.iter().any(|v| !v.is_finite()) {
-            return None;
+        match self.field.velocity(x) {
+            Velocity::Move(u) if u.iter().all(|v| v.is_finite()) => Some(u),
+            _ => None,
         }
+    }
+
+    /// The controller's velocity `u` at `x` through the safety filter, when there is one.
+    fn filtered(&self, x: &[f64], u: Vec<f64>) -> Option<Vec<f64>> {
         let Some(filter) = self.safety else {
             return Some(u);
         };
@@ -695,8 +703,13 @@ impl ClosedLoop<'_> {
     /// The applied velocity at an accepted state. A safety QP that fails there stops the
     /// robots (zero velocity is always safe), and the failure is recorded.
     fn applied_at_state(&self, x: &[f64]) -> Option<Vec<f64>> {
+        self.at_state(x, || self.applied(x))
+    }
+
+    /// [`Self::applied_at_state`] with the applied velocity from `applied`.
+    fn at_state(&self, x: &[f64], applied: impl FnOnce() -> Option<Vec<f64>>) -> Option<Vec<f64>> {
         self.trial_failure.borrow_mut().take();
-        let u = self.applied(x);
+        let u = applied();
         if u.is_none()
             && let Some(e) = self.trial_failure.borrow_mut().take()
         {
@@ -741,13 +754,7 @@ impl ClosedLoop<'_> {
             *jac = DMatrix::zeros(nd, nd);
         }
         if !self.field.jacobian(x, jac) {
-            let velocity = |y: &[f64]| -> Option<Vec<f64>> {
-                self.evaluations.set(self.evaluations.get() + 1);
-                match self.field.velocity(y) {
-                    Velocity::Move(u) if u.iter().all(|v| v.is_finite()) => Some(u),
-                    _ => None,
-                }
-            };
+            let velocity = |y: &[f64]| self.controller_velocity(y);
             match velocity(x) {
                 None => jac.fill(f64::NAN),
                 Some(u0) => {
@@ -1198,10 +1205,7 @@ impl<'a, 'b> Run<'a, 'b> {
             let Some(applied) = applied.filter(|_| t_new > self.t) else {
                 // Roll back to the last accepted state and retry a quarter of the step (a
                 // step that did not advance the time is a failed one too).
-                retries += 1;
-                self.rejected += 1;
-                if retries > MAX_RETRIES {
-                    self.give_up(t_new);
+                if self.retry(&mut retries, t_new) {
                     break;
                 }
                 let h = saved.as_ref().h;
@@ -1373,7 +1377,15 @@ impl<'a, 'b> Run<'a, 'b> {
     fn drive_projected(&mut self, progress: &dyn Fn(f64)) {
         let loop_ = self.loop_;
         let field = loop_.field;
-        let Some(mut applied) = loop_.applied_at_state(&self.x) else {
+        // The controller's velocity and the applied one at the current state: the first
+        // is what the step's QP starts from, the second what its error is measured
+        // against. The controller's velocity is evaluated once per state.
+        let start = loop_.controller_velocity(&self.x).and_then(|u_hat| {
+            loop_
+                .at_state(&self.x, || loop_.filtered(&self.x, u_hat.clone()))
+                .map(|applied| (u_hat, applied))
+        });
+        let Some((mut u_hat, mut applied)) = start else {
             self.fail(
                 Ending::Blocked,
                 format!(
@@ -1392,9 +1404,8 @@ impl<'a, 'b> Run<'a, 'b> {
             .min(1e-2 * size / norm(&applied).max(1e-300))
             .max(1e-300);
         let (rtol, atol) = (self.settings.rtol, self.settings.atol);
-        // The controller's velocity and curvature at the current state, kept across the
-        // retries from it.
-        let mut here: Option<(Vec<f64>, Curvature)> = None;
+        // The controller's curvature at the current state, kept across the retries from it.
+        let mut curvature_here: Option<Curvature> = None;
         let mut jac = DMatrix::zeros(nd, nd);
         let mut speed_hint = f64::INFINITY;
         let mut retries = 0;
@@ -1402,25 +1413,10 @@ impl<'a, 'b> Run<'a, 'b> {
             if self.halted() {
                 break;
             }
-            if here.is_none() {
-                loop_.evaluations.set(loop_.evaluations.get() + 1);
-                let u_hat = match field.velocity(&self.x) {
-                    Velocity::Move(u) if u.iter().all(|v| v.is_finite()) => u,
-                    _ => {
-                        self.fail(
-                            Ending::Blocked,
-                            format!(
-                                "the state at t = {} is outside the controller's domain",
-                                Time(self.t)
-                            ),
-                        );
-                        break;
-                    }
-                };
+            let curvature = curvature_here.get_or_insert_with(|| {
                 loop_.controller_jacobian(&self.x, &mut jac);
-                here = Some((u_hat, Curvature::of(&jac)));
-            }
-            let (u_hat, curvature) = here.as_ref().expect("set above");
+                Curvature::of(&jac)
+            });
             let left = self.t_end - self.t;
             let step = tau.min(left);
             // The last step ends exactly at the horizon, whatever the rounding of t + left.
@@ -1431,16 +1427,22 @@ impl<'a, 'b> Run<'a, 'b> {
             };
             loop_.trial_failure.borrow_mut().take();
             let held = match loop_.safety {
-                None => Some(curvature.free_step(u_hat, step)),
+                None => Some(curvature.free_step(&u_hat, step)),
                 Some(f) => {
                     let keep = field.invariance_rows(&self.x, f.gain.min(KEEP_SHARE / step));
-                    loop_
-                        .counted(f.step_keeping(&self.x, u_hat, curvature, step, &keep, speed_hint))
+                    loop_.counted(
+                        f.step_keeping(&self.x, &u_hat, curvature, step, &keep, speed_hint),
+                    )
                 }
             };
-            let x_new: Option<Vec<f64>> = held
-                .as_ref()
-                .map(|u| self.x.iter().zip(u).map(|(x, u)| x + step * u).collect());
+            let Some(u) = held.filter(|_| t_new > self.t) else {
+                if self.retry(&mut retries, t_new) {
+                    break;
+                }
+                tau = 0.25 * step;
+                continue;
+            };
+            let x_new: Vec<f64> = self.x.iter().zip(&u).map(|(x, u)| x + step * u).collect();
             // The error test first: it is the cheapest. Both velocities come from QPs
             // solved to about 1e-8 of their scale σ = ‖û‖_∞, and a difference below ten
             // times that is the solver's, not the method's: a robot held 10⁻⁹ from a face
@@ -1450,50 +1452,40 @@ impl<'a, 'b> Run<'a, 'b> {
                 Some(_) => QP_RESOLUTION * u_hat.iter().fold(0.0f64, |m, v| m.max(v.abs())),
                 None => 0.0,
             };
-            let error = match (&held, &x_new) {
-                (Some(u), Some(x_new)) => {
-                    let sum: f64 = (0..nd)
-                        .map(|k| {
-                            let e = 0.5 * step * ((u[k] - applied[k]).abs() - floor).max(0.0);
-                            let scale = atol + rtol * self.x[k].abs().max(x_new[k].abs());
-                            (e / scale).powi(2)
-                        })
-                        .sum();
-                    (sum / nd as f64).sqrt()
-                }
-                _ => f64::NAN,
-            };
-            if error > 1.0 && t_new > self.t {
+            let sum: f64 = (0..nd)
+                .map(|k| {
+                    let e = 0.5 * step * ((u[k] - applied[k]).abs() - floor).max(0.0);
+                    let scale = atol + rtol * self.x[k].abs().max(x_new[k].abs());
+                    (e / scale).powi(2)
+                })
+                .sum();
+            let error = (sum / nd as f64).sqrt();
+            if error > 1.0 {
                 self.rejected += 1;
                 tau = step * (0.9 / error.sqrt()).clamp(0.1, 0.9);
                 continue;
             }
-            let inside: Vec<(f64, Vec<f64>)> = match (&held, &x_new) {
-                (Some(u), Some(_)) => self.samples[self.next_sample..]
-                    .iter()
-                    .take_while(|&&ts| ts < t_new)
-                    .map(|&ts| {
-                        let dt = ts - self.t;
-                        (ts, self.x.iter().zip(u).map(|(x, u)| x + dt * u).collect())
-                    })
-                    .collect(),
-                _ => Vec::new(),
+            let inside: Vec<(f64, Vec<f64>)> = self.samples[self.next_sample..]
+                .iter()
+                .take_while(|&&ts| ts < t_new)
+                .map(|&ts| {
+                    let dt = ts - self.t;
+                    (ts, self.x.iter().zip(&u).map(|(x, u)| x + dt * u).collect())
+                })
+                .collect();
+            let mut path: Vec<Vec<f64>> = inside.iter().map(|(_, x)| x.clone()).collect();
+            path.push(x_new.clone());
+            // The new state's velocities, where the step may end there.
+            let reached = match self.refuse(&path) {
+                None => loop_.controller_velocity(&x_new).and_then(|u_hat| {
+                    loop_
+                        .at_state(&x_new, || loop_.filtered(&x_new, u_hat.clone()))
+                        .map(|applied| (u_hat, applied))
+                }),
+                Some(_) => None,
             };
-            let accepted = x_new
-                .filter(|_| t_new > self.t && error.is_finite())
-                .and_then(|x_new| {
-                    let mut path: Vec<Vec<f64>> = inside.iter().map(|(_, x)| x.clone()).collect();
-                    path.push(x_new.clone());
-                    match self.refuse(&path) {
-                        None => loop_.applied_at_state(&x_new).map(|a| (x_new, a)),
-                        Some(_) => None,
-                    }
-                });
-            let Some((x_new, applied_new)) = accepted else {
-                retries += 1;
-                self.rejected += 1;
-                if retries > MAX_RETRIES {
-                    self.give_up(t_new);
+            let Some((u_hat_new, applied_new)) = reached else {
+                if self.retry(&mut retries, t_new) {
                     break;
                 }
                 tau = 0.25 * step;
@@ -1501,20 +1493,31 @@ impl<'a, 'b> Run<'a, 'b> {
             };
             retries = 0;
             self.steps += 1;
-            let u = held.expect("a held velocity moved the robots");
             speed_hint = 2.0
                 * u.chunks(self.meter.dim)
                     .fold(0.0f64, |t, ui| t.max(norm(ui)));
             let arrival = field
                 .arrived(&x_new)
                 .then(|| self.locate_arrival_on_segment(&u, t_new, &x_new));
-            applied = applied_new;
-            here = None;
+            (u_hat, applied) = (u_hat_new, applied_new);
+            curvature_here = None;
             tau = step * (0.9 / error.max(1e-10).sqrt()).clamp(0.2, 5.0);
             if self.record(t_new, x_new, inside, arrival, &applied, false, progress) {
                 break;
             }
         }
+    }
+
+    /// A rejected step that must be retried shorter: counted, and `true` (with the reason
+    /// recorded) once `MAX_RETRIES` of them in a row have failed.
+    fn retry(&mut self, retries: &mut usize, t_new: f64) -> bool {
+        *retries += 1;
+        self.rejected += 1;
+        if *retries > MAX_RETRIES {
+            self.give_up(t_new);
+            return true;
+        }
+        false
     }
 
     /// [`Self::locate_arrival`] on a segment that holds velocity `u` from the last

@@ -860,8 +860,8 @@ struct Held {
 /// ```
 #[derive(Debug, Clone)]
 pub struct Curvature {
-    /// The eigenvalues of `H₊` in descending order, clipped at zero, and their
-    /// eigenvectors as columns.
+    /// The largest positive eigenvalues of `H`, at most [`MAX_STIFF`], in descending order,
+    /// and their eigenvectors as columns.
     values: Vec<f64>,
     vectors: DMatrix<f64>,
 }
@@ -887,10 +887,11 @@ impl Curvature {
         }
         let h = (jacobian + jacobian.transpose()) * -0.5;
         let spectrum = crate::model::spectrum::Spectrum::of(&h);
-        // Descending, and only the positive part.
+        // Descending, and only the positive part; no step takes more than MAX_STIFF.
         let order: Vec<usize> = (0..nd)
             .rev()
             .filter(|&i| spectrum.values[i] > 0.0)
+            .take(MAX_STIFF)
             .collect();
         Curvature {
             values: order.iter().map(|&i| spectrum.values[i]).collect(),
@@ -913,11 +914,7 @@ impl Curvature {
 
     /// How many directions are stiff over a step of `tau` (at most [`MAX_STIFF`]).
     pub fn stiff(&self, tau: f64) -> usize {
-        self.values
-            .iter()
-            .take(MAX_STIFF)
-            .take_while(|&&l| tau * l > STIFF)
-            .count()
+        self.values.iter().take_while(|&&l| tau * l > STIFF).count()
     }
 
     /// The unconstrained step's velocity `(I + τH_stiff)⁻¹ û`.
