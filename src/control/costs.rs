@@ -133,6 +133,10 @@ pub fn moment_scale_for(matrix: NetworkMatrix, n: usize, s: usize) -> f64 {
     }
 }
 
+/// The relative size below which a target moment counts as zero in
+/// [`MomentCost::relative`].
+const ROUNDING_LEVEL: f64 = 1e-12;
+
 /// The paper's moment cost `f_s = Σ_{k≤s} w_k (m̃_k − m̃*_k)²`, with `w_k = 1/(4k)` and
 /// `σ = 1` by default (its eq. (3) and (6)); other weights give the weighted-moments
 /// variant.
@@ -167,12 +171,27 @@ impl MomentCost {
     /// Relative moment errors, `w_k = 1/(4k m*_k²)` (`w_1 = 0`, as `m_1 ≡ 0`): the high
     /// moments, dominated by `λ_max^k`, no longer drown the low ones, which carry the small
     /// eigenvalues. The paper's suggested remedy for its neglect of small eigenvalues.
+    ///
+    /// A target moment at the level of rounding counts as zero, and gets no weight: the
+    /// odd moments of a bipartite network are zero, but computed from eigenvalues they come
+    /// out as ±10⁻¹⁹, whose weight `1/m*²` of 10³⁷ made the cost rounding noise (found by
+    /// the property tests: the powers and eigenvalue routes disagreed by 0.2%). The level
+    /// is `10⁻¹²·ρ̂^k`, with `ρ̂ = max_j (m*_{2j})^{1/(2j)}` the spectral radius's estimate
+    /// from the even target moments.
     pub fn relative(target: Vec<f64>) -> MomentCost {
+        let radius = target
+            .iter()
+            .enumerate()
+            .skip(1)
+            .step_by(2)
+            .map(|(i, &m)| m.max(0.0).powf(1.0 / (i + 1) as f64))
+            .fold(0.0f64, f64::max);
         let weights = target
             .iter()
             .enumerate()
             .map(|(i, m)| {
-                if i == 0 || *m == 0.0 {
+                let k = (i + 1) as i32;
+                if i == 0 || m.abs() <= ROUNDING_LEVEL * radius.powi(k) {
                     0.0
                 } else {
                     1.0 / (4.0 * (i + 1) as f64 * m * m)
