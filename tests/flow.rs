@@ -188,12 +188,14 @@ fn the_trajectory_is_bounded_by_the_sample_count() {
 }
 
 #[test]
-fn auto_hands_a_sliding_l1_flow_to_dopri5_at_a_short_horizon() {
+fn a_sliding_l1_flow_slides_along_its_tie_at_a_short_horizon() {
     // The fuzz test's box8-laplacian with a duplicated line (ten eigenvalues): the seed-2
     // pipeline's gradient flow (ℓ1, safety filter on) slides along a tie of two robots'
-    // coordinates, where BDF's Newton fails every other step. At horizon 5 the stall test
-    // once compared the pace with 10⁻⁴ of the horizon, missed the stall, and BDF crawled
-    // through the million-step limit.
+    // coordinates. Following the sign that flips across the tie, BDF's Newton failed
+    // every other step: at horizon 5 the stall test once missed the stall and BDF crawled
+    // through the million-step limit, and later `auto` handed over to Dopri5 at t = 0.73
+    // and took 4 376 steps. With the tied coordinate moving as the two robots' mean
+    // (Filippov's sliding solution), BDF takes 215 steps to the same final spectrum.
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("t.json");
     std::fs::write(&file, TEXT).unwrap();
@@ -211,15 +213,10 @@ fn auto_hands_a_sliding_l1_flow_to_dopri5_at_a_short_horizon() {
     let v = json_ok(&out);
     let flow = &v["flow"];
     assert_eq!(flow["ended_by"], "horizon", "{flow:#}");
-    assert!(
-        flow["switched_to_explicit_at"].as_f64().is_some(),
-        "{flow:#}"
-    );
-    assert!(
-        flow["steps"].as_u64().unwrap() < 100_000,
-        "{}",
-        flow["steps"]
-    );
+    assert!(flow["switched_to_explicit_at"].is_null(), "{flow:#}");
+    assert!(flow["steps"].as_u64().unwrap() < 1_000, "{}", flow["steps"]);
+    let error = flow["max_eigenvalue_error"].as_f64().unwrap();
+    assert!((error - 0.2329).abs() < 1e-3, "{error}");
     const TEXT: &str = r#"{
   "name": "Laplacian spectrum of 8 robots, l1, spacing 0.4 in a 1.6 box",
   "dim": 2,
@@ -251,6 +248,31 @@ fn auto_hands_a_sliding_l1_flow_to_dopri5_at_a_short_horizon() {
   }
 }
 "#;
+}
+
+/// A 24-robot ℓ1 target in 3-D (a sweep of random targets found it): from the default
+/// start the unfiltered flow brings two robots to a tie in one coordinate (`y`, 1.5·10⁻⁷
+/// apart) and slides along it. Following the flipping sign, BDF stalled, Dopri5 took over
+/// at t = 0.052 and its steps shrank to 4·10⁻⁸, and the pace test stopped the flow there;
+/// sliding with the tied coordinate's mean, the flow converges.
+#[test]
+fn robots_tied_in_one_l1_coordinate_slide_along_the_tie() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("t.json");
+    std::fs::write(&file, TEXT).unwrap();
+    let v = json_ok(&run(&["flow", &file.to_string_lossy(), "--json"]));
+    assert!(
+        matches!(v["ended_by"].as_str(), Some("converged" | "horizon")),
+        "{}",
+        v["stop_reason"]
+    );
+    assert!(
+        v["switched_to_explicit_at"].is_null(),
+        "{}",
+        v["stop_reason"]
+    );
+    assert!(v["steps"].as_u64().unwrap() < 20_000, "{}", v["steps"]);
+    const TEXT: &str = r#"{"name": "sweep 25", "dim": 3, "c": 1.041, "metric": "l1", "formation": [[0.46051593407825747, 0.7580310642562331, 0.36282072969886997], [0.04380404836179704, 0.4277061949248385, 0.9754924582363291], [0.3304748047171378, 0.5225688946245576, 0.9752259429838857], [0.5253239699077394, 1.1459282467147942, 1.1859001412505916], [0.40112163676811297, 0.9506691434223083, 0.32695976802970583], [0.18022705685379387, 0.5656257516488418, 0.778234014152876], [1.2085344000443186, 0.1884659270069208, 0.9201829621837321], [0.614173582723982, 0.17013335457873888, 1.256415298213], [0.8987482839320571, 0.1664511099111558, 1.1699949098824936], [0.13317021417120806, 0.11969106750395435, 0.4282756350972501], [1.211593572116344, 0.04265883972387723, 1.1860793501126594], [0.7900393629293218, 0.0866128688683673, 0.7344691633909448], [0.5926354940982882, 0.728517917597784, 0.9522707486774811], [0.8765952409776385, 1.2881525533762046, 0.2023747285623878], [1.0499928378647838, 0.5310227157107104, 1.0118248190078667], [1.1519413217156267, 1.2813976120788504, 0.3436552495560571], [0.585075684572279, 1.2178198755788205, 1.2216422533971831], [0.4816537546669852, 1.214500353354454, 0.5243033338565113], [0.4840980458768392, 0.9773508642476727, 0.608680258679232], [0.5789531054038796, 0.498762963957218, 0.5590674777071588], [0.18060718296417422, 0.07884374784316628, 0.973958447535051], [0.7291836781312067, 0.867903875534157, 1.0364038411744463], [0.2972359130420766, 0.3019723983886455, 0.3589839808832956], [0.39259019082013247, 0.982610187670504, 0.4833430110131092]], "spacing": 0.08006466301394134, "workspace": {"min": [-0.15619595163820296, -0.15734116027612277, 0.0023747285623877956], "max": [1.411593572116344, 1.4881525533762046, 1.4564152982129999]}}"#;
 }
 
 /// Robots that meet move on together. 50 robots from the default random start, against

@@ -275,6 +275,50 @@ fn a_filtered_flow_by_projected_euler_ends_where_bdf_ends() {
 }
 
 #[test]
+fn a_filtered_flow_whose_bdf_stalls_hands_over_to_projected_euler() {
+    // Ten robots on a line, two of them 1.6e-3 apart, the filter at 0.9 of the spacing:
+    // the filter's kinks stall BDF (at t ≈ 180), and the barrier's stiffness is still
+    // there. Dopri5, which `auto` used to hand over to, crawled at the stiffness's step
+    // size for more than five minutes (a sweep of random targets found it); projected
+    // Euler converges in about 3 000 steps. The step budget below is 30 times that.
+    use spectral_design::design::realizability::TargetSpectrum;
+    use spectral_design::pipeline::random_safe_start;
+    use spectral_design::{Controller, FlowSettings, Integrator, SafetyFilter};
+    let t = Target::from_json(
+        r#"{"name": "ten on a line", "dim": 1, "c": 2.791, "metric": "l2", "spacing": 0.0012680100759284608,
+            "formation": [[0.20312352142992948], [0.11168007718564688], [0.029527029694899072],
+                          [0.4500382797214869], [0.1100950645907363], [0.15763554639308153],
+                          [0.7693601298386036], [0.43296642521200807], [0.16425120197328863],
+                          [0.5989327722094856]]}"#,
+    )
+    .unwrap();
+    let radius = 0.9 * 0.0012680100759284608;
+    let settings = FlowSettings::default()
+        .with_moments(t.flow_moments())
+        .unwrap()
+        .with_max_steps(100_000)
+        .unwrap();
+    let controller = Controller::new(&t, &TargetSpectrum::resolve(&t), settings)
+        .unwrap()
+        .with_safety(SafetyFilter::new(radius, 1).unwrap())
+        .unwrap();
+    let start = random_safe_start(t.n, 1, 1, Some(radius), None).unwrap();
+    let r = controller.flow(&start).unwrap().report;
+    assert!(r.motion.converged, "{}", r.motion.stop_reason);
+    assert!(
+        r.motion.switched_to_explicit_at.is_some(),
+        "BDF did not stall"
+    );
+    assert_eq!(r.motion.switched_to, Some(Integrator::ProjectedEuler));
+    let safety = r.motion.safety.as_ref().unwrap();
+    assert!(
+        safety.min_euclidean_distance >= radius,
+        "{}",
+        safety.min_euclidean_distance
+    );
+}
+
+#[test]
 fn a_flow_whose_links_all_vanish_is_stationary_not_converged() {
     // A radius of 30 keeps the hexagon's robots so far apart that every weight is below
     // 10⁻¹³: the cost's gradient vanishes with them, far from the target (eigenvalue error

@@ -144,9 +144,10 @@ impl FilterArgs {
 #[derive(Args, Clone)]
 struct MotionArgs {
     /// Integration method of the motions: auto (BDF, handing over to Dormand–Prince where
-    /// the velocity field is not smooth), BDF, ESDIRK34 or TR-BDF2 (implicit), the
-    /// explicit Dormand–Prince 5(4), or projected Euler (one safety QP per step, the
-    /// velocity held over the step).
+    /// the velocity field is not smooth, or to projected Euler in a filtered flow;
+    /// projected Euler throughout for filtered flows of 30 robots or more), BDF, ESDIRK34
+    /// or TR-BDF2 (implicit), the explicit Dormand–Prince 5(4), or projected Euler (one
+    /// safety QP per step, the velocity held over the step).
     #[arg(long, value_enum, default_value_t = IntegratorArg::Auto)]
     integrator: IntegratorArg,
     /// Trajectory samples kept per motion (log-spaced early, uniform later), besides the

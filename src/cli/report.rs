@@ -2,6 +2,7 @@
 
 use std::fmt::Write;
 
+use spectral_design::Integrator;
 use spectral_design::design::CheckReport;
 use spectral_design::pipeline::format_quantity;
 
@@ -198,9 +199,16 @@ pub fn flow_table(
     }
     let method = match r.motion.switched_to_explicit_at {
         Some(t) => format!(
-            "{}: BDF, then Dopri5 from t = {} (BDF stalled, its Newton iterations failing \
+            "{}: BDF, then {} from t = {} (BDF stalled, its Newton iterations failing \
              step after step)",
             r.motion.integrator.name(),
+            r.motion
+                .switched_to
+                .map_or("Dopri5", |m| if m == Integrator::ProjectedEuler {
+                    "projected Euler"
+                } else {
+                    "Dopri5"
+                }),
             spectral_design::control::motion::Time(t)
         ),
         None => r.motion.integrator.name().to_string(),

@@ -529,47 +529,81 @@ const VANISHED: f64 = 1e-6;
 /// instead takes steps of the size of the gap: a 50-robot flow made 64 000 BDF steps in
 /// one unit of time after two robots met at t = 12.6, and did not reach its horizon.
 ///
+/// Under ℓ1 the kink is not only where robots meet: `∂‖x_i − x_j‖₁/∂x_ir = sgn(x_ir − x_jr)`
+/// jumps wherever the two share coordinate `r`, and the jump is the pair's own term in
+/// that coordinate alone, opposite for the two robots. Filippov's solution slides along
+/// the tie with the mean of the two robots' `r`-velocities, the others untouched. A
+/// 24-robot ℓ1 flow in 3-D slid along one such tie (two robots 1.5·10⁻⁷ apart in `y`) with
+/// every integrator at steps of 10⁻⁶–10⁻⁸, until the pace test stopped it at t = 0.05.
+///
 /// So robots closer than a gap that the integration cannot resolve
-/// ([`Controller::merge_gap`]) and approaching each other are one cluster, and each
-/// cluster's robots get the mean of their velocities. They stay at the gap they met at,
-/// and part again as soon as their velocities would pull them apart.
+/// ([`Controller::merge_gap`]), in distance under ℓ2 and in one coordinate under ℓ1, and
+/// approaching each other there, are one group, and the group's rows of the velocity get
+/// their mean. They stay at the gap they met at, and part again as soon as their
+/// velocities would pull them apart.
 struct Merged {
-    dim: usize,
-    /// The clusters of more than one robot.
-    clusters: Vec<Vec<usize>>,
+    /// Groups of more than one stacked coordinate (row `i·d + r` for robot `i`,
+    /// coordinate `r`), each of which moves with its mean: a cluster's robots in every
+    /// coordinate under ℓ2, robots tied in one coordinate under ℓ1. Rows ascending.
+    groups: Vec<Vec<usize>>,
 }
 
+/// Two robots that have met: in distance (`None`, ℓ2), or in coordinate `r` (`Some(r)`,
+/// ℓ1).
+type Tie = (usize, usize, Option<usize>);
+
 impl Merged {
-    /// The pairs of robots at most `gap` apart at `x` (none for diffsol's sparsity probe,
-    /// whose states are NaN).
-    fn met_pairs(model: &NetworkModel, x: &[f64], gap: f64) -> Vec<(usize, usize)> {
+    /// The pairs of robots at most `gap` apart at `x`, in distance under ℓ2 and in each
+    /// coordinate under ℓ1 (none for diffsol's sparsity probe, whose states are NaN).
+    fn met_pairs(model: &NetworkModel, x: &[f64], gap: f64) -> Vec<Tie> {
         let d = model.dim;
         let mut pairs = Vec::new();
         if !x.iter().all(|v| v.is_finite()) {
             return pairs;
         }
-        // Euclidean ≤ ℓ1, so twice the gap in Euclidean distance finds every pair.
-        crate::model::neighbours::for_each_pair_within(x, d, 2.0 * gap, |i, j| {
-            if model
-                .metric
-                .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d])
-                <= gap
-            {
-                pairs.push((i, j));
+        match model.metric {
+            crate::model::network::Metric::L2 => {
+                crate::model::neighbours::for_each_pair_within(x, d, 2.0 * gap, |i, j| {
+                    if model
+                        .metric
+                        .distance(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d])
+                        <= gap
+                    {
+                        pairs.push((i, j, None));
+                    }
+                });
             }
-        });
+            crate::model::network::Metric::L1 => {
+                // Per coordinate, the robots sorted by it: a tie is a run of values
+                // within `gap` of each other. Pairs listed with i < j.
+                let n = x.len() / d;
+                let mut order: Vec<usize> = (0..n).collect();
+                for r in 0..d {
+                    order.sort_by(|&a, &b| x[a * d + r].total_cmp(&x[b * d + r]));
+                    for (k, &a) in order.iter().enumerate() {
+                        for &b in &order[k + 1..] {
+                            if x[b * d + r] - x[a * d + r] > gap {
+                                break;
+                            }
+                            pairs.push((a.min(b), a.max(b), Some(r)));
+                        }
+                    }
+                }
+                pairs.sort_unstable();
+            }
+        }
         pairs
     }
 
-    /// The clusters that the met `pairs` form under the velocities `u`, or `None` when no
+    /// The groups that the met `pairs` form under the velocities `u`, or `None` when no
     /// pair is approaching.
-    fn find(dim: usize, x: &[f64], u: &[f64], pairs: &[(usize, usize)]) -> Option<Self> {
+    fn find(dim: usize, x: &[f64], u: &[f64], pairs: &[Tie]) -> Option<Self> {
         let d = dim;
-        let n = x.len() / d;
         if !u.iter().all(|v| v.is_finite()) {
             return None;
         }
-        let mut parent: Vec<usize> = (0..n).collect();
+        // Union–find over the stacked coordinates.
+        let mut parent: Vec<usize> = (0..x.len()).collect();
         fn root(parent: &mut [usize], mut i: usize) -> usize {
             while parent[i] != i {
                 parent[i] = parent[parent[i]];
@@ -578,15 +612,22 @@ impl Merged {
             i
         }
         let mut any = false;
-        for &(i, j) in pairs {
+        for &(i, j, coordinate) in pairs {
+            let coordinates = match coordinate {
+                Some(r) => r..r + 1,
+                None => 0..d,
+            };
             // Approaching (or at rest relative to each other): the pair's pull wins over
             // the rest of the field, which differs by O(gap) between them.
-            let closing: f64 = (0..d)
+            let closing: f64 = coordinates
+                .clone()
                 .map(|r| (x[i * d + r] - x[j * d + r]) * (u[i * d + r] - u[j * d + r]))
                 .sum();
             if closing <= 0.0 {
-                let (a, b) = (root(&mut parent, i), root(&mut parent, j));
-                parent[a.max(b)] = a.min(b);
+                for r in coordinates {
+                    let (a, b) = (root(&mut parent, i * d + r), root(&mut parent, j * d + r));
+                    parent[a.max(b)] = a.min(b);
+                }
                 any = true;
             }
         }
@@ -594,33 +635,25 @@ impl Merged {
             return None;
         }
         let mut by_root: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
-        for i in 0..n {
-            let r = root(&mut parent, i);
-            by_root.entry(r).or_default().push(i);
+        for row in 0..x.len() {
+            let r = root(&mut parent, row);
+            by_root.entry(r).or_default().push(row);
         }
         Some(Merged {
-            dim: d,
-            clusters: by_root.into_values().filter(|c| c.len() > 1).collect(),
+            groups: by_root.into_values().filter(|g| g.len() > 1).collect(),
         })
     }
 
     /// Replaces, in a column-major matrix of `columns` columns whose rows are the stacked
-    /// coordinates (a velocity: one column), each cluster's rows by their mean.
+    /// coordinates (a velocity: one column), each group's rows by their mean.
     fn average_rows(&self, m: &mut [f64], columns: usize) {
         let rows = m.len() / columns;
-        let d = self.dim;
-        for cluster in &self.clusters {
-            let k = cluster.len() as f64;
+        for group in &self.groups {
+            let k = group.len() as f64;
             for col in 0..columns {
-                for r in 0..d {
-                    let mean = cluster
-                        .iter()
-                        .map(|&i| m[col * rows + i * d + r])
-                        .sum::<f64>()
-                        / k;
-                    for &i in cluster {
-                        m[col * rows + i * d + r] = mean;
-                    }
+                let mean = group.iter().map(|&row| m[col * rows + row]).sum::<f64>() / k;
+                for &row in group {
+                    m[col * rows + row] = mean;
                 }
             }
         }
@@ -1173,4 +1206,48 @@ pub fn random_start(n: usize, dim: usize, seed: u64) -> Formation {
     let coords =
         crate::model::network::uniform_in_box(&mut rng, n, &vec![0.0; dim], &vec![side; dim]);
     Formation::new(dim, coords).expect("n ≥ 2 and 1 ≤ dim ≤ 3 are the caller's to ensure")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::network::Metric;
+
+    /// Under ℓ1 two robots that share one coordinate and close in it move with the mean
+    /// of that coordinate's velocities, and only that coordinate; under ℓ2 the same two
+    /// robots, far apart, are no cluster.
+    #[test]
+    fn an_l1_tie_averages_only_its_coordinate() {
+        let gap = 1e-6;
+        // Robots 0 and 1 tied in x (2e-7 apart), 0.8 apart in y; robot 2 elsewhere.
+        let x = [0.0, 0.0, 2e-7, 0.8, 0.5, 0.3];
+        // Closing in x (robot 0 moves right, robot 1 left), parting in y.
+        let u = [1.0, -0.5, -0.2, 0.7, 0.4, 0.1];
+        let l1 = NetworkModel::new(2, 1.0, Metric::L1).unwrap();
+        let pairs = Merged::met_pairs(&l1, &x, gap);
+        assert_eq!(pairs, vec![(0, 1, Some(0))]);
+        let merged = Merged::find(2, &x, &u, &pairs).expect("closing in x");
+        let mut v = u;
+        merged.average_rows(&mut v, 1);
+        assert_eq!(v, [0.4, -0.5, 0.4, 0.7, 0.4, 0.1]);
+        // Parting in x: no group, the velocities stay.
+        let apart = [-1.0, -0.5, 0.2, 0.7, 0.4, 0.1];
+        assert!(Merged::find(2, &x, &apart, &pairs).is_none());
+        // Under ℓ2 the two are 0.8 apart: no tie.
+        let l2 = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+        assert!(Merged::met_pairs(&l2, &x, gap).is_empty());
+        // Coincident robots under ℓ2 merge in every coordinate.
+        let y = [0.0, 0.0, 2e-7, 1e-7, 0.5, 0.3];
+        let pairs = Merged::met_pairs(&l2, &y, gap);
+        assert_eq!(pairs, vec![(0, 1, None)]);
+        let mut w = u;
+        Merged::find(2, &y, &u, &pairs)
+            .expect("closing")
+            .average_rows(&mut w, 1);
+        let want = [0.4, 0.1, 0.4, 0.1, 0.4, 0.1];
+        assert!(
+            w.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-15),
+            "{w:?}"
+        );
+    }
 }

@@ -489,8 +489,11 @@ pub struct Motion {
     pub jacobians: u64,
     /// The integration method.
     pub integrator: Integrator,
-    /// With [`Integrator::Auto`]: when BDF stalled and Dopri5 took over.
+    /// With [`Integrator::Auto`]: when BDF stalled and another method took over.
     pub switched_to_explicit_at: Option<f64>,
+    /// The method that took over then: [`Integrator::Dopri5`], or
+    /// [`Integrator::ProjectedEuler`] for a filtered stiff motion.
+    pub switched_to: Option<Integrator>,
     /// What the safety filter did, when it was on.
     pub safety: Option<SafetyReport>,
     meter: PathMeter,
@@ -568,6 +571,7 @@ impl Recorder {
             jacobians: 0,
             integrator,
             switched_to_explicit_at: None,
+            switched_to: None,
             safety: None,
             meter: self.meter,
         }
@@ -618,6 +622,7 @@ impl Motion {
             jacobians: self.jacobians + next.jacobians,
             integrator: next.integrator,
             switched_to_explicit_at: next.switched_to_explicit_at,
+            switched_to: next.switched_to,
             safety: self.safety,
             meter: self.meter,
         }
@@ -928,9 +933,20 @@ pub fn integrate(
     if stalled {
         // BDF's Newton iterations keep failing: the field is not smooth where the robots
         // are (ℓ1 distances between robots that share a coordinate are the usual cause),
-        // and no implicit step can converge across such a jump. Dopri5 takes it from here.
-        run.switched = Some(run.t);
-        run.drive_with(&problem_from, Integrator::Dopri5, false, progress);
+        // and no implicit step can converge across such a jump. Dopri5 takes it from here,
+        // unless the motion is filtered and stiff: the filter's kinks stalled BDF, and the
+        // barrier's stiffness is still there, so an explicit method's steps stay at the
+        // stiffness's scale. Ten robots on a line at radius 1.1e-3 (a flow that projected
+        // Euler finishes in 1.3 s) crawled with Dopri5 for more than five minutes.
+        // Projected Euler holds one filtered velocity per step and takes the stiff
+        // directions implicitly.
+        let next = if safety.is_some() && field.stiff() {
+            Integrator::ProjectedEuler
+        } else {
+            Integrator::Dopri5
+        };
+        run.switched = Some((run.t, next));
+        run.drive_with(&problem_from, next, false, progress);
     }
     run.finish(safety)
 }
@@ -988,8 +1004,8 @@ struct Run<'a, 'b> {
     steps: usize,
     rejected: usize,
     ending: Option<(Ending, String)>,
-    /// When an automatic switch from BDF to Dopri5 happened.
-    switched: Option<f64>,
+    /// When an automatic switch from BDF happened, and to which method.
+    switched: Option<(f64, Integrator)>,
 }
 
 /// A BDF run counts as stalled when over its last `STALL_WINDOW` accepted steps the time
@@ -1601,7 +1617,8 @@ impl<'a, 'b> Run<'a, 'b> {
             evaluations: l.evaluations.get(),
             jacobians: l.jacobians.get(),
             integrator: self.settings.integrator,
-            switched_to_explicit_at: self.switched,
+            switched_to_explicit_at: self.switched.map(|(t, _)| t),
+            switched_to: self.switched.map(|(_, m)| m),
             safety: safety.map(|f| SafetyReport {
                 filter: f.clone(),
                 min_euclidean_distance: self.meter.min_euclidean,
@@ -1786,8 +1803,11 @@ pub struct MotionReport {
     pub ended_by: Ending,
     /// The integration method.
     pub integrator: Integrator,
-    /// With the automatic method: when BDF stalled and Dopri5 took over.
+    /// With the automatic method: when BDF stalled and another method took over.
     pub switched_to_explicit_at: Option<f64>,
+    /// The method that took over then (`dopri5`, or `projected-euler` for a filtered
+    /// stiff motion).
+    pub switched_to: Option<Integrator>,
     /// Accepted integration steps.
     pub steps: usize,
     /// Steps rejected because their end point was outside the domain or unsafe.
@@ -1820,6 +1840,7 @@ impl MotionReport {
             ended_by: motion.ending,
             integrator: motion.integrator,
             switched_to_explicit_at: motion.switched_to_explicit_at,
+            switched_to: motion.switched_to,
             steps: motion.steps,
             rejected_steps: motion.rejected_steps,
             rhs_evaluations: motion.evaluations,
