@@ -275,7 +275,27 @@ proptest! {
                 prop_assert!(total.abs() <= 1e-10 * scale, "{name}: Σ u = {total:e}");
             }
             let t = evaluate(&model, &moved, cost.as_ref());
-            prop_assert!((t.value - e.value).abs() <= 1e-10 * (1.0 + e.value.abs()), "{name}");
+            // The translation changes A by rounding only: each distance by at most
+            // 4ε(|x_i| + |x_j| + 2|shift|) per coordinate, each weight by c times that,
+            // so ‖ΔA‖₂ ≤ n·max|Δa_ij|, plus the eigensolver's backward error (nε‖A‖,
+            // ‖A‖ ≤ n). By Weyl every eigenvalue moves by at most that η, and F by at most
+            // η·Σ|∂F/∂λ_i| to first order. With s = n the high moments make that far more
+            // than 10⁻¹⁰·F: 9 robots, m_9 = 2·10⁵ against F = 12, moved F by 1.8·10⁻¹⁰ of
+            // itself (found at PROPTEST_CASES=5000).
+            let reach = x.iter().chain(&moved).fold(0.0f64, |m, v| m.max(v.abs()));
+            let nf = n as f64;
+            let eta = 4.0 * f64::EPSILON * nf * (model.c * d as f64 * 4.0 * reach + nf);
+            let lam = eigenvalues(&model.spectral_matrix(&x));
+            let mut dl = vec![0.0; n];
+            cost.value_and_derivative(&lam, &mut dl);
+            let sensitivity: f64 = dl.iter().map(|v| v.abs()).sum();
+            let tolerance = 1e-10 * (1.0 + e.value.abs()) + eta * sensitivity;
+            prop_assert!(
+                (t.value - e.value).abs() <= tolerance,
+                "{name}: translated value {} against {} (tolerance {tolerance:e})",
+                t.value,
+                e.value
+            );
             for (a, b) in t.gradient.iter().zip(g) {
                 prop_assert!((a - b).abs() <= 1e-9 * scale, "{name}: translated gradient");
             }
