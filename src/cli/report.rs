@@ -202,13 +202,10 @@ pub fn flow_table(
             "{}: BDF, then {} from t = {} (BDF stalled, its Newton iterations failing \
              step after step)",
             r.motion.integrator.name(),
-            r.motion
-                .switched_to
-                .map_or("Dopri5", |m| if m == Integrator::ProjectedEuler {
-                    "projected Euler"
-                } else {
-                    "Dopri5"
-                }),
+            match r.motion.switched_to {
+                Some(Integrator::ProjectedEuler) => "projected Euler",
+                _ => "Dopri5",
+            },
             spectral_design::control::motion::Time(t)
         ),
         None => r.motion.integrator.name().to_string(),

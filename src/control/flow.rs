@@ -575,7 +575,8 @@ impl Merged {
             }
             crate::model::network::Metric::L1 => {
                 // Per coordinate, the robots sorted by it: a tie is a run of values
-                // within `gap` of each other. Pairs listed with i < j.
+                // within `gap` of each other. Pairs listed with i < j, in no particular
+                // order (the groups they form do not depend on it).
                 let n = x.len() / d;
                 let mut order: Vec<usize> = (0..n).collect();
                 for r in 0..d {
@@ -589,7 +590,6 @@ impl Merged {
                         }
                     }
                 }
-                pairs.sort_unstable();
             }
         }
         pairs

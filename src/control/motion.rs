@@ -903,10 +903,11 @@ pub fn integrate(
                 p
             })
     };
+    // A filtered motion of a stiff field is projected Euler's: from the start at scale,
+    // and after a stall of BDF at any size.
+    let filtered_stiff = safety.is_some() && field.stiff();
     let method = match settings.integrator {
-        Integrator::Auto
-            if safety.is_some() && field.stiff() && nd / model.dim >= PROJECTED_FROM =>
-        {
+        Integrator::Auto if filtered_stiff && nd / model.dim >= PROJECTED_FROM => {
             Integrator::ProjectedEuler
         }
         Integrator::Auto => Integrator::Bdf,
@@ -940,7 +941,7 @@ pub fn integrate(
         // Euler finishes in 1.3 s) crawled with Dopri5 for more than five minutes.
         // Projected Euler holds one filtered velocity per step and takes the stiff
         // directions implicitly.
-        let next = if safety.is_some() && field.stiff() {
+        let next = if filtered_stiff {
             Integrator::ProjectedEuler
         } else {
             Integrator::Dopri5
