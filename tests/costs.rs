@@ -589,3 +589,37 @@ fn the_gauss_newton_matrix_is_the_hessian_where_the_eigenvalue_cost_vanishes() {
         }
     }
 }
+
+/// `evaluate` keeps its matrices per thread between calls: a run of evaluations at
+/// changing sizes and positions (through faer at 40 robots, LAPACK at 650, each once
+/// with the moment cost's powers in between) gives, bit for bit, what a fresh
+/// computation of each gives.
+#[test]
+fn evaluations_that_reuse_their_buffers_carry_nothing_over() {
+    use spectral_design::control::costs::by_eigendecomposition;
+    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+    let crowd = |n: usize, seed: u64| -> Vec<f64> {
+        let side = (n as f64 / 10.0).sqrt();
+        spectral_design::control::flow::random_start(n, 2, seed)
+            .coords()
+            .iter()
+            .map(|v| v * side)
+            .collect()
+    };
+    for (n, seed) in [(650, 1), (40, 2), (650, 3), (40, 4), (650, 1)] {
+        let x = crowd(n, seed);
+        let target = eigenvalues(&model.adjacency(&crowd(n, seed + 10)));
+        let powers = MomentCost::paper(moments(&target, 4));
+        let _ = evaluate(&model, &crowd(n, seed + 20), &powers);
+        let cost = EigenvalueCost::new(target);
+        let got = evaluate(&model, &x, &cost);
+        let a = model.spectral_matrix(&x);
+        let (value, g) = by_eigendecomposition(&a, &cost);
+        assert_eq!(got.value, value, "{n} robots, seed {seed}");
+        assert_eq!(
+            got.gradient,
+            model.pull_back(&x, &a, &g),
+            "{n} robots, seed {seed}"
+        );
+    }
+}

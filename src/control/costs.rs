@@ -559,14 +559,65 @@ pub const POWERS_UP_TO: usize = 8;
 /// assert!(e.gradient[0] < 0.0 && e.gradient[1] > 0.0);
 /// ```
 pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Evaluation {
-    let a = model.spectral_matrix(x);
-    let (value, g) = match cost.moment_order() {
-        Some(s) if s <= POWERS_UP_TO => by_powers(&a, s, cost),
-        _ => by_eigendecomposition(&a, cost),
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::new());
+    }
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => evaluate_with(model, x, cost, &mut scratch),
+        // A cost that evaluates another one inside: that one gets buffers of its own.
+        Err(_) => evaluate_with(model, x, cost, &mut Scratch::new()),
+    })
+}
+
+/// The `n × n` matrices of one evaluation, kept per thread between calls ([`evaluate`]):
+/// at n = 1000 each is 8 MB, and fresh ones cost their page faults on every call
+/// (20 ms of a 150 ms gradient, docs/performance.md). They stay allocated, at the size
+/// of the thread's last evaluation, until the thread ends.
+struct Scratch {
+    /// The spectral matrix `M`.
+    m: DMatrix<f64>,
+    spectrum: Spectrum,
+    /// `V`'s columns scaled by `√|h|` ([`weighted_outer_into`]).
+    columns: DMatrix<f64>,
+    /// `∂F/∂M`.
+    g: DMatrix<f64>,
+}
+
+impl Scratch {
+    fn new() -> Self {
+        Scratch {
+            m: DMatrix::zeros(0, 0),
+            spectrum: Spectrum::empty(),
+            columns: DMatrix::zeros(0, 0),
+            g: DMatrix::zeros(0, 0),
+        }
+    }
+}
+
+fn evaluate_with(
+    model: &NetworkModel,
+    x: &[f64],
+    cost: &dyn SpectralCost,
+    scratch: &mut Scratch,
+) -> Evaluation {
+    let Scratch {
+        m,
+        spectrum,
+        columns,
+        g,
+    } = scratch;
+    model.spectral_matrix_into(x, m);
+    let value = match cost.moment_order() {
+        Some(s) if s <= POWERS_UP_TO => {
+            let (value, powers_g) = by_powers(m, s, cost);
+            *g = powers_g;
+            value
+        }
+        _ => by_eigendecomposition_into(m, cost, spectrum, columns, g),
     };
     Evaluation {
         value,
-        gradient: model.pull_back(x, &a, &g),
+        gradient: model.pull_back(x, m, g),
     }
 }
 
@@ -857,10 +908,30 @@ pub fn moment_gradients(model: &NetworkModel, x: &[f64], s: usize) -> (Vec<f64>,
 /// `(F, ∂F/∂M)` through one symmetric eigendecomposition of the spectral matrix `M`.
 #[doc(hidden)] // Public for the route-agreement property test only.
 pub fn by_eigendecomposition(a: &DMatrix<f64>, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
-    let spectrum = Spectrum::of(a);
+    let mut g = DMatrix::zeros(0, 0);
+    let value = by_eigendecomposition_into(
+        a,
+        cost,
+        &mut Spectrum::empty(),
+        &mut DMatrix::zeros(0, 0),
+        &mut g,
+    );
+    (value, g)
+}
+
+/// [`by_eigendecomposition`] with its buffers passed in: `∂F/∂M` into `g`.
+fn by_eigendecomposition_into(
+    a: &DMatrix<f64>,
+    cost: &dyn SpectralCost,
+    spectrum: &mut Spectrum,
+    columns: &mut DMatrix<f64>,
+    g: &mut DMatrix<f64>,
+) -> f64 {
+    spectrum.recompute(a);
     let mut h = vec![0.0; a.nrows()];
     let value = cost.value_and_derivative(spectrum.values.as_slice(), &mut h);
-    (value, weighted_outer(&spectrum.vectors, &h))
+    weighted_outer_into(&spectrum.vectors, &h, columns, g);
+    value
 }
 
 /// `(F, ∂F/∂M)` for a moment cost through the powers `M^0..M^{s−1}` of the spectral
@@ -893,4 +964,4 @@ pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, D
     (value, g)
 }
 
-use crate::model::spectrum::weighted_outer;
+use crate::model::spectrum::{weighted_outer, weighted_outer_into};

@@ -302,17 +302,41 @@ impl NetworkModel {
     /// assert!((a[(0, 1)] - (-1.0f64).exp()).abs() < 1e-15);
     /// ```
     pub fn adjacency(&self, x: &[f64]) -> DMatrix<f64> {
+        let n = x.len() / self.dim;
+        let mut a = DMatrix::zeros(n, n);
+        self.adjacency_into(x, &mut a);
+        a
+    }
+
+    /// [`NetworkModel::adjacency`] into an `n × n` matrix, every entry overwritten.
+    fn adjacency_into(&self, x: &[f64], a: &mut DMatrix<f64>) {
+        use rayon::prelude::*;
         let d = self.dim;
         let n = x.len() / d;
-        let mut a = DMatrix::zeros(n, n);
+        if n >= crate::model::spectrum::PARALLEL_FROM {
+            // The columns in parallel, each its entries below the diagonal (contiguous in
+            // memory), then the upper triangle mirrored: the same weights as below.
+            a.as_mut_slice()
+                .par_chunks_mut(n)
+                .enumerate()
+                .for_each(|(j, column)| {
+                    column[j] = 0.0;
+                    let xj = &x[j * d..(j + 1) * d];
+                    for (i, entry) in column.iter_mut().enumerate().skip(j + 1) {
+                        *entry = self.weight(xj, &x[i * d..(i + 1) * d]);
+                    }
+                });
+            crate::model::spectrum::mirror_lower(a);
+            return;
+        }
         for i in 0..n {
+            a[(i, i)] = 0.0;
             for j in (i + 1)..n {
                 let w = self.weight(&x[i * d..(i + 1) * d], &x[j * d..(j + 1) * d]);
                 a[(i, j)] = w;
                 a[(j, i)] = w;
             }
         }
-        a
     }
 
     /// The matrix whose spectrum is controlled ([`NetworkModel::matrix`]): the adjacency
@@ -321,16 +345,27 @@ impl NetworkModel {
     /// Every routine below that takes a matrix `m` expects this one: it reads the weights
     /// off it (`a_ij = m_ij`, or `−m_ij` for the Laplacian).
     pub fn spectral_matrix(&self, x: &[f64]) -> DMatrix<f64> {
-        let mut m = self.adjacency(x);
+        let mut m = DMatrix::zeros(0, 0);
+        self.spectral_matrix_into(x, &mut m);
+        m
+    }
+
+    /// [`NetworkModel::spectral_matrix`] into `m`, whose buffer is reused when it has the
+    /// size already: at n = 1000 a fresh 8 MB matrix costs a few milliseconds of page
+    /// faults on every call.
+    pub(crate) fn spectral_matrix_into(&self, x: &[f64], m: &mut DMatrix<f64>) {
+        let n = x.len() / self.dim;
+        if m.shape() != (n, n) {
+            *m = DMatrix::zeros(n, n);
+        }
+        self.adjacency_into(x, m);
         if self.matrix == NetworkMatrix::Laplacian {
-            let n = m.nrows();
             for i in 0..n {
                 let degree: f64 = m.row(i).sum();
                 m.row_mut(i).neg_mut();
                 m[(i, i)] = degree;
             }
         }
-        m
     }
 
     /// The weight `a_ij` (`i ≠ j`) of the pair `(i, j)`, read off the spectral matrix `m`.
@@ -381,11 +416,40 @@ impl NetworkModel {
     /// assert!((grad[0] - 2.0 * e).abs() < 1e-15 && (grad[1] + 2.0 * e).abs() < 1e-15);
     /// ```
     pub fn pull_back(&self, x: &[f64], m: &DMatrix<f64>, g: &DMatrix<f64>) -> Vec<f64> {
+        use rayon::prelude::*;
+        let n = m.nrows();
+        if n < crate::model::spectrum::PARALLEL_FROM {
+            return self.pull_back_rows(x, m, g, 0..n);
+        }
+        // Fixed blocks of rows with about equal numbers of pairs, each summed into a
+        // vector of its own and the vectors added in block order: the result depends on
+        // n alone, not on the threads or on rayon's scheduling.
+        let parts: Vec<Vec<f64>> = balanced_row_blocks(n, PULL_BACK_BLOCKS)
+            .into_par_iter()
+            .map(|rows| self.pull_back_rows(x, m, g, rows))
+            .collect();
+        let mut parts = parts.into_iter();
+        let mut grad = parts.next().unwrap_or_default();
+        for part in parts {
+            grad.iter_mut().zip(&part).for_each(|(s, p)| *s += p);
+        }
+        grad
+    }
+
+    /// The pair terms of [`NetworkModel::pull_back`] for the pairs `(i, j)`, `i < j`, with
+    /// `i` in `rows`.
+    fn pull_back_rows(
+        &self,
+        x: &[f64],
+        m: &DMatrix<f64>,
+        g: &DMatrix<f64>,
+        rows: std::ops::Range<usize>,
+    ) -> Vec<f64> {
         let d = self.dim;
         let n = m.nrows();
         let mut grad = vec![0.0; n * d];
         let mut dir = [0.0; 3];
-        for i in 0..n {
+        for i in rows {
             for j in (i + 1)..n {
                 // The pair term is shared by i and j with opposite signs, so it is
                 // computed once per unordered pair.
@@ -670,4 +734,108 @@ pub fn min_pair_distance(x: &[f64], dim: usize, metric: Metric) -> (f64, usize, 
         }
     }
     best
+}
+
+/// Row blocks for [`NetworkModel::pull_back`] above [`crate::model::spectrum::PARALLEL_FROM`]:
+/// enough for two to eight threads to share evenly.
+const PULL_BACK_BLOCKS: usize = 16;
+
+/// `blocks` consecutive ranges covering `0..n` with about equal numbers of pairs
+/// `(i, j)`, `i < j`, for `i` in each (row `i` has `n − 1 − i`).
+fn balanced_row_blocks(n: usize, blocks: usize) -> Vec<std::ops::Range<usize>> {
+    let total = n * n.saturating_sub(1) / 2;
+    let mut out = Vec::with_capacity(blocks);
+    let (mut start, mut pairs) = (0, 0);
+    for i in 0..n {
+        pairs += n - 1 - i;
+        if pairs * blocks >= total * (out.len() + 1) && out.len() + 1 < blocks {
+            out.push(start..i + 1);
+            start = i + 1;
+        }
+    }
+    out.push(start..n);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::spectrum::PARALLEL_FROM;
+
+    /// `n` robots spread over a square of side `√(n/10)` (about the paper's density).
+    fn crowd(n: usize, seed: u64) -> Vec<f64> {
+        let side = (n as f64 / 10.0).sqrt();
+        crate::control::flow::random_start(n, 2, seed)
+            .coords()
+            .iter()
+            .map(|v| v * side)
+            .collect()
+    }
+
+    /// Above `PARALLEL_FROM` the matrix is built a column at a time on several threads:
+    /// the same weights, bit for bit, as pair by pair.
+    #[test]
+    fn the_parallel_adjacency_has_the_pairwise_weights() {
+        let n = PARALLEL_FROM + 13;
+        let x = crowd(n, 3);
+        for metric in [Metric::L1, Metric::L2] {
+            let model = NetworkModel::new(2, 0.8, metric).unwrap();
+            let a = model.adjacency(&x);
+            for j in 0..n {
+                for i in 0..n {
+                    let want = if i == j {
+                        0.0
+                    } else {
+                        model.weight(&x[2 * i..2 * i + 2], &x[2 * j..2 * j + 2])
+                    };
+                    assert_eq!(a[(i, j)], want, "entry ({i}, {j})");
+                }
+            }
+        }
+    }
+
+    /// Above `PARALLEL_FROM` the chain rule sums fixed blocks of rows: the single pass's
+    /// gradient to rounding (a lost or doubled block would be off by O(1)), and the same
+    /// bits on every call.
+    #[test]
+    fn the_blocked_pull_back_is_the_single_pass() {
+        let n = PARALLEL_FROM + 13;
+        let x = crowd(n, 4);
+        // Not symmetric: `pull_back` takes the n² entries as independent.
+        let g = DMatrix::from_fn(n, n, |i, j| ((7 * i + 3 * j) % 11) as f64 / 11.0 - 0.5);
+        for matrix in [NetworkMatrix::Adjacency, NetworkMatrix::Laplacian] {
+            let model = NetworkModel::new(2, 1.0, Metric::L2)
+                .unwrap()
+                .with_matrix(matrix);
+            let m = model.spectral_matrix(&x);
+            let blocked = model.pull_back(&x, &m, &g);
+            let single = model.pull_back_rows(&x, &m, &g, 0..n);
+            for (b, s) in blocked.iter().zip(&single) {
+                assert!((b - s).abs() <= 1e-10 * (1.0 + s.abs()), "{b} against {s}");
+            }
+            assert_eq!(blocked, model.pull_back(&x, &m, &g));
+        }
+    }
+
+    /// The blocks cover the rows in order, with pair counts within one row of even.
+    #[test]
+    fn row_blocks_are_consecutive_and_balanced() {
+        for (n, blocks) in [(613, 16), (1000, 16), (40, 16), (17, 16), (3, 2)] {
+            let ranges = balanced_row_blocks(n, blocks);
+            assert_eq!(ranges.len(), blocks);
+            assert_eq!(ranges[0].start, 0);
+            assert_eq!(ranges[blocks - 1].end, n);
+            for w in ranges.windows(2) {
+                assert_eq!(w[0].end, w[1].start);
+            }
+            let total = n * (n - 1) / 2;
+            for r in &ranges {
+                let pairs: usize = r.clone().map(|i| n - 1 - i).sum();
+                assert!(
+                    pairs <= total / blocks + n,
+                    "{n} robots, {blocks} blocks: {r:?}"
+                );
+            }
+        }
+    }
 }

@@ -55,6 +55,30 @@ impl Spectrum {
         EigenWorkspace::with_thread_workspace(a.nrows(), true, |ws| ws.decompose(a))
     }
 
+    /// [`Spectrum::of`] into this spectrum's buffers (see [`EigenWorkspace::decompose_into`]).
+    pub(crate) fn recompute(&mut self, a: &DMatrix<f64>) {
+        EigenWorkspace::with_thread_workspace(a.nrows(), true, |ws| ws.decompose_into(a, self))
+    }
+
+    /// No eigenvalues and no vectors: a buffer for [`EigenWorkspace::decompose_into`].
+    pub(crate) fn empty() -> Self {
+        Spectrum {
+            values: DVector::zeros(0),
+            vectors: DMatrix::zeros(0, 0),
+        }
+    }
+
+    /// `n` values and `m × m` vectors, the buffers kept when they have the size already
+    /// (their contents are then stale, to be overwritten).
+    fn resize(&mut self, n: usize, m: usize) {
+        if self.values.len() != n {
+            self.values = DVector::zeros(n);
+        }
+        if self.vectors.shape() != (m, m) {
+            self.vectors = DMatrix::zeros(m, m);
+        }
+    }
+
     fn sorted(values: DVector<f64>, vectors: DMatrix<f64>) -> Self {
         let n = values.len();
         let mut order: Vec<usize> = (0..n).collect();
@@ -165,9 +189,8 @@ pub struct EigenWorkspace {
     par: faer::Par,
     with_vectors: bool,
     mem: faer::dyn_stack::MemBuffer,
-    /// LAPACK's `dsyevd` scratch, sized on first use ([`EigenWorkspace::lapack`]).
-    lapack_work: Vec<f64>,
-    lapack_iwork: Vec<i32>,
+    /// LAPACK's scratch, sized on first use ([`EigenWorkspace::lapack`]).
+    lapack: Option<LapackScratch>,
 }
 
 impl EigenWorkspace {
@@ -196,8 +219,7 @@ impl EigenWorkspace {
             par,
             with_vectors,
             mem,
-            lapack_work: Vec::new(),
-            lapack_iwork: Vec::new(),
+            lapack: None,
         }
     }
 
@@ -230,109 +252,98 @@ impl EigenWorkspace {
     }
 
     /// The decomposition, eigenvalues ascending, with this workspace's scratch and
-    /// threads: nalgebra below 32 robots, faer from there on, and LAPACK's `dsyevd` from the
-    /// system OpenBLAS where eigenvectors are wanted on several threads outside a rayon
-    /// task (its blocked tridiagonalization is faster than faer's there); on `a / 2^k` for
-    /// a matrix far from unit scale (the QR iterations underflow otherwise). Without
-    /// eigenvectors `vectors` is empty. Panics on a matrix of another size.
+    /// threads: nalgebra below 32 robots, faer from there on, and LAPACK's divide and
+    /// conquer from the system OpenBLAS where eigenvectors are wanted on several threads
+    /// outside a rayon task (its blocked tridiagonalization is faster than faer's there);
+    /// on `a / 2^k` for a matrix far from unit scale (the QR iterations underflow
+    /// otherwise). Without eigenvectors `vectors` is empty. Panics on a matrix of another
+    /// size.
     pub fn decompose(&mut self, a: &DMatrix<f64>) -> Spectrum {
+        let mut s = Spectrum::empty();
+        self.decompose_into(a, &mut s);
+        s
+    }
+
+    /// [`EigenWorkspace::decompose`] into `out`, whose buffers are reused when they have
+    /// the size already: repeated decompositions then allocate nothing (at n = 1000 a
+    /// fresh eigenvector matrix costs milliseconds of page faults).
+    ///
+    /// ```
+    /// use nalgebra::DMatrix;
+    /// use spectral_design::model::spectrum::{EigenWorkspace, Parallelism, Spectrum};
+    /// let a = DMatrix::from_fn(40, 40, |i, j| (-(i as f64 - j as f64).abs()).exp() - f64::from(i == j));
+    /// let mut ws = EigenWorkspace::new(40, Parallelism::Sequential);
+    /// let mut s = ws.decompose(&a);
+    /// ws.decompose_into(&(&a * 2.0), &mut s);
+    /// assert!((&s.values - Spectrum::of(&a).values * 2.0).amax() < 1e-12);
+    /// ```
+    pub fn decompose_into(&mut self, a: &DMatrix<f64>, out: &mut Spectrum) {
         assert_eq!(a.nrows(), self.n, "workspace of another size");
         if let Some(p) = rescaling(a) {
-            let mut s = self.decompose(&(a / p));
-            s.values *= p;
-            return s;
+            self.decompose_into(&(a / p), out);
+            out.values *= p;
+            return;
         }
         if self.with_vectors
             && self.n >= FAER_FROM
             && let Some(threads) = openblas_threads(self.par)
-            && let Some(s) = self.lapack(a, threads)
+            && self.lapack(a, threads, out)
         {
-            return s;
+            return;
         }
         if self.n >= FAER_FROM {
-            return self.faer(a);
+            return self.faer(a, out);
         }
         if self.with_vectors {
             let eig = a.clone().symmetric_eigen();
-            return Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
+            *out = Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
+            return;
         }
         let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
         v.sort_by(f64::total_cmp);
-        Spectrum {
+        *out = Spectrum {
             values: DVector::from_vec(v),
             vectors: DMatrix::zeros(0, 0),
-        }
+        };
     }
 
-    /// `dsyevd` (divide and conquer, eigenvalues ascending) on a copy of `a`, on as many
-    /// OpenBLAS threads as faer would have used; `None` if LAPACK reports a failure, and
-    /// faer decomposes instead.
-    fn lapack(&mut self, a: &DMatrix<f64>, threads: std::ffi::c_int) -> Option<Spectrum> {
+    /// LAPACK's divide and conquer on a copy of `a` (eigenvalues ascending) into `out`, on
+    /// as many OpenBLAS threads as faer would have used; if LAPACK reports a failure
+    /// (`false`), faer decomposes instead. The steps are `dsyevd`'s (`dsytrd`, `dstedc`,
+    /// then `Q` applied to the tridiagonal eigenvectors) except the last: `dsyevd` applies
+    /// `Q` through `dormtr` in blocks of 32 reflectors, and blocks of [`BACK_BLOCK`] make
+    /// the decomposition about 5% faster at n = 1000 (docs/performance.md).
+    fn lapack(&mut self, a: &DMatrix<f64>, threads: std::ffi::c_int, out: &mut Spectrum) -> bool {
         let n = self.n;
-        let ni = i32::try_from(n).ok()?;
-        let mut v = a.clone();
-        let mut w = vec![0.0; n];
-        // `dsyevd` on `v`, eigenvalues into `w`; a negative length is LAPACK's workspace
-        // query, whose sizes come back in the first entries.
-        let mut call = |v: &mut DMatrix<f64>, work: &mut [f64], iwork: &mut [i32], query| {
-            let (lwork, liwork) = if query {
-                (-1, -1)
-            } else {
-                (
-                    i32::try_from(work.len()).ok()?,
-                    i32::try_from(iwork.len()).ok()?,
-                )
-            };
-            let mut info = 0;
-            // SAFETY: `v` is n × n column-major, `w` holds n values, and the work arrays
-            // have the lengths given (one entry for the query).
-            unsafe {
-                lapack::dsyevd(
-                    b'V',
-                    b'L',
-                    ni,
-                    v.as_mut_slice(),
-                    ni,
-                    &mut w,
-                    work,
-                    lwork,
-                    iwork,
-                    liwork,
-                    &mut info,
-                );
-            }
-            (info == 0).then_some(())
-        };
-        if self.lapack_work.is_empty() {
-            let (mut work, mut iwork) = ([0.0f64], [0i32]);
-            call(&mut v, &mut work, &mut iwork, true)?;
-            self.lapack_work = vec![0.0; work[0] as usize];
-            self.lapack_iwork = vec![0; iwork[0].max(1) as usize];
+        if n < 2 {
+            return false;
         }
+        let scratch = match &mut self.lapack {
+            Some(s) => s,
+            empty => match LapackScratch::new(n) {
+                Some(s) => empty.insert(s),
+                None => return false,
+            },
+        };
         set_openblas_threads(threads);
-        call(&mut v, &mut self.lapack_work, &mut self.lapack_iwork, false)?;
-        w.iter().all(|l| l.is_finite()).then(|| Spectrum {
-            values: DVector::from_vec(w),
-            vectors: v,
-        })
+        scratch.decompose(a, out).is_some()
     }
 
     /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
     /// writes the eigenvectors straight into a nalgebra matrix; its eigenvalues come
     /// sorted ascending. Without eigenvectors it is about twice as fast.
-    fn faer(&mut self, a: &DMatrix<f64>) -> Spectrum {
+    fn faer(&mut self, a: &DMatrix<f64>, out: &mut Spectrum) {
         use faer::dyn_stack::MemStack;
         use faer::linalg::evd::self_adjoint_evd;
         use faer::{MatMut, MatRef, diag::DiagMut};
         let n = a.nrows();
         let m = if self.with_vectors { n } else { 0 };
-        let mut w = vec![0.0; n];
-        let mut v = DMatrix::<f64>::zeros(m, m);
+        out.resize(n, m);
         let converged = self_adjoint_evd(
             MatRef::from_column_major_slice(a.as_slice(), n, n),
-            DiagMut::from_slice_mut(&mut w),
+            DiagMut::from_slice_mut(out.values.as_mut_slice()),
             self.with_vectors
-                .then(|| MatMut::from_column_major_slice_mut(v.as_mut_slice(), n, n)),
+                .then(|| MatMut::from_column_major_slice_mut(out.vectors.as_mut_slice(), n, n)),
             self.par,
             MemStack::new(&mut self.mem),
             evd_params(),
@@ -340,12 +351,184 @@ impl EigenWorkspace {
         if converged.is_err() {
             // Never seen on these matrices; nalgebra's QR is the fallback, not a panic.
             let eig = a.clone().symmetric_eigen();
-            return Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
+            *out = Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
         }
-        Spectrum {
-            values: DVector::from_vec(w),
-            vectors: v,
+    }
+}
+
+/// Reflectors per block when `Q` is applied to the tridiagonal eigenvectors: at n = 1000
+/// on two threads 64 and 96 take 40–42 ms where `dormtr`'s 32 take 62 ms, and 128 or more
+/// lose again to the larger triangular factors (docs/performance.md).
+const BACK_BLOCK: usize = 64;
+
+/// The arrays of [`EigenWorkspace::lapack`]'s three steps, sized once by LAPACK's own
+/// workspace queries.
+struct LapackScratch {
+    n: usize,
+    /// The copy of `A` that `dsytrd` overwrites with `T` and the reflectors.
+    reduced: DMatrix<f64>,
+    /// `T`'s diagonal (the eigenvalues after `dstedc`) and off-diagonal.
+    diagonal: Vec<f64>,
+    off_diagonal: Vec<f64>,
+    tau: Vec<f64>,
+    reduction_work: Vec<f64>,
+    tridiagonal_work: Vec<f64>,
+    tridiagonal_iwork: Vec<i32>,
+    /// One block's triangular factor and `dlarfb`'s work.
+    factor: Vec<f64>,
+    block_work: Vec<f64>,
+}
+
+impl LapackScratch {
+    /// `None` for sizes beyond LAPACK's 32-bit indices or a failed query.
+    fn new(n: usize) -> Option<Self> {
+        let ni = i32::try_from(n).ok()?;
+        i32::try_from(n.checked_mul(n)?).ok()?;
+        let mut s = LapackScratch {
+            n,
+            reduced: DMatrix::zeros(n, n),
+            diagonal: vec![0.0; n],
+            off_diagonal: vec![0.0; n - 1],
+            tau: vec![0.0; n - 1],
+            reduction_work: Vec::new(),
+            tridiagonal_work: Vec::new(),
+            tridiagonal_iwork: Vec::new(),
+            factor: vec![0.0; BACK_BLOCK * BACK_BLOCK],
+            block_work: vec![0.0; n * BACK_BLOCK],
+        };
+        let (mut work, mut iwork, mut info) = ([0.0f64], [0i32], 0);
+        let mut z = [0.0f64];
+        // SAFETY: workspace queries (length −1): LAPACK only writes the sizes it wants into
+        // the first entries of the work arrays and reads no matrix.
+        unsafe {
+            lapack::dsytrd(
+                b'L',
+                ni,
+                s.reduced.as_mut_slice(),
+                ni,
+                &mut s.diagonal,
+                &mut s.off_diagonal,
+                &mut s.tau,
+                &mut work,
+                -1,
+                &mut info,
+            );
+            (info == 0).then_some(())?;
+            s.reduction_work = vec![0.0; work[0] as usize];
+            lapack::dstedc(
+                b'I',
+                ni,
+                &mut s.diagonal,
+                &mut s.off_diagonal,
+                &mut z,
+                ni,
+                &mut work,
+                -1,
+                &mut iwork,
+                -1,
+                &mut info,
+            );
         }
+        (info == 0).then_some(())?;
+        s.tridiagonal_work = vec![0.0; work[0] as usize];
+        s.tridiagonal_iwork = vec![0; iwork[0].max(1) as usize];
+        Some(s)
+    }
+
+    /// `A = Q T Qᵀ` (`dsytrd`), `T = Z Λ Zᵀ` (`dstedc`), then `V = Q Z`, with `Q` applied
+    /// from its last block of reflectors to its first (`Q = H_1 ⋯ H_{n−1}`), each block
+    /// as `I − W F Wᵀ` (`dlarft`, `dlarfb`) on the rows it touches.
+    fn decompose(&mut self, a: &DMatrix<f64>, out: &mut Spectrum) -> Option<()> {
+        let n = self.n;
+        // In range: checked by `new`.
+        let ni = n as i32;
+        let len = |v: &[f64]| v.len() as i32;
+        let mut info = 0;
+        self.reduced.copy_from(a);
+        out.resize(n, n);
+        // `dstedc` starts the vectors from the identity itself (COMPZ = 'I').
+        let z = &mut out.vectors;
+        let (lr, lt, lti) = (
+            len(&self.reduction_work),
+            len(&self.tridiagonal_work),
+            self.tridiagonal_iwork.len() as i32,
+        );
+        // SAFETY: every matrix is n × n column-major with leading dimension n, the vectors
+        // have the lengths LAPACK documents (n, n − 1), and the work arrays the lengths
+        // passed, which its own queries gave.
+        unsafe {
+            lapack::dsytrd(
+                b'L',
+                ni,
+                self.reduced.as_mut_slice(),
+                ni,
+                &mut self.diagonal,
+                &mut self.off_diagonal,
+                &mut self.tau,
+                &mut self.reduction_work,
+                lr,
+                &mut info,
+            );
+            (info == 0).then_some(())?;
+            lapack::dstedc(
+                b'I',
+                ni,
+                &mut self.diagonal,
+                &mut self.off_diagonal,
+                z.as_mut_slice(),
+                ni,
+                &mut self.tridiagonal_work,
+                lt,
+                &mut self.tridiagonal_iwork,
+                lti,
+                &mut info,
+            );
+        }
+        (info == 0).then_some(())?;
+        // Reflector i (0-based) lives in column i of `reduced` below row i + 1 (its unit
+        // entry, at row i + 1, is implied) and touches rows i + 1.. of the vectors.
+        let reflectors = n - 1;
+        let nb = BACK_BLOCK as i32;
+        for first in (0..reflectors).step_by(BACK_BLOCK).rev() {
+            let count = BACK_BLOCK.min(reflectors - first) as i32;
+            let rows = (n - 1 - first) as i32;
+            let w = &self.reduced.as_slice()[(first + 1) + first * n..];
+            // SAFETY: `w` starts at the block's first unit entry, `rows` × `count` within
+            // `reduced` (leading dimension n); `factor` is nb × nb, `block_work` n × nb,
+            // and the vectors' rows first + 1.. are `rows` × n with leading dimension n.
+            unsafe {
+                lapack::dlarft(
+                    b'F',
+                    b'C',
+                    rows,
+                    count,
+                    w,
+                    ni,
+                    &self.tau[first..],
+                    &mut self.factor,
+                    nb,
+                );
+                lapack::dlarfb(
+                    b'L',
+                    b'N',
+                    b'F',
+                    b'C',
+                    rows,
+                    ni,
+                    count,
+                    w,
+                    ni,
+                    &self.factor,
+                    nb,
+                    &mut z.as_mut_slice()[first + 1..],
+                    ni,
+                    &mut self.block_work,
+                    ni,
+                );
+            }
+        }
+        out.values.as_mut_slice().copy_from_slice(&self.diagonal);
+        self.diagonal.iter().all(|l| l.is_finite()).then_some(())
     }
 }
 
@@ -813,36 +996,74 @@ pub(crate) fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<
 /// and negative `h`, each computing one triangle (`dsyrk`): half the work of a full
 /// product; elsewhere faer's triangular product.
 pub(crate) fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
+    let mut out = DMatrix::zeros(0, 0);
+    weighted_outer_into(v, h, &mut DMatrix::zeros(0, 0), &mut out);
+    out
+}
+
+/// [`weighted_outer`] into `out`, with `columns` as scratch for the scaled columns; both
+/// buffers are reused when they have the size already (fresh ones cost page faults).
+pub(crate) fn weighted_outer_into(
+    v: &DMatrix<f64>,
+    h: &[f64],
+    columns: &mut DMatrix<f64>,
+    out: &mut DMatrix<f64>,
+) {
     let n = v.nrows();
     if n >= FAER_FROM
         && let Some(threads) = openblas_threads(Parallelism::Auto.par(n))
-        && let Some(out) = weighted_outer_blas(v, h, threads)
+        && weighted_outer_blas(v, h, threads, columns, out).is_some()
     {
-        return out;
+        return;
     }
-    weighted_outer_faer(v, h)
+    *out = weighted_outer_faer(v, h);
 }
 
-/// [`weighted_outer`] through OpenBLAS's `dsyrk` on `threads` threads; `None` for sizes
-/// beyond LAPACK's 32-bit indices.
+/// [`weighted_outer_into`] through OpenBLAS's `dsyrk` on `threads` threads; `None` for
+/// sizes beyond LAPACK's 32-bit indices.
 fn weighted_outer_blas(
     v: &DMatrix<f64>,
     h: &[f64],
     threads: std::ffi::c_int,
-) -> Option<DMatrix<f64>> {
+    columns: &mut DMatrix<f64>,
+    out: &mut DMatrix<f64>,
+) -> Option<()> {
     let n = v.nrows();
     let ni = i32::try_from(n).ok()?;
-    let mut out = DMatrix::<f64>::zeros(n, n);
-    set_openblas_threads(threads);
-    for (sign, beta) in [(1.0, 0.0), (-1.0, 1.0)] {
-        let columns: Vec<usize> = (0..h.len()).filter(|&j| sign * h[j] > 0.0).collect();
-        let mut w = DMatrix::<f64>::zeros(n, columns.len());
-        for (dst, &j) in columns.iter().enumerate() {
-            w.column_mut(dst)
-                .axpy((sign * h[j]).sqrt(), &v.column(j), 0.0);
+    for m in [&mut *columns, &mut *out] {
+        if m.shape() != (n, n) {
+            *m = DMatrix::zeros(n, n);
         }
-        let k = i32::try_from(columns.len()).ok()?;
-        // SAFETY: column-major buffers of the sizes given (`w`: n × k, `out`: n × n).
+    }
+    set_openblas_threads(threads);
+    // One buffer for both: the columns of positive h first, then those of negative h.
+    let positive = h.iter().filter(|&&hj| hj > 0.0).count();
+    let (mut next_positive, mut next_negative) = (0, positive);
+    for (j, &hj) in h.iter().enumerate() {
+        let dst = match hj {
+            _ if hj > 0.0 => &mut next_positive,
+            _ if hj < 0.0 => &mut next_negative,
+            _ => continue,
+        };
+        columns
+            .column_mut(*dst)
+            .axpy(hj.abs().sqrt(), &v.column(j), 0.0);
+        *dst += 1;
+    }
+    if positive == 0 {
+        // The first update below would have set the triangle; nothing to add then.
+        out.fill(0.0);
+    }
+    for (sign, beta, range) in [
+        (1.0, 0.0, 0..positive),
+        (-1.0, 1.0, positive..next_negative),
+    ] {
+        if range.is_empty() {
+            continue;
+        }
+        let k = i32::try_from(range.len()).ok()?;
+        // SAFETY: column-major buffers of the sizes given (from column `range.start`,
+        // `columns` holds n × k; `out` is n × n).
         unsafe {
             blas::dsyrk(
                 b'L',
@@ -850,7 +1071,7 @@ fn weighted_outer_blas(
                 ni,
                 k,
                 sign,
-                w.as_slice(),
+                &columns.as_slice()[range.start * n..],
                 ni,
                 beta,
                 out.as_mut_slice(),
@@ -858,16 +1079,24 @@ fn weighted_outer_blas(
             );
         }
     }
-    mirror_lower(&mut out);
-    Some(out)
+    mirror_lower(out);
+    Some(())
 }
 
-/// Copies the lower triangle of a square matrix onto its upper one.
-fn mirror_lower(m: &mut DMatrix<f64>) {
+/// Copies the lower triangle of a square matrix onto its upper one, in tiles: a plain
+/// loop writes the upper triangle a row at a time, one cache line per entry, and took
+/// 3 ms at n = 1000.
+pub(crate) fn mirror_lower(m: &mut DMatrix<f64>) {
+    const TILE: usize = 32;
     let n = m.nrows();
-    for j in 0..n {
-        for i in (j + 1)..n {
-            m[(j, i)] = m[(i, j)];
+    let data = m.as_mut_slice();
+    for jt in (0..n).step_by(TILE) {
+        for it in (jt..n).step_by(TILE) {
+            for j in jt..(jt + TILE).min(n) {
+                for i in it.max(j + 1)..(it + TILE).min(n) {
+                    data[i * n + j] = data[j * n + i];
+                }
+            }
         }
     }
 }
@@ -1011,16 +1240,21 @@ mod faer_tests {
     }
 
     /// The OpenBLAS route and faer's give the same decomposition and the same
-    /// `V diag(h) Vᵀ`, on one thread and on two.
+    /// `V diag(h) Vᵀ`, on one thread and on two, with one block of reflectors and with
+    /// several (the last one partial).
     #[test]
     fn openblas_and_faer_agree() {
-        let n = FAER_FROM + 17;
-        let a = test_matrix(n, 0.21, 5, 0.3);
-        let mut ws = EigenWorkspace::new(n, Parallelism::Sequential);
-        let reference = ws.faer(&a);
-        let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
-        for threads in [1, 2] {
-            let blas = ws.lapack(&a, threads).expect("dsyevd converges");
+        for (n, threads) in [FAER_FROM + 17, 2 * BACK_BLOCK + 13]
+            .into_iter()
+            .flat_map(|n| [(n, 1), (n, 2)])
+        {
+            let a = test_matrix(n, 0.21, 5, 0.3);
+            let mut ws = EigenWorkspace::new(n, Parallelism::Sequential);
+            let mut reference = Spectrum::empty();
+            ws.faer(&a, &mut reference);
+            let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
+            let mut blas = Spectrum::empty();
+            assert!(ws.lapack(&a, threads, &mut blas), "LAPACK converges");
             assert!((&blas.values - &reference.values).amax() < 1e-12);
             for i in 0..n {
                 let v = blas.vectors.column(i);
@@ -1031,9 +1265,24 @@ mod faer_tests {
             );
             // Through the same eigenvectors: the two routes' vectors may differ in sign.
             let same = weighted_outer_faer(&blas.vectors, &h);
-            let fast = weighted_outer_blas(&blas.vectors, &h, threads).expect("small sizes");
+            let mut fast = DMatrix::zeros(0, 0);
+            weighted_outer_blas(
+                &blas.vectors,
+                &h,
+                threads,
+                &mut DMatrix::zeros(0, 0),
+                &mut fast,
+            )
+            .expect("small sizes");
             assert!((&fast - &same).amax() < 1e-12);
             assert!((&fast - fast.transpose()).amax() == 0.0);
+            // Into the same buffers: `dstedc` starts its vectors afresh.
+            let b = test_matrix(n, 0.37, 3, 0.1);
+            assert!(ws.lapack(&b, threads, &mut blas), "LAPACK converges");
+            for i in 0..n {
+                let v = blas.vectors.column(i);
+                assert!((&b * v - v * blas.values[i]).norm() < 1e-12);
+            }
         }
     }
 }
