@@ -591,8 +591,9 @@ fn the_gauss_newton_matrix_is_the_hessian_where_the_eigenvalue_cost_vanishes() {
 }
 
 /// `evaluate` keeps its matrices per thread between calls: a run of evaluations at
-/// changing sizes and positions (through faer at 40 robots, LAPACK at 650, each once
-/// with the moment cost's powers in between) gives, bit for bit, what a fresh
+/// changing sizes and positions (through faer at 40 robots, LAPACK at 650 on two or more
+/// threads, twice in a row at each size, so that the second reuses the first's buffers,
+/// and with the moment cost's powers in between) gives, bit for bit, what a fresh
 /// computation of each gives.
 #[test]
 fn evaluations_that_reuse_their_buffers_carry_nothing_over() {
@@ -606,7 +607,7 @@ fn evaluations_that_reuse_their_buffers_carry_nothing_over() {
             .map(|v| v * side)
             .collect()
     };
-    for (n, seed) in [(650, 1), (40, 2), (650, 3), (40, 4), (650, 1)] {
+    for (n, seed) in [(650, 1), (650, 3), (40, 2), (40, 4), (650, 5), (40, 6)] {
         let x = crowd(n, seed);
         let target = eigenvalues(&model.adjacency(&crowd(n, seed + 10)));
         let powers = MomentCost::paper(moments(&target, 4));

@@ -571,8 +571,9 @@ pub fn evaluate(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Eva
 
 /// The `n × n` matrices of one evaluation, kept per thread between calls ([`evaluate`]):
 /// at n = 1000 each is 8 MB, and fresh ones cost their page faults on every call
-/// (20 ms of a 150 ms gradient, docs/performance.md). They stay allocated, at the size
-/// of the thread's last evaluation, until the thread ends.
+/// (20 ms of a 150 ms gradient, docs/performance.md). They stay allocated until the
+/// thread ends, at the size of the thread's last evaluation (the scaled columns at that
+/// of its last one through OpenBLAS, [`weighted_outer_into`]).
 struct Scratch {
     /// The spectral matrix `M`.
     m: DMatrix<f64>,

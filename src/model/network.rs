@@ -813,7 +813,32 @@ mod tests {
             for (b, s) in blocked.iter().zip(&single) {
                 assert!((b - s).abs() <= 1e-10 * (1.0 + s.abs()), "{b} against {s}");
             }
-            assert_eq!(blocked, model.pull_back(&x, &m, &g));
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let again = pool.install(|| model.pull_back(&x, &m, &g));
+                assert_eq!(blocked, again, "{threads} threads");
+            }
+        }
+    }
+
+    /// The matrix built into a used buffer (NaN everywhere, as stale as it gets) is the
+    /// one built afresh, on both paths and for both matrices: the Laplacian's diagonal
+    /// must not keep the last call's degrees.
+    #[test]
+    fn the_spectral_matrix_overwrites_a_used_buffer() {
+        for n in [40, PARALLEL_FROM + 13] {
+            let x = crowd(n, 5);
+            for matrix in [NetworkMatrix::Adjacency, NetworkMatrix::Laplacian] {
+                let model = NetworkModel::new(2, 1.0, Metric::L1)
+                    .unwrap()
+                    .with_matrix(matrix);
+                let mut m = DMatrix::from_element(n, n, f64::NAN);
+                model.spectral_matrix_into(&x, &mut m);
+                assert_eq!(m, model.spectral_matrix(&x), "{n} robots, {matrix:?}");
+            }
         }
     }
 

@@ -356,10 +356,24 @@ impl EigenWorkspace {
     }
 }
 
-/// Reflectors per block when `Q` is applied to the tridiagonal eigenvectors: at n = 1000
-/// on two threads 64 and 96 take 40–42 ms where `dormtr`'s 32 take 62 ms, and 128 or more
-/// lose again to the larger triangular factors (docs/performance.md).
+/// Reflectors per block when `Q` is applied to the tridiagonal eigenvectors. Timed alone
+/// at n = 1000 on two threads, 64 and 96 took 40–42 ms where `dormtr`'s 32 took 62 ms,
+/// and 192 or more lost again to the larger triangular factors; inside the whole
+/// decomposition the gain is smaller, 4–6% (docs/performance.md, "And three smaller
+/// ones").
 const BACK_BLOCK: usize = 64;
+
+/// LAPACK's `info` after a call: `Some(())` on success, `None` on a numerical failure
+/// (`info > 0`; faer decomposes instead). A rejected argument (`info < 0`) is a bug in
+/// this file, not a property of the matrix, and must not hide behind the fallback.
+fn lapack_ok(routine: &str, info: i32) -> Option<()> {
+    assert!(
+        info >= 0,
+        "LAPACK's {routine} rejected its argument {}",
+        -info
+    );
+    (info == 0).then_some(())
+}
 
 /// The arrays of [`EigenWorkspace::lapack`]'s three steps, sized once by LAPACK's own
 /// workspace queries.
@@ -413,7 +427,7 @@ impl LapackScratch {
                 -1,
                 &mut info,
             );
-            (info == 0).then_some(())?;
+            lapack_ok("dsytrd", info)?;
             s.reduction_work = vec![0.0; work[0] as usize];
             lapack::dstedc(
                 b'I',
@@ -429,7 +443,7 @@ impl LapackScratch {
                 &mut info,
             );
         }
-        (info == 0).then_some(())?;
+        lapack_ok("dstedc", info)?;
         s.tridiagonal_work = vec![0.0; work[0] as usize];
         s.tridiagonal_iwork = vec![0; iwork[0].max(1) as usize];
         Some(s)
@@ -469,7 +483,7 @@ impl LapackScratch {
                 lr,
                 &mut info,
             );
-            (info == 0).then_some(())?;
+            lapack_ok("dsytrd", info)?;
             lapack::dstedc(
                 b'I',
                 ni,
@@ -484,7 +498,7 @@ impl LapackScratch {
                 &mut info,
             );
         }
-        (info == 0).then_some(())?;
+        lapack_ok("dstedc", info)?;
         // Reflector i (0-based) lives in column i of `reduced` below row i + 1 (its unit
         // entry, at row i + 1, is implied) and touches rows i + 1.. of the vectors.
         let reflectors = n - 1;
@@ -1276,13 +1290,20 @@ mod faer_tests {
             .expect("small sizes");
             assert!((&fast - &same).amax() < 1e-12);
             assert!((&fast - fast.transpose()).amax() == 0.0);
-            // Into the same buffers: `dstedc` starts its vectors afresh.
+            // Into the same (stale) buffers: `dstedc` starts its vectors afresh.
             let b = test_matrix(n, 0.37, 3, 0.1);
+            blas.vectors.fill(f64::NAN);
             assert!(ws.lapack(&b, threads, &mut blas), "LAPACK converges");
+            let mut reference = Spectrum::empty();
+            ws.faer(&b, &mut reference);
+            assert!((&blas.values - &reference.values).amax() < 1e-12);
             for i in 0..n {
                 let v = blas.vectors.column(i);
                 assert!((&b * v - v * blas.values[i]).norm() < 1e-12);
             }
+            assert!(
+                (blas.vectors.transpose() * &blas.vectors - DMatrix::identity(n, n)).amax() < 1e-12
+            );
         }
     }
 }
