@@ -599,13 +599,11 @@ fn the_gauss_newton_matrix_is_the_hessian_where_the_eigenvalue_cost_vanishes() {
 fn evaluations_that_reuse_their_buffers_carry_nothing_over() {
     use spectral_design::control::costs::by_eigendecomposition;
     let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+    // At the paper's density: the default random start.
     let crowd = |n: usize, seed: u64| -> Vec<f64> {
-        let side = (n as f64 / 10.0).sqrt();
         spectral_design::control::flow::random_start(n, 2, seed)
             .coords()
-            .iter()
-            .map(|v| v * side)
-            .collect()
+            .to_vec()
     };
     for (n, seed) in [(650, 1), (650, 3), (40, 2), (40, 4), (650, 5), (40, 6)] {
         let x = crowd(n, seed);

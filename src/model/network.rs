@@ -762,14 +762,11 @@ mod tests {
     use super::*;
     use crate::model::spectrum::PARALLEL_FROM;
 
-    /// `n` robots spread over a square of side `√(n/10)` (about the paper's density).
+    /// `n` robots at the paper's density (the default random start).
     fn crowd(n: usize, seed: u64) -> Vec<f64> {
-        let side = (n as f64 / 10.0).sqrt();
         crate::control::flow::random_start(n, 2, seed)
             .coords()
-            .iter()
-            .map(|v| v * side)
-            .collect()
+            .to_vec()
     }
 
     /// Above `PARALLEL_FROM` the matrix is built a column at a time on several threads:

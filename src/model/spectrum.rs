@@ -1262,22 +1262,33 @@ mod faer_tests {
             .into_iter()
             .flat_map(|n| [(n, 1), (n, 2)])
         {
-            let a = test_matrix(n, 0.21, 5, 0.3);
             let mut ws = EigenWorkspace::new(n, Parallelism::Sequential);
-            let mut reference = Spectrum::empty();
-            ws.faer(&a, &mut reference);
-            let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
+            // LAPACK's decomposition of `m` into `out`: faer's values, eigenpairs of `m`,
+            // orthonormal vectors.
+            let mut decompose_and_check = |m: &DMatrix<f64>, out: &mut Spectrum| {
+                assert!(ws.lapack(m, threads, out), "LAPACK converges");
+                let mut reference = Spectrum::empty();
+                ws.faer(m, &mut reference);
+                assert!((&out.values - &reference.values).amax() < 1e-12);
+                for i in 0..n {
+                    let v = out.vectors.column(i);
+                    assert!((m * v - v * out.values[i]).norm() < 1e-12);
+                }
+                assert!(
+                    (out.vectors.transpose() * &out.vectors - DMatrix::identity(n, n)).amax()
+                        < 1e-12
+                );
+            };
+            let a = test_matrix(n, 0.21, 5, 0.3);
             let mut blas = Spectrum::empty();
-            assert!(ws.lapack(&a, threads, &mut blas), "LAPACK converges");
-            assert!((&blas.values - &reference.values).amax() < 1e-12);
-            for i in 0..n {
-                let v = blas.vectors.column(i);
-                assert!((&a * v - v * blas.values[i]).norm() < 1e-12);
-            }
-            assert!(
-                (blas.vectors.transpose() * &blas.vectors - DMatrix::identity(n, n)).amax() < 1e-12
-            );
+            decompose_and_check(&a, &mut blas);
+            // Into the same (stale) buffers: `dstedc` starts its vectors afresh.
+            let b = test_matrix(n, 0.37, 3, 0.1);
+            let mut stale = blas.clone();
+            stale.vectors.fill(f64::NAN);
+            decompose_and_check(&b, &mut stale);
             // Through the same eigenvectors: the two routes' vectors may differ in sign.
+            let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
             let same = weighted_outer_faer(&blas.vectors, &h);
             let mut fast = DMatrix::zeros(0, 0);
             weighted_outer_blas(
@@ -1290,20 +1301,6 @@ mod faer_tests {
             .expect("small sizes");
             assert!((&fast - &same).amax() < 1e-12);
             assert!((&fast - fast.transpose()).amax() == 0.0);
-            // Into the same (stale) buffers: `dstedc` starts its vectors afresh.
-            let b = test_matrix(n, 0.37, 3, 0.1);
-            blas.vectors.fill(f64::NAN);
-            assert!(ws.lapack(&b, threads, &mut blas), "LAPACK converges");
-            let mut reference = Spectrum::empty();
-            ws.faer(&b, &mut reference);
-            assert!((&blas.values - &reference.values).amax() < 1e-12);
-            for i in 0..n {
-                let v = blas.vectors.column(i);
-                assert!((&b * v - v * blas.values[i]).norm() < 1e-12);
-            }
-            assert!(
-                (blas.vectors.transpose() * &blas.vectors - DMatrix::identity(n, n)).amax() < 1e-12
-            );
         }
     }
 }
