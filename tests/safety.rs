@@ -355,6 +355,7 @@ fn a_controllers_row_is_kept_and_enters_the_jacobian() {
         normal: vec![1.0, 0.0, 0.0, 0.0],
         bound: 0.5 * x[0],
         bound_gradient: vec![0.5, 0.0, 0.0, 0.0],
+        equality: false,
     };
     let field = |x: &[f64]| {
         let u_hat = (&m * nalgebra::DVector::from_column_slice(x))
@@ -409,13 +410,74 @@ fn a_controllers_row_is_kept_and_enters_the_jacobian() {
         bound: -0.1,
         ..row(&x)
     };
-    for (bad, says) in [(short, "3 normal"), (negative, "bound -0.1")] {
+    let equality = HalfSpace {
+        equality: true,
+        ..row(&x)
+    };
+    for (bad, says) in [
+        (short, "3 normal"),
+        (negative, "bound -0.1"),
+        (equality, "an equality's bound 0.3"),
+    ] {
         let e = f.filter_keeping(&x, &u_hat, &[row(&x), bad]).unwrap_err();
         assert!(
             e.to_string().starts_with("row 1 of") && e.to_string().contains(says),
             "{e}"
         );
     }
+}
+
+/// An equality row holds exactly through the filter, where each robot's speed limit
+/// would part the two coordinates: robot 0 asks for (3, 0) and robot 1 for (3, 4), which
+/// their speed limits alone cut to (1, 0) and (0.6, 0.8). Held equal in `x`, they share
+/// one `x`-velocity, every speed within the limit, in the instantaneous filter and in a
+/// held step; and an equality that `û` meets solves no QP.
+#[test]
+fn an_equality_row_keeps_two_coordinates_equal_through_the_speed_limits() {
+    use spectral_design::control::safety::{Curvature, HalfSpace};
+    let f = SafetyFilter::new(0.1, 2).unwrap();
+    let x = [0.0, 0.0, 1.0, 0.5];
+    let tie = HalfSpace {
+        normal: vec![1.0, 0.0, -1.0, 0.0],
+        bound: 0.0,
+        bound_gradient: vec![0.0; 4],
+        equality: true,
+    };
+    let u_hat = [3.0, 0.0, 3.0, 4.0];
+    let alone = f.filter(&x, &u_hat).unwrap();
+    assert!((alone[0] - alone[2]).abs() > 0.3, "{alone:?}");
+    let held = f
+        .step_keeping(
+            &x,
+            &u_hat,
+            &Curvature::none(4),
+            0.01,
+            std::slice::from_ref(&tie),
+            f64::INFINITY,
+        )
+        .unwrap()
+        .0;
+    for (u, what) in [
+        (
+            f.filter_keeping(&x, &u_hat, std::slice::from_ref(&tie))
+                .unwrap()
+                .0,
+            "filter",
+        ),
+        (held, "held step"),
+    ] {
+        assert!((u[0] - u[2]).abs() < 1e-7, "{what}: {u:?}");
+        assert!(u[0] > 0.5, "{what}: {u:?}");
+        for ui in u.chunks(2) {
+            let speed = ui.iter().map(|c| c * c).sum::<f64>().sqrt();
+            assert!(speed <= 1.0 + 1e-7, "{what}: speed {speed}");
+        }
+    }
+    let met = [0.5, 0.0, 0.5, 0.3];
+    assert_eq!(
+        f.filter_keeping(&x, &met, &[tie]).unwrap(),
+        (met.to_vec(), false)
+    );
 }
 
 #[test]
@@ -605,6 +667,35 @@ fn a_filtered_flow_of_fifty_robots_keeps_the_radius_and_f_with_the_default_metho
     assert!(min_along(&flow.states, 2) >= r);
     assert_inside_f_after_entry(&flow, &model, "50 robots");
     assert!(flow.report.final_cost < 1e-3, "{}", flow.report.final_cost);
+}
+
+/// A 24-robot ℓ1 target (a sweep of random targets found it), filtered at the pipeline's
+/// default radius (0.9 × spacing/√2): right after the contraction into F two robots meet
+/// in one coordinate (10⁻⁷ apart in `x`) and the barrier's push, hundreds of times the
+/// speed limit, flips with the tie's sign. The controller moves the tied coordinate with
+/// the two robots' mean, but each robot's speed limit scaled its own velocity, so the
+/// filter parted the tie again: the flow crawled at steps of 10⁻⁶ (its held and
+/// instantaneous velocities 1–2 apart however short the step), for about 40 minutes
+/// before its step limit. With the tie kept through the filter it converges in about
+/// 5 000 steps.
+#[test]
+fn an_l1_tie_moves_as_one_through_the_filter() {
+    use spectral_design::{Controller, FlowSettings, TargetSpectrum};
+    let t = Target::from_json(TEXT).unwrap();
+    let ts = TargetSpectrum::resolve(&t);
+    let r = 0.9 * t.constraints.spacing / 2f64.sqrt();
+    let settings = FlowSettings::default().with_max_steps(20_000).unwrap();
+    let controller = Controller::new(&t, &ts, settings)
+        .unwrap()
+        .with_safety(SafetyFilter::new(r, 2).unwrap())
+        .unwrap();
+    let start = pipeline::random_safe_start(t.n, 2, 1, Some(r), None).unwrap();
+    let flow = controller.flow(&start).unwrap();
+    let m = &flow.report.motion;
+    assert_reached_its_end(m, "t023");
+    assert!(m.safety.as_ref().unwrap().min_euclidean_distance >= r);
+    assert!(min_along(&flow.states, 2) >= r);
+    const TEXT: &str = r#"{"name": "sweep 23", "dim": 2, "c": 0.907, "metric": "l1", "formation": [[0.245527656143186, 0.5271313863202076], [0.7120058726425117, 0.39997285585681136], [0.18486508234693552, 0.10406573889398772], [0.28917984918955353, 0.18776473892583942], [0.5287653339847501, 0.957522828192731], [0.7875391634379012, 0.2233997844346168], [0.039382089490928585, 0.07432607743270415], [0.47903083802664104, 0.39967155336212734], [0.7501500784598772, 0.0922129930118329], [0.27980837468432423, 0.7538249616121329], [0.6244331581440895, 0.5679653006402761], [0.9911297431526627, 0.12457585946493277], [0.2148736013778453, 0.6216883495852419], [0.6214035998254606, 1.077351014728258], [1.0744085696551515, 0.6455411680666571], [0.8341633416121537, 0.7666150795511916], [0.14612369420174123, 0.6620532730243979], [0.3361033343419588, 0.3945798634953143], [0.17179118224225273, 0.009160565347763622], [0.938347887218087, 0.7882057315917403], [0.8268354776266174, 0.31660679306274375], [0.45880753172977323, 0.19357603502064585], [0.6619257147218626, 0.9224695623527326], [0.856101917929231, 1.0264536437094736]], "spacing": 0.06377900234263613}"#;
 }
 
 proptest::proptest! {

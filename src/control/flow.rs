@@ -348,12 +348,51 @@ struct GradientField<'a> {
     cost: &'a dyn SpectralCost,
     /// Whether `cost` carries the barrier, so that the flow must stay in `F`.
     barred: bool,
-    /// The last point evaluated, its cost and gradient norm: the step loop evaluates each
-    /// accepted point last, so `done` finds them here.
-    last: RefCell<(Vec<f64>, f64, f64)>,
+    /// The last point evaluated, its cost, gradient norm and velocity: the step loop
+    /// evaluates each accepted point last, so `done` and `invariance_rows` find them here.
+    last: RefCell<(Vec<f64>, f64, f64, Vec<f64>)>,
 }
 
 impl GradientField<'_> {
+    /// The rows that keep each of [`Merged`]'s groups at `x` moving as one through the
+    /// filter: `u_a − u_b = 0` for each row `b` of a group against its first row `a`.
+    fn group_rows(&self, x: &[f64]) -> Vec<HalfSpace> {
+        let model = &self.controller.model;
+        let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
+        if pairs.is_empty() {
+            return Vec::new();
+        }
+        let cached = {
+            let last = self.last.borrow();
+            (last.0.as_slice() == x).then(|| last.3.clone())
+        };
+        let u = cached.unwrap_or_else(|| {
+            evaluate(model, x, self.cost)
+                .gradient
+                .iter()
+                .map(|g| -g)
+                .collect()
+        });
+        let Some(merged) = Merged::find(model.dim, x, &u, &pairs) else {
+            return Vec::new();
+        };
+        let mut rows = Vec::new();
+        for group in &merged.groups {
+            for &b in &group[1..] {
+                let mut normal = vec![0.0; x.len()];
+                normal[group[0]] = 1.0;
+                normal[b] = -1.0;
+                rows.push(HalfSpace {
+                    normal,
+                    bound: 0.0,
+                    bound_gradient: vec![0.0; x.len()],
+                    equality: true,
+                });
+            }
+        }
+        rows
+    }
+
     /// Cost and gradient norm at `x`, from the cache when `x` was evaluated last.
     fn at(&self, x: &[f64]) -> (f64, f64) {
         let last = self.last.borrow();
@@ -373,9 +412,10 @@ impl VelocityField for GradientField<'_> {
     fn velocity(&self, x: &[f64]) -> Velocity {
         let e = evaluate(&self.controller.model, x, self.cost);
         let norm = e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
-        *self.last.borrow_mut() = (x.to_vec(), e.value, norm);
+        let u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
+        *self.last.borrow_mut() = (x.to_vec(), e.value, norm, u.clone());
         if e.value.is_finite() {
-            let mut u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
+            let mut u = u;
             let model = &self.controller.model;
             let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
             if let Some(merged) = Merged::find(model.dim, x, &u, &pairs) {
@@ -458,13 +498,19 @@ impl VelocityField for GradientField<'_> {
     /// cuts its push wherever that push would bring robots too close, and a 200-robot flow
     /// was driven onto the wall of `F` (margin 7·10⁻¹¹) within t = 0.05, from where every
     /// step left `F`.
+    ///
+    /// And an equality `u_a = u_b` for each pair of stacked coordinates that moves as one
+    /// ([`Merged`]): the controller's velocity gives a group one mean velocity, but the
+    /// filter would part it again (each robot's speed limit scales its own velocity), and
+    /// an ℓ1 tie parted and closed at every step: a 24-robot flow crawled at steps of
+    /// 10⁻⁶, its held and instantaneous velocities 1–2 apart however short the step.
     fn invariance_rows(&self, x: &[f64], gain: f64) -> Vec<HalfSpace> {
+        let mut rows = self.group_rows(x);
         if !self.barred {
-            return Vec::new();
+            return rows;
         }
         let c = self.controller;
         let (m, gradients) = crate::control::costs::moment_gradients(&c.model, x, c.s);
-        let mut rows = Vec::new();
         for k in 2..=c.s {
             let margin = m[k - 1] - c.target_moments[k - 1];
             if margin <= 0.0 {
@@ -476,6 +522,7 @@ impl VelocityField for GradientField<'_> {
                 normal: g.iter().map(|v| -v).collect(),
                 bound: gain * margin,
                 bound_gradient: g.iter().map(|v| gain * v).collect(),
+                equality: false,
             });
         }
         rows
@@ -974,7 +1021,7 @@ impl Controller {
             controller: self,
             cost,
             barred,
-            last: RefCell::new((Vec::new(), f64::INFINITY, f64::INFINITY)),
+            last: RefCell::new((Vec::new(), f64::INFINITY, f64::INFINITY, Vec::new())),
         };
         let settings = &self.settings;
         let flow = integrate(

@@ -445,7 +445,12 @@ impl SafetyFilter {
             }
         }
         for row in keep {
-            satisfied &= dot(&row.normal, u_hat) <= row.bound;
+            let lhs = dot(&row.normal, u_hat);
+            satisfied &= if row.equality {
+                lhs == 0.0
+            } else {
+                lhs <= row.bound
+            };
         }
         Ok(Rows {
             pairs,
@@ -522,20 +527,14 @@ impl SafetyFilter {
             b.push(f.bound / sigma);
             m += 1;
         }
-        for row in rows.keep {
+        for row in rows.keep.iter().filter(|row| !row.equality) {
             // Normalised, as the pair and face rows are: the caller's normals can be of
             // any size (a moment's gradient grows with n and k).
             let norm = dot(&row.normal, &row.normal).sqrt();
             if norm == 0.0 || !keep(row.bound, norm) {
                 continue;
             }
-            for (k, &a) in row.normal.iter().enumerate() {
-                if a != 0.0 {
-                    ri.push(m);
-                    ci.push(k);
-                    vals.push(a / norm);
-                }
-            }
+            push_unit_row(&row.normal, norm, m, (&mut ri, &mut ci, &mut vals));
             b.push(row.bound / norm / sigma);
             m += 1;
         }
@@ -558,12 +557,25 @@ impl SafetyFilter {
                 cones.push(SecondOrderConeT(d + 1));
             }
         }
-        // A step's stiff curvature enters as variables z_j = v_jᵀu with the cost
-        // ½τλ_j z_j² ([`Curvature`]): rows z_j − v_jᵀu = 0 after the others.
+        // The caller's equalities, normalised, and a step's stiff curvature as variables
+        // z_j = v_jᵀu with the cost ½τλ_j z_j² ([`Curvature`]): rows z_j − v_jᵀu = 0,
+        // all in one zero cone after the others.
+        let mut zero_rows = 0;
+        for row in rows.keep.iter().filter(|row| row.equality) {
+            let norm = dot(&row.normal, &row.normal).sqrt();
+            if norm == 0.0 {
+                continue;
+            }
+            push_unit_row(&row.normal, norm, m, (&mut ri, &mut ci, &mut vals));
+            b.push(0.0);
+            m += 1;
+            zero_rows += 1;
+        }
         let mut diagonal = vec![1.0; nd];
         let mut q: Vec<f64> = u_hat.iter().map(|u| -u / sigma).collect();
         if let Some((c, tau, _)) = step {
             let k = c.stiff(tau);
+            zero_rows += k;
             for j in 0..k {
                 for (r, &vr) in c.vectors.column(j).iter().enumerate() {
                     if vr != 0.0 {
@@ -580,9 +592,9 @@ impl SafetyFilter {
                 diagonal.push(tau * c.values[j]);
                 q.push(0.0);
             }
-            if k > 0 {
-                cones.push(ZeroConeT(k));
-            }
+        }
+        if zero_rows > 0 {
+            cones.push(ZeroConeT(zero_rows));
         }
         let columns = diagonal.len();
         let a = CscMatrix::new_from_triplets(m, columns, ri, ci, vals);
@@ -705,7 +717,7 @@ impl SafetyFilter {
         }
         for row in rows.keep {
             let norm = dot(&row.normal, &row.normal).sqrt();
-            if norm > 0.0 && tight(dot(&row.normal, u) / norm, row.bound / norm) {
+            if norm > 0.0 && (row.equality || tight(dot(&row.normal, u) / norm, row.bound / norm)) {
                 a_rows.push(row.normal.iter().map(|a| a / norm).collect());
                 rhs_rows.push(row.bound_gradient.iter().map(|g| g / norm).collect());
             }
@@ -951,15 +963,20 @@ struct FaceRow {
 /// A row `normalᵀu ≤ bound` on the stacked velocities `u` that a controller adds to the
 /// filter's QP ([`SafetyFilter::filter_keeping`]): a control-barrier row of a set the
 /// controller keeps invariant, with `bound_gradient = ∂bound/∂x` for the filter's
-/// Jacobian.
+/// Jacobian. With `equality` the row is the hyperplane `normalᵀu = 0` instead (its bound
+/// must be 0): coordinates that the controller moves as one, which the filter must not
+/// part. The QP takes it as an equality (Clarabel's zero cone), never as two opposite
+/// half-spaces, whose feasible set has no interior for the interior-point method.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HalfSpace {
     /// The row's normal, one entry per stacked velocity coordinate.
     pub normal: Vec<f64>,
-    /// Its bound; non-negative, so that `u = 0` meets it.
+    /// Its bound; non-negative, so that `u = 0` meets it (0 for an equality).
     pub bound: f64,
     /// `∂bound/∂x`, one entry per stacked coordinate.
     pub bound_gradient: Vec<f64>,
+    /// Whether the row holds with equality.
+    pub equality: bool,
 }
 
 /// The rows of one QP.
@@ -982,6 +999,8 @@ fn check_rows(keep: &[HalfSpace], nd: usize) -> Result<(), SafetyError> {
             )
         } else if !(h.bound >= 0.0 && h.bound.is_finite()) {
             format!("bound {} is not finite and non-negative", h.bound)
+        } else if h.equality && h.bound != 0.0 {
+            format!("an equality's bound {} is not 0", h.bound)
         } else if h
             .normal
             .iter()
@@ -995,6 +1014,22 @@ fn check_rows(keep: &[HalfSpace], nd: usize) -> Result<(), SafetyError> {
         return Err(SafetyError::InvalidRow { row, problem });
     }
     Ok(())
+}
+
+/// The non-zero entries of `normal / norm` as row `m` of the QP's triplets.
+fn push_unit_row(
+    normal: &[f64],
+    norm: f64,
+    m: usize,
+    (ri, ci, vals): (&mut Vec<usize>, &mut Vec<usize>, &mut Vec<f64>),
+) {
+    for (k, &a) in normal.iter().enumerate() {
+        if a != 0.0 {
+            ri.push(m);
+            ci.push(k);
+            vals.push(a / norm);
+        }
+    }
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
