@@ -947,6 +947,7 @@ pub fn integrate(
             Integrator::Dopri5
         };
         run.switched = Some((run.t, next));
+        run.pace_from = (run.steps, run.t);
         run.drive_with(&problem_from, next, false, progress);
     }
     run.finish(safety)
@@ -1007,6 +1008,9 @@ struct Run<'a, 'b> {
     ending: Option<(Ending, String)>,
     /// When an automatic switch from BDF happened, and to which method.
     switched: Option<(f64, Integrator)>,
+    /// Accepted steps and time where the present method began: the pace test measures
+    /// each method's own pace.
+    pace_from: (usize, f64),
 }
 
 /// A BDF run counts as stalled when over its last `STALL_WINDOW` accepted steps the time
@@ -1043,6 +1047,7 @@ impl<'a, 'b> Run<'a, 'b> {
             rejected: 0,
             ending: None,
             switched: None,
+            pace_from: (0, t0),
         }
     }
 
@@ -1183,7 +1188,16 @@ impl<'a, 'b> Run<'a, 'b> {
         }
         let mut retries = 0;
         let mut y = diffsol::FaerVec::zeros(self.x.len(), Default::default());
+        // A filtered stiff motion whose BDF steps shrink without Newton failing (so the
+        // stall test below never fires) goes to projected Euler when the pace test would
+        // stop it: a 24-robot ℓ1 flow in 3-D crept at steps of 1.8·10⁻⁷ right after its
+        // contraction into F, accepted every one, and the pace test stopped it after
+        // 20 000 steps (170 s); projected Euler alone converges in 12 s.
+        let to_projected = watch_stall && self.loop_.safety.is_some() && self.loop_.field.stiff();
         while self.ending.is_none() {
+            if to_projected && self.pace_exhausted().is_some() {
+                return true;
+            }
             if self.halted() {
                 break;
             }
@@ -1282,24 +1296,9 @@ impl<'a, 'b> Run<'a, 'b> {
             self.fail(Ending::StepLimit, why);
             return true;
         }
-        // A motion whose steps have shrunk so far that the horizon lies a thousand
-        // step limits away at the present pace is stopped now rather than after the
-        // limit: it would not get there anyway.
-        if self.steps > 0 && self.steps.is_multiple_of(PACE_CHECK) {
-            let done = self.t - self.t_start;
-            let pace = self.steps as f64 / done.max(f64::MIN_POSITIVE);
-            let ahead = pace * (self.t_end - self.t);
-            if ahead > 1e3 * self.settings.max_steps as f64 {
-                let why = format!(
-                    "the steps have shrunk to about {:.1e} time units at t = {}: at this \
-                     pace the horizon is about {ahead:.0e} steps away, beyond any step \
-                     limit, so the flow stops here",
-                    done / self.steps as f64,
-                    Time(self.t)
-                );
-                self.fail(Ending::StepLimit, why);
-                return true;
-            }
+        if let Some(why) = self.pace_exhausted() {
+            self.fail(Ending::StepLimit, why);
+            return true;
         }
         if let Some(e) = self.loop_.failure.borrow().clone() {
             let why = format!(
@@ -1310,6 +1309,29 @@ impl<'a, 'b> Run<'a, 'b> {
             return true;
         }
         false
+    }
+
+    /// A motion whose steps have shrunk so far that the horizon lies a thousand step
+    /// limits away at the present pace is stopped now rather than after the limit: it
+    /// would not get there anyway. Checked every [`PACE_CHECK`] steps; the reason, if so.
+    fn pace_exhausted(&self) -> Option<String> {
+        let (from_steps, from_t) = self.pace_from;
+        let steps = self.steps - from_steps;
+        if steps == 0 || !steps.is_multiple_of(PACE_CHECK) {
+            return None;
+        }
+        let done = self.t - from_t;
+        let pace = steps as f64 / done.max(f64::MIN_POSITIVE);
+        let ahead = pace * (self.t_end - self.t);
+        (ahead > 1e3 * self.settings.max_steps as f64).then(|| {
+            format!(
+                "the steps have shrunk to about {:.1e} time units at t = {}: at this pace \
+                 the horizon is about {ahead:.0e} steps away, beyond any step limit, so \
+                 the flow stops here",
+                done / steps as f64,
+                Time(self.t)
+            )
+        })
     }
 
     /// Give up after `MAX_RETRIES` rejected retries in a row, saying why.
