@@ -348,32 +348,25 @@ struct GradientField<'a> {
     cost: &'a dyn SpectralCost,
     /// Whether `cost` carries the barrier, so that the flow must stay in `F`.
     barred: bool,
-    /// The last point evaluated, its cost, gradient norm and velocity: the step loop
-    /// evaluates each accepted point last, so `done` and `invariance_rows` find them here.
-    last: RefCell<(Vec<f64>, f64, f64, Vec<f64>)>,
+    /// The last point evaluated: the step loop evaluates each accepted point last, so
+    /// `done`, `invariance_rows` and `jacobian` find it here.
+    last: RefCell<LastPoint>,
+}
+
+/// A point the field evaluated: its cost, gradient norm and the groups that move as one
+/// there.
+struct LastPoint {
+    x: Vec<f64>,
+    cost: f64,
+    gradient_norm: f64,
+    merged: Option<Merged>,
 }
 
 impl GradientField<'_> {
     /// The rows that keep each of [`Merged`]'s groups at `x` moving as one through the
     /// filter: `u_a − u_b = 0` for each row `b` of a group against its first row `a`.
     fn group_rows(&self, x: &[f64]) -> Vec<HalfSpace> {
-        let model = &self.controller.model;
-        let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
-        if pairs.is_empty() {
-            return Vec::new();
-        }
-        let cached = {
-            let last = self.last.borrow();
-            (last.0.as_slice() == x).then(|| last.3.clone())
-        };
-        let u = cached.unwrap_or_else(|| {
-            evaluate(model, x, self.cost)
-                .gradient
-                .iter()
-                .map(|g| -g)
-                .collect()
-        });
-        let Some(merged) = Merged::find(model.dim, x, &u, &pairs) else {
+        let Some(merged) = self.merged_at(x) else {
             return Vec::new();
         };
         let mut rows = Vec::new();
@@ -393,11 +386,33 @@ impl GradientField<'_> {
         rows
     }
 
+    /// The groups that move as one at `x` ([`Merged`]), from the cache when `x` was
+    /// evaluated last; the gradient is evaluated only where robots have met.
+    fn merged_at(&self, x: &[f64]) -> Option<Merged> {
+        {
+            let last = self.last.borrow();
+            if last.x.as_slice() == x {
+                return last.merged.clone();
+            }
+        }
+        let model = &self.controller.model;
+        let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
+        if pairs.is_empty() {
+            return None;
+        }
+        let u: Vec<f64> = evaluate(model, x, self.cost)
+            .gradient
+            .iter()
+            .map(|g| -g)
+            .collect();
+        Merged::find(model.dim, x, &u, &pairs)
+    }
+
     /// Cost and gradient norm at `x`, from the cache when `x` was evaluated last.
     fn at(&self, x: &[f64]) -> (f64, f64) {
         let last = self.last.borrow();
-        if last.0.as_slice() == x {
-            return (last.1, last.2);
+        if last.x.as_slice() == x {
+            return (last.cost, last.gradient_norm);
         }
         drop(last);
         let e = evaluate(&self.controller.model, x, self.cost);
@@ -412,15 +427,23 @@ impl VelocityField for GradientField<'_> {
     fn velocity(&self, x: &[f64]) -> Velocity {
         let e = evaluate(&self.controller.model, x, self.cost);
         let norm = e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
-        let u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
-        *self.last.borrow_mut() = (x.to_vec(), e.value, norm, u.clone());
-        if e.value.is_finite() {
-            let mut u = u;
-            let model = &self.controller.model;
+        let mut u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
+        let model = &self.controller.model;
+        let merged = e.value.is_finite().then(|| {
             let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
-            if let Some(merged) = Merged::find(model.dim, x, &u, &pairs) {
-                merged.average_rows(&mut u, 1);
-            }
+            Merged::find(model.dim, x, &u, &pairs)
+        });
+        let merged = merged.flatten();
+        if let Some(merged) = &merged {
+            merged.average_rows(&mut u, 1);
+        }
+        *self.last.borrow_mut() = LastPoint {
+            x: x.to_vec(),
+            cost: e.value,
+            gradient_norm: norm,
+            merged,
+        };
+        if e.value.is_finite() {
             Velocity::Move(u)
         } else {
             Velocity::Outside
@@ -541,17 +564,9 @@ impl VelocityField for GradientField<'_> {
                 *out = -h;
                 // The merged robots' velocity is their mean (`velocity`), so is its
                 // derivative; the pairs' own cone terms, opposite in the two rows, cancel.
-                let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
-                if !pairs.is_empty() {
-                    let u: Vec<f64> = evaluate(model, x, self.cost)
-                        .gradient
-                        .iter()
-                        .map(|g| -g)
-                        .collect();
-                    if let Some(merged) = Merged::find(model.dim, x, &u, &pairs) {
-                        let columns = out.ncols();
-                        merged.average_rows(out.as_mut_slice(), columns);
-                    }
+                if let Some(merged) = self.merged_at(x) {
+                    let columns = out.ncols();
+                    merged.average_rows(out.as_mut_slice(), columns);
                 }
                 true
             }
@@ -588,6 +603,7 @@ const VANISHED: f64 = 1e-6;
 /// approaching each other there, are one group, and the group's rows of the velocity get
 /// their mean. They stay at the gap they met at, and part again as soon as their
 /// velocities would pull them apart.
+#[derive(Clone)]
 struct Merged {
     /// Groups of more than one stacked coordinate (row `i·d + r` for robot `i`,
     /// coordinate `r`), each of which moves with its mean: a cluster's robots in every
@@ -1021,7 +1037,12 @@ impl Controller {
             controller: self,
             cost,
             barred,
-            last: RefCell::new((Vec::new(), f64::INFINITY, f64::INFINITY, Vec::new())),
+            last: RefCell::new(LastPoint {
+                x: Vec::new(),
+                cost: f64::INFINITY,
+                gradient_norm: f64::INFINITY,
+                merged: None,
+            }),
         };
         let settings = &self.settings;
         let flow = integrate(
