@@ -281,9 +281,7 @@ fn a_filtered_flow_whose_bdf_stalls_hands_over_to_projected_euler() {
     // there. Dopri5, which `auto` used to hand over to, crawled at the stiffness's step
     // size for more than five minutes (a sweep of random targets found it); projected
     // Euler converges in about 3 000 steps. The step budget below is 30 times that.
-    use spectral_design::design::realizability::TargetSpectrum;
-    use spectral_design::pipeline::random_safe_start;
-    use spectral_design::{Controller, FlowSettings, Integrator, SafetyFilter};
+    use spectral_design::FlowSettings;
     let t = Target::from_json(
         r#"{"name": "ten on a line", "dim": 1, "c": 2.791, "metric": "l2", "spacing": 0.0012680100759284608,
             "formation": [[0.20312352142992948], [0.11168007718564688], [0.029527029694899072],
@@ -298,23 +296,67 @@ fn a_filtered_flow_whose_bdf_stalls_hands_over_to_projected_euler() {
         .unwrap()
         .with_max_steps(100_000)
         .unwrap();
-    let controller = Controller::new(&t, &TargetSpectrum::resolve(&t), settings)
-        .unwrap()
-        .with_safety(SafetyFilter::new(radius, 1).unwrap())
-        .unwrap();
-    let start = random_safe_start(t.n, 1, 1, Some(radius), None).unwrap();
-    let r = controller.flow(&start).unwrap().report;
+    let r = handed_to_projected_euler(&t, radius, settings);
     assert!(r.motion.converged, "{}", r.motion.stop_reason);
-    assert!(
-        r.motion.switched_to_explicit_at.is_some(),
-        "BDF did not stall"
-    );
-    assert_eq!(r.motion.switched_to, Some(Integrator::ProjectedEuler));
-    let safety = r.motion.safety.as_ref().unwrap();
-    assert!(
-        safety.min_euclidean_distance >= radius,
+}
+
+/// The filtered flow of `t` from the seeded safe start, which must hand BDF's flow over
+/// to projected Euler and keep the radius.
+fn handed_to_projected_euler(
+    t: &Target,
+    radius: f64,
+    settings: spectral_design::FlowSettings,
+) -> spectral_design::FlowReport {
+    use spectral_design::design::realizability::TargetSpectrum;
+    use spectral_design::pipeline::random_safe_start;
+    use spectral_design::{Controller, Integrator, SafetyFilter};
+    let d = t.model.dim;
+    let controller = Controller::new(t, &TargetSpectrum::resolve(t), settings)
+        .unwrap()
+        .with_safety(SafetyFilter::new(radius, d).unwrap())
+        .unwrap();
+    let start = random_safe_start(t.n, d, 1, Some(radius), None).unwrap();
+    let r = controller.flow(&start).unwrap().report;
+    assert_eq!(
+        r.motion.switched_to,
+        Some(Integrator::ProjectedEuler),
         "{}",
-        safety.min_euclidean_distance
+        r.motion.stop_reason
+    );
+    let closest = r.motion.safety.as_ref().unwrap().min_euclidean_distance;
+    assert!(closest >= radius, "{closest} < {radius}");
+    r
+}
+
+#[test]
+fn a_filtered_flow_that_creeps_from_the_start_hands_over_to_projected_euler() {
+    // 24 robots, ℓ1, 3-D, five target moments, the pipeline's radius (a sweep of random
+    // targets found it): right where the contraction into F ends, BDF crept at 7·10⁻⁸ per
+    // step with Newton failing at every second one. The stall test's "under 1% of the
+    // elapsed time" could not hold so close to the start, and the pace test stopped the
+    // flow after 20 000 steps (150 s). With the window's pace tested instead, projected
+    // Euler takes over within the first 2 000 steps; under this step budget BDF alone
+    // ends at its step limit near t = 1.13.
+    use spectral_design::FlowSettings;
+    let t = Target::from_json(
+        r#"{"name": "sweep 5", "dim": 3, "c": 2.84, "metric": "l1", "n": 24,
+            "moments": [-9.251858538542972e-17, 0.9582273746867495, 2.29423011089963,
+                        8.168607639299285, 28.665887958180743],
+            "spacing": 0.06447049789971544}"#,
+    )
+    .unwrap();
+    let radius = 0.9 * t.constraints.spacing / 3f64.sqrt();
+    let settings = FlowSettings::default()
+        .with_horizon(0.5)
+        .unwrap()
+        .with_max_steps(5_000)
+        .unwrap();
+    let r = handed_to_projected_euler(&t, radius, settings);
+    assert_eq!(
+        r.motion.ended_by,
+        Ending::Horizon,
+        "{}",
+        r.motion.stop_reason
     );
 }
 

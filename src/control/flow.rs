@@ -463,6 +463,13 @@ impl VelocityField for GradientField<'_> {
         if speed >= settings.gradient_tolerance {
             return None;
         }
+        // Slow is not held: a flow that crosses the tolerance a little ahead of its
+        // gradient (the filter trimming 8–22% of a push of 1.0–1.4·10⁻⁹, on four sweep
+        // targets) is still converging, and goes on until its gradient is below the
+        // tolerance too.
+        if gradient_norm >= settings.gradient_tolerance && speed >= HELD * gradient_norm {
+            return None;
+        }
         Some(if gradient_norm < settings.gradient_tolerance {
             // Every weight is a factor of the cost's gradient, so a formation whose
             // links have all vanished (robots many times 1/c apart: a start far away, or
@@ -579,6 +586,11 @@ impl VelocityField for GradientField<'_> {
 /// flow to count as one whose network has vanished ([`Ending::Stationary`]): `m_2` is the
 /// mean squared weight, so at 10⁻⁶ of the target's the links are a thousandth as strong.
 const VANISHED: f64 = 1e-6;
+
+/// A flow at rest under the filter is held by it ([`Ending::Deadlock`]) when its speed is
+/// below `HELD` times the gradient norm: the filter takes away more than half of the
+/// controller's push.
+const HELD: f64 = 0.5;
 
 /// Robots that have met and move on as one.
 ///
@@ -1280,6 +1292,73 @@ pub fn random_start(n: usize, dim: usize, seed: u64) -> Formation {
 mod tests {
     use super::*;
     use crate::model::network::Metric;
+
+    /// At rest under the filter: a speed below the tolerance is a deadlock only when the
+    /// filter has taken away more than half of the push; a speed that trails a gradient
+    /// just above the tolerance is a flow still converging, and it goes on.
+    #[test]
+    fn a_flow_is_held_only_when_the_filter_takes_most_of_its_push() {
+        fn field(c: &Controller) -> GradientField<'_> {
+            GradientField {
+                controller: c,
+                cost: c.cost.as_ref(),
+                barred: true,
+                last: RefCell::new(LastPoint {
+                    x: Vec::new(),
+                    cost: f64::INFINITY,
+                    gradient_norm: f64::INFINITY,
+                    merged: None,
+                }),
+            }
+        }
+        let hexagon: Vec<[f64; 2]> = (0..6)
+            .map(|k| f64::from(k) * std::f64::consts::FRAC_PI_3)
+            .map(|a| [a.cos(), a.sin()])
+            .chain([[0.0, 0.0]])
+            .collect();
+        let t = Target::from_json(
+            &serde_json::json!({"dim": 2, "c": 1, "metric": "l2", "formation": hexagon})
+                .to_string(),
+        )
+        .unwrap();
+        let ts = TargetSpectrum::of(&t).unwrap();
+        let with_tolerance = |gradient: f64| {
+            let settings = FlowSettings::default()
+                .with_tolerances(1e-300, gradient)
+                .unwrap();
+            Controller::new(&t, &ts, settings).unwrap()
+        };
+        // The hexagon shrunk by a tenth and jittered: every weight larger, so inside F,
+        // and off the target, so the gradient does not vanish.
+        let x: Vec<f64> = hexagon
+            .iter()
+            .flatten()
+            .enumerate()
+            .map(|(k, v)| 0.9 * v + 1e-2 * (k as f64).sin())
+            .collect();
+        let probe = with_tolerance(1e-9);
+        assert!(probe.in_feasible_set(&x));
+        let Velocity::Move(u) = field(&probe).velocity(&x) else {
+            panic!("x is inside F");
+        };
+        let g = u.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(g > 1e-6, "{g}");
+        let scaled = |k: f64| u.iter().map(|v| k * v).collect::<Vec<f64>>();
+        // The gradient just above the tolerance, the speed below it.
+        let above = with_tolerance(0.99 * g);
+        let f = field(&above);
+        assert_eq!(
+            f.done(&x, &scaled(0.9)),
+            None,
+            "trimmed by 10%: still moving"
+        );
+        let held = f.done(&x, &scaled(0.3)).expect("trimmed by 70%: held");
+        assert_eq!(held.1, Ending::Deadlock, "{}", held.0);
+        // The gradient below the tolerance too: converged.
+        let below = with_tolerance(1.01 * g);
+        let done = field(&below).done(&x, &scaled(0.9)).expect("converged");
+        assert_eq!(done.1, Ending::Converged, "{}", done.0);
+    }
 
     /// Under ℓ1 two robots that share one coordinate and close in it move with the mean
     /// of that coordinate's velocities, and only that coordinate; under ℓ2 the same two

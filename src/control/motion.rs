@@ -1188,11 +1188,9 @@ impl<'a, 'b> Run<'a, 'b> {
         }
         let mut retries = 0;
         let mut y = diffsol::FaerVec::zeros(self.x.len(), Default::default());
-        // A filtered stiff motion whose BDF steps shrink without Newton failing (so the
-        // stall test below never fires) goes to projected Euler when the pace test would
-        // stop it: a 24-robot ℓ1 flow in 3-D crept at steps of 1.8·10⁻⁷ right after its
-        // contraction into F, accepted every one, and the pace test stopped it after
-        // 20 000 steps (170 s); projected Euler alone converges in 12 s.
+        // A filtered stiff motion whose BDF steps shrink where the stall test below does
+        // not see it goes to projected Euler when the pace test would stop it, rather
+        // than stopping: projected Euler holds the filter's velocity over its steps.
         let to_projected = watch_stall && self.loop_.safety.is_some() && self.loop_.field.stiff();
         while self.ending.is_none() {
             if to_projected && self.pace_exhausted().is_some() {
@@ -1270,10 +1268,20 @@ impl<'a, 'b> Run<'a, 'b> {
                     // mutated, horizon 5) crawled at 2e-3 per window, under 1% of the
                     // elapsed time but above 1e-4 of that short horizon, through the
                     // million-step limit in three minutes; Dopri5 finishes it in 1.4 s.
+                    //
+                    // A filtered stiff flow goes to projected Euler without the 1% test
+                    // once the window's pace puts the horizon beyond reach (the pace
+                    // test's rule): its creep can begin right where the flow does, at
+                    // the end of the contraction into F, so that the window is a large
+                    // share of the elapsed time. A 24-robot ℓ1 flow in 3-D crept there
+                    // at 7·10⁻⁸ per step with Newton failing at every second one, and
+                    // reached the pace test after 20 000 steps (150 s).
                     let left = self.settings.max_steps.saturating_sub(self.steps) as f64;
                     let window = STALL_WINDOW as f64;
                     if (t_new - t_old) * left < window * (self.t_end - t_new)
-                        && t_new - t_old < 0.01 * (t_old - self.t_start)
+                        && (t_new - t_old < 0.01 * (t_old - self.t_start)
+                            || to_projected
+                                && self.beyond_reach(STALL_WINDOW, t_new - t_old).is_some())
                         && fails - fails_old >= STALL_WINDOW / 4
                     {
                         return true;
@@ -1321,9 +1329,7 @@ impl<'a, 'b> Run<'a, 'b> {
             return None;
         }
         let done = self.t - from_t;
-        let pace = steps as f64 / done.max(f64::MIN_POSITIVE);
-        let ahead = pace * (self.t_end - self.t);
-        (ahead > 1e3 * self.settings.max_steps as f64).then(|| {
+        self.beyond_reach(steps, done).map(|ahead| {
             format!(
                 "the steps have shrunk to about {:.1e} time units at t = {}: at this pace \
                  the horizon is about {ahead:.0e} steps away, beyond any step limit, so \
@@ -1332,6 +1338,14 @@ impl<'a, 'b> Run<'a, 'b> {
                 Time(self.t)
             )
         })
+    }
+
+    /// The steps still needed to the horizon, if at the pace of `steps` steps over
+    /// `done` time units that is more than a thousand step limits.
+    fn beyond_reach(&self, steps: usize, done: f64) -> Option<f64> {
+        let pace = steps as f64 / done.max(f64::MIN_POSITIVE);
+        let ahead = pace * (self.t_end - self.t);
+        (ahead > 1e3 * self.settings.max_steps as f64).then_some(ahead)
     }
 
     /// Give up after `MAX_RETRIES` rejected retries in a row, saying why.
