@@ -254,6 +254,63 @@ fn a_proved_unrealizable_line_target_runs_one_round_of_starts() {
     assert_eq!(r.starts, 16);
 }
 
+/// 40 robots on a line (a sweep of random targets found it): no start of a round
+/// reaches the target's spectrum, and the rounds on a line ran for minutes. The target's
+/// own formation meets its spacing and workspace, so the check holds it as a
+/// certificate, and the design returns it, saying so.
+#[test]
+fn a_formation_target_whose_starts_all_fail_gets_its_own_formation() {
+    let t = Target::from_json(T006).unwrap();
+    let ts = TargetSpectrum::resolve(&t);
+    let settings = DesignSettings::default().with_starts(2).unwrap();
+    let r = Designer::new(&t, &ts, settings).unwrap().run(&check(&t));
+    assert!(r.certificate, "a start succeeded: {}", r.max_error);
+    assert_eq!((r.starts, r.successes, r.runs.len()), (2, 0, 3));
+    assert_eq!(r.verdict, Verdict::Realizable);
+    assert!(
+        r.max_error <= 1e-12 && r.violation == 0.0,
+        "{}",
+        r.max_error
+    );
+    let spectral_design::model::target::Spec::Formation(f) = &t.spec else {
+        panic!("a formation target");
+    };
+    // Up to the rounding of the search's units and back.
+    let off = r
+        .formation
+        .concat()
+        .iter()
+        .zip(f.coords())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(off <= 1e-12, "{off}");
+    // The same through the command line, in its table and its JSON.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("t006.json");
+    std::fs::write(&file, T006).unwrap();
+    let file = file.to_str().unwrap();
+    let out = run(&["optimize", file, "--starts", "2"]);
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{table}");
+    assert!(
+        table.contains("the target's own, the check's certificate"),
+        "{table}"
+    );
+    let v = json_ok(&run(&["optimize", file, "--starts", "2", "--json"]));
+    assert_eq!(v["certificate"], true);
+    // A target whose starts succeed does not say it.
+    let hex = json_ok(&run(&[
+        "optimize",
+        &target("hex.json"),
+        "--starts",
+        "2",
+        "--json",
+    ]));
+    assert!(hex["successes"].as_u64().unwrap() >= 1);
+    assert!(hex.get("certificate").is_none());
+    const T006: &str = r#"{"name": "sweep 6", "dim": 1, "c": 2.499, "metric": "l2", "formation": [[1.8318883300305466], [0.9277087824361815], [0.681465255287019], [1.665916407976769], [2.877776634821987], [2.3223479436709606], [0.547563109626764], [1.1368539332351826], [2.5671346636102457], [2.924431723842025], [0.2091184568462949], [0.812740906596504], [3.0546161214298375], [1.9170441832492757], [0.10143642262321084], [2.351086844906292], [0.3596111851523722], [3.0721103555346616], [0.4776741588833475], [2.450612627212182], [0.45018187328612835], [1.2177247114695469], [0.08281969587957112], [2.9042853806345077], [2.4596767020627293], [1.179563192866942], [0.23550257448576636], [0.017855866791731696], [0.4350136719864318], [2.669018211735193], [0.4115390762206356], [1.127319868231244], [1.420094993495778], [0.9082016262750637], [0.13026704853838506], [1.3384584371091395], [0.2333655962783319], [1.2396365139765269], [0.10158789341950178], [0.8267793568285148]], "spacing": 0.00012117663703274939, "workspace": {"min": [-0.1821441332082683], "max": [3.272110355534662]}}"#;
+}
+
 #[test]
 fn a_fixed_seed_gives_identical_output() {
     let args = [

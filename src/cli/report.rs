@@ -248,6 +248,12 @@ pub fn design_table(
         },
         r.successes
     );
+    if r.certificate {
+        let _ = writeln!(
+            s,
+            "no start succeeded: the formation is the target's own, the check's certificate"
+        );
+    }
     let _ = writeln!(s);
     formation_rows(&mut s, "best formation:", &r.formation);
     if let Some(t) = &r.target_eigenvalues {
@@ -305,12 +311,17 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
                 .as_ref()
                 .map(|d| {
                     format!(
-                        "{} {:.3e}, violation {:.1e}, {} of {} starts succeeded, {:.3} s",
+                        "{} {:.3e}, violation {:.1e}, {} of {} starts succeeded{}, {:.3} s",
                         d.error_measure.label().trim_start_matches("max "),
                         d.max_error,
                         d.violation,
                         d.successes,
                         d.starts,
+                        if d.certificate {
+                            " (the target's own formation is used)"
+                        } else {
+                            ""
+                        },
                         d.time_s
                     )
                 })

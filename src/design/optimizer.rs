@@ -27,7 +27,7 @@ use crate::design::realizability::{TargetSpectrum, packing_condition};
 use crate::model::error::{SettingError, SpectrumError};
 use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel, uniform_in_box};
 use crate::model::spectrum::Parallelism;
-use crate::model::target::{Constraints, Target};
+use crate::model::target::{Constraints, Spec, Target};
 use crate::model::{qp, spectrum};
 
 /// From this many robots on, targets with a known spectrum and no constraints are
@@ -395,6 +395,11 @@ pub struct DesignReport {
     pub stopped_early: bool,
     /// Starts that reached the tolerance with every constraint met.
     pub successes: usize,
+    /// Whether no start succeeded and the formation is the check's certificate, the
+    /// target's own formation (written only then). It is the last of `runs`, not counted
+    /// in `starts`.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub certificate: bool,
     /// Cost searched.
     pub cost: SearchCost,
     /// Distinct solutions kept (the best first), one row per robot each.
@@ -671,6 +676,34 @@ impl<'a> Designer<'a> {
         }
     }
 
+    /// The target's own formation as a successful run (index `index`, in search units),
+    /// when it is the check's certificate: a formation target that meets its constraints.
+    fn certificate(
+        &self,
+        check: &crate::design::realizability::CheckReport,
+        index: usize,
+    ) -> Option<StartResult> {
+        let Spec::Formation(f) = &self.target.spec else {
+            return None;
+        };
+        if check.verdict != crate::design::realizability::Verdict::Realizable {
+            return None;
+        }
+        let clock = Instant::now();
+        let x: Vec<f64> = f.coords().iter().map(|v| v * self.unit).collect();
+        let (error, violation) = (self.search_error(&x), self.constraint_set().violation(&x));
+        (error <= SUCCESS_TOLERANCE && violation <= FEASIBILITY_TOLERANCE).then(|| StartResult {
+            start: index,
+            x,
+            error,
+            violation,
+            success: true,
+            evaluations: 1,
+            line_search_failures: 0,
+            time_s: clock.elapsed().as_secs_f64(),
+        })
+    }
+
     /// Whether the starts run Levenberg–Marquardt ([`LEVENBERG_FROM`]).
     fn uses_levenberg(&self) -> bool {
         self.spectrum.eigenvalues.is_some()
@@ -890,6 +923,17 @@ impl<'a> Designer<'a> {
             }
         };
         run_until(&mut runs, &mut next, total, self.settings.keep);
+        // A formation target that meets its own constraints is a solution the check
+        // already holds: when no start found one it is the answer, and on a line it
+        // spares the rounds below, which took 191 s (496 starts, one success) on 32
+        // robots and 251 s on 40 (512 starts, none: best error 3.7e-5).
+        let certificate = runs
+            .iter()
+            .all(|r| !r.success)
+            .then(|| self.certificate(check, next))
+            .flatten();
+        let certified = certificate.is_some();
+        runs.extend(certificate);
         if self.target.model.dim == 1
             && check.verdict != crate::design::realizability::Verdict::Unrealizable
         {
@@ -912,7 +956,7 @@ impl<'a> Designer<'a> {
         let d = model.dim;
         let eigenvalues = spectrum::eigenvalues(&model.spectral_matrix(&best.x));
         let formation = Formation::new(d, self.physical(&best.x)).expect("kept starts are finite");
-        let successes = runs.iter().filter(|r| r.success).count();
+        let successes = runs.iter().filter(|r| r.success).count() - usize::from(certified);
         let mut verdict = check.verdict;
         if verdict == crate::design::realizability::Verdict::Unknown && best.success {
             verdict = crate::design::realizability::Verdict::Realizable;
@@ -947,8 +991,9 @@ impl<'a> Designer<'a> {
                 .collect(),
             min_distance: formation.min_distance(model.metric).0,
             violation: best_violation,
-            starts: runs.len(),
+            starts: runs.len() - usize::from(certified),
             stopped_early: runs.len() < total,
+            certificate: certified,
             successes,
             cost: self.kind,
             solutions: solutions
