@@ -1,5 +1,5 @@
-//! Design-then-go: the assignment is optimal (brute force over every relabelling for
-//! n ≤ 7), the alignment keeps the spectrum and the workspace, and the robots arrive.
+//! Design-then-go: the assignment is optimal for the sum of squared travel (brute force
+//! over every relabelling for n ≤ 7) and keeps the order on a line, the alignment keeps the spectrum and the workspace, and the robots arrive.
 
 mod common;
 
@@ -17,6 +17,18 @@ fn travel(x: &[f64], y: &[f64], d: usize, perm: &[usize]) -> f64 {
     perm.iter()
         .enumerate()
         .map(|(i, &j)| Metric::L2.distance(&x[i * d..(i + 1) * d], &y[j * d..(j + 1) * d]))
+        .sum()
+}
+
+/// The objective the assignment minimises: the sum of squared travel.
+fn squared(x: &[f64], y: &[f64], d: usize, perm: &[usize]) -> f64 {
+    perm.iter()
+        .enumerate()
+        .map(|(i, &j)| {
+            Metric::L2
+                .distance(&x[i * d..(i + 1) * d], &y[j * d..(j + 1) * d])
+                .powi(2)
+        })
         .sum()
 }
 
@@ -42,7 +54,7 @@ fn permutations(n: usize) -> Vec<Vec<usize>> {
 fn brute_force(x: &[f64], y: &[f64], d: usize) -> f64 {
     permutations(x.len() / d)
         .iter()
-        .map(|p| travel(x, y, d, p))
+        .map(|p| squared(x, y, d, p))
         .fold(f64::INFINITY, f64::min)
 }
 
@@ -60,11 +72,21 @@ fn assignment_matches_brute_force_for_n_up_to_7() {
                 seen.sort();
                 assert_eq!(seen, (0..n).collect::<Vec<_>>(), "a permutation");
                 assert!((total - travel(&x, &y, d, &a)).abs() < 1e-12);
-                let best = brute_force(&x, &y, d);
+                let (sum, best) = (squared(&x, &y, d, &a), brute_force(&x, &y, d));
                 assert!(
-                    total <= best + 1e-9 * (1.0 + best),
-                    "n = {n}, d = {d}: Hungarian {total} > brute force {best}"
+                    sum <= best + 1e-9 * (1.0 + best),
+                    "n = {n}, d = {d}: Hungarian {sum} > brute force {best}"
                 );
+                if d == 1 {
+                    // On a line the order is kept, so no robot has to pass another.
+                    let order = |v: &[f64], idx: &[usize]| {
+                        let mut o: Vec<usize> = (0..n).collect();
+                        o.sort_by(|&p, &q| v[idx[p]].total_cmp(&v[idx[q]]));
+                        o
+                    };
+                    let identity: Vec<usize> = (0..n).collect();
+                    assert_eq!(order(&x, &identity), order(&y, &a), "{x:?} → {y:?}");
+                }
             }
         }
     }
@@ -96,10 +118,11 @@ fn aligned_assignment_is_optimal_for_its_placement_and_keeps_the_spectrum() {
             let best = brute_force(&robots, &goals, d);
             let total = travel(&robots, &goals, d, &identity);
             assert!((total - a.total_travel).abs() < 1e-9);
-            assert!(total <= best + 1e-9 * (1.0 + best), "{total} vs {best}");
+            let sum = squared(&robots, &goals, d, &identity);
+            assert!(sum <= best + 1e-9 * (1.0 + best), "{sum} vs {best}");
             // No worse than placing the design where it is, without moving it.
             let unmoved = brute_force(&robots, &design, d);
-            assert!(total <= unmoved + 1e-9, "{total} vs unmoved {unmoved}");
+            assert!(sum <= unmoved + 1e-9, "{sum} vs unmoved {unmoved}");
         }
     }
 }

@@ -3,9 +3,10 @@
 //! The spectrum of a formation does not change under translation, relabelling, and the
 //! isometries of the metric: every rotation and reflection for ℓ2, the square's or cube's
 //! symmetries (signed permutations of the axes) for ℓ1. So before moving, the designed
-//! formation is placed where the robots travel least ([`align`]): over those isometries,
+//! formation is placed where the robots' squared travel is least ([`align`]): over those isometries,
 //! translations that keep it inside the workspace, and the assignment of robots to slots,
-//! which for a fixed placement is solved exactly by the Hungarian algorithm ([`assign`]).
+//! which for a fixed placement is solved exactly by the Hungarian algorithm ([`assign`]),
+//! all for the least sum of squared travel, whose paths keep the robots apart.
 //! Then each robot runs the go-to-goal law `u_i = k (g_i − x_i)` (straight lines), through
 //! the safety filter when one is on.
 
@@ -46,9 +47,22 @@ pub struct Alignment {
 }
 
 /// The optimal assignment of robots `x` to slots `y` (stacked, `dim` coordinates each)
-/// for total Euclidean travel: `(assignment, total)`, with `assignment[i]` the slot of
-/// robot `i`. Kuhn–Munkres on integer weights, scaled so the largest is `10¹²`; the total
-/// is therefore optimal to a relative `n·10⁻¹²`.
+/// for the least sum of squared Euclidean distances: `(assignment, total)`, with
+/// `assignment[i]` the slot of robot `i` and `total` the straight-line travel
+/// `Σ_i ‖y_{assignment[i]} − x_i‖` the robots then drive. Kuhn–Munkres on integer
+/// weights, scaled so the largest is `10¹²`; the sum of squares is therefore optimal to a
+/// relative `n·10⁻¹²`.
+///
+/// Why squares and not travel itself: the go-to-goal law moves every robot on its
+/// straight line with the same time course, `x_i(t) = g_i + (x_i(0) − g_i)e^{−kt}`, and
+/// along such paths the assignment of least squared travel keeps the robots apart
+/// (Turpin, Michael and Kumar's CAPT, 2014: with starts and goals at least `2√2·R` apart,
+/// robots of radius `R` never collide); on a line it keeps their order. Least travel
+/// has ties that do neither: on a line, two robots that both move right travel as much in
+/// either order, and the Hungarian algorithm picked the order in which one must pass the
+/// other, which the safety filter forbids (random 24- and 40-robot line targets stopped
+/// at the horizon with eigenvalue errors of 1.83 and 0.66, against 0.10 and 0.065 with
+/// squares).
 ///
 /// ```
 /// use spectral_design::control::direct::assign;
@@ -57,30 +71,51 @@ pub struct Alignment {
 /// let (a, total) = assign(&robots, &slots, 2);
 /// assert_eq!(a, vec![1, 0]);
 /// assert!((total - 0.2).abs() < 1e-9);
+/// // On a line the order is kept, though reversing the pair travels as far.
+/// let (a, _) = assign(&[0.0, 1.0], &[2.0, 3.0], 1);
+/// assert_eq!(a, vec![0, 1]);
 /// ```
 pub fn assign(x: &[f64], y: &[f64], dim: usize) -> (Vec<usize>, f64) {
+    let (assignment, _) = assign_squared(x, y, dim);
+    let total = travel(x, y, dim, &assignment);
+    (assignment, total)
+}
+
+/// [`assign`]'s assignment and its sum of squared distances.
+fn assign_squared(x: &[f64], y: &[f64], dim: usize) -> (Vec<usize>, f64) {
     let n = x.len() / dim;
-    let dist: Vec<f64> = (0..n * n)
+    let squared: Vec<f64> = (0..n * n)
         .map(|k| {
             let (i, j) = (k / n, k % n);
-            Metric::L2.distance(&x[i * dim..(i + 1) * dim], &y[j * dim..(j + 1) * dim])
+            Metric::L2
+                .distance(&x[i * dim..(i + 1) * dim], &y[j * dim..(j + 1) * dim])
+                .powi(2)
         })
         .collect();
-    let largest = dist.iter().copied().fold(0.0, f64::max);
+    let largest = squared.iter().copied().fold(0.0, f64::max);
     let scale = if largest > 0.0 { 1e12 / largest } else { 1.0 };
     let weights = Matrix::from_vec(
         n,
         n,
-        dist.iter().map(|d| (d * scale).round() as i64).collect(),
+        squared.iter().map(|d| (d * scale).round() as i64).collect(),
     )
     .expect("an n × n matrix");
     let (_, assignment) = kuhn_munkres_min(&weights);
     let total = assignment
         .iter()
         .enumerate()
-        .map(|(i, &j)| dist[i * n + j])
+        .map(|(i, &j)| squared[i * n + j])
         .sum();
     (assignment, total)
+}
+
+/// The straight-line travel `Σ_i ‖y_{assignment[i]} − x_i‖`.
+fn travel(x: &[f64], y: &[f64], dim: usize, assignment: &[usize]) -> f64 {
+    assignment
+        .iter()
+        .enumerate()
+        .map(|(i, &j)| Metric::L2.distance(&x[i * dim..(i + 1) * dim], &y[j * dim..(j + 1) * dim]))
+        .sum()
 }
 
 /// Candidate isometries: signed permutations of the axes (the symmetries of the square or
@@ -174,10 +209,11 @@ fn fit_translation(
 }
 
 /// Place the designed formation `p` for robots at `x` (both stacked): the isometry of
-/// `model`'s metric, translation inside `workspace` and assignment with least total
-/// straight-line travel found from every candidate isometry (alternating Hungarian
-/// assignment and, for ℓ2, orthogonal Procrustes). The assignment is optimal for the
-/// placement returned.
+/// `model`'s metric, translation inside `workspace` and assignment with the least sum of
+/// squared straight-line travel ([`assign`] says why squares) found from every candidate
+/// isometry (alternating Hungarian assignment and the placement: orthogonal Procrustes
+/// for ℓ2, the translation for ℓ1, each exact for the same sum). The assignment is
+/// optimal for the placement returned.
 ///
 /// ```
 /// use spectral_design::{Metric, NetworkModel};
@@ -208,8 +244,9 @@ pub fn align(
             workspace.is_none(),
         ),
     };
-    let (total, q, t, assignment) = best;
+    let (_, q, t, assignment) = best;
     let y = apply(&q, &t, p, d);
+    let total = travel(x, &y, d, &assignment);
     let goals: Vec<Vec<f64>> = assignment
         .iter()
         .map(|&j| y[j * d..(j + 1) * d].to_vec())
@@ -231,7 +268,7 @@ pub fn align(
     }
 }
 
-/// (total travel, isometry, translation, assignment)
+/// (sum of squared travel, isometry, translation, assignment)
 type Placement = (f64, DMatrix<f64>, Vec<f64>, Vec<usize>);
 
 /// The best placement from every candidate isometry whose rotated design fits the
@@ -257,7 +294,7 @@ fn best_placement(
         };
         let mut assignment: Vec<usize> = Vec::new();
         for _ in 0..50 {
-            let (a, _) = assign(x, &apply(&q, &t, p, d), d);
+            let (a, _) = assign_squared(x, &apply(&q, &t, p, d), d);
             if a == assignment {
                 break;
             }
@@ -300,7 +337,7 @@ fn best_placement(
                 t = fit_translation(&qp, &wanted, workspace, d).unwrap_or(t);
             }
         }
-        let (a, total) = assign(x, &apply(&q, &t, p, d), d);
+        let (a, total) = assign_squared(x, &apply(&q, &t, p, d), d);
         if best
             .as_ref()
             .is_none_or(|b| total < b.0 - 1e-12 * (1.0 + b.0))
