@@ -6,7 +6,7 @@
 //!   *designed* formation's spectrum ([`crate::control::flow`]). When the requested spectrum is
 //!   not met exactly, that is the nearest feasible one found, and the report says so;
 //! - **direct**: the same robots drive straight to the designed formation, aligned and
-//!   assigned for least travel ([`crate::control::direct`]);
+//!   assigned for the least squared travel ([`crate::control::direct`]);
 //! - **comparison**: both motions measured the same way.
 //!
 //! Both motions can pass through the safety filter ([`crate::control::safety`]).

@@ -212,8 +212,9 @@ fn fit_translation(
 /// `model`'s metric, translation inside `workspace` and assignment with the least sum of
 /// squared straight-line travel ([`assign`] says why squares) found from every candidate
 /// isometry (alternating Hungarian assignment and the placement: orthogonal Procrustes
-/// for ℓ2, the translation for ℓ1, each exact for the same sum). The assignment is
-/// optimal for the placement returned.
+/// for ℓ2, the translation for ℓ1, for the same sum; a workspace clamps the translation
+/// after Procrustes, so that step is then a heuristic). The assignment is optimal for
+/// the placement returned.
 ///
 /// ```
 /// use spectral_design::{Metric, NetworkModel};

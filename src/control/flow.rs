@@ -359,6 +359,8 @@ struct LastPoint {
     x: Vec<f64>,
     cost: f64,
     gradient_norm: f64,
+    /// The norm of the controller's velocity (the groups averaged).
+    push: f64,
     merged: Option<Merged>,
 }
 
@@ -408,18 +410,15 @@ impl GradientField<'_> {
         Merged::find(model.dim, x, &u, &pairs)
     }
 
-    /// Cost and gradient norm at `x`, from the cache when `x` was evaluated last.
-    fn at(&self, x: &[f64]) -> (f64, f64) {
-        let last = self.last.borrow();
-        if last.x.as_slice() == x {
-            return (last.cost, last.gradient_norm);
+    /// Cost, gradient norm and the controller's speed (its velocity's norm, after the
+    /// groups that move as one are averaged) at `x`, from the cache when `x` was
+    /// evaluated last.
+    fn at(&self, x: &[f64]) -> (f64, f64, f64) {
+        if self.last.borrow().x.as_slice() != x {
+            self.velocity(x);
         }
-        drop(last);
-        let e = evaluate(&self.controller.model, x, self.cost);
-        (
-            e.value,
-            e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt(),
-        )
+        let last = self.last.borrow();
+        (last.cost, last.gradient_norm, last.push)
     }
 }
 
@@ -441,6 +440,7 @@ impl VelocityField for GradientField<'_> {
             x: x.to_vec(),
             cost: e.value,
             gradient_norm: norm,
+            push: u.iter().map(|v| v * v).sum::<f64>().sqrt(),
             merged,
         };
         if e.value.is_finite() {
@@ -452,7 +452,7 @@ impl VelocityField for GradientField<'_> {
 
     fn done(&self, x: &[f64], applied: &[f64]) -> Option<(String, Ending)> {
         let settings = &self.controller.settings;
-        let (cost, gradient_norm) = self.at(x);
+        let (cost, gradient_norm, push) = self.at(x);
         if cost < settings.cost_tolerance {
             return Some((
                 format!("cost {cost:.3e} below tolerance"),
@@ -466,8 +466,9 @@ impl VelocityField for GradientField<'_> {
         // Slow is not held: a flow that crosses the tolerance a little ahead of its
         // gradient (the filter trimming 8–22% of a push of 1.0–1.4·10⁻⁹, on four sweep
         // targets) is still converging, and goes on until its gradient is below the
-        // tolerance too.
-        if gradient_norm >= settings.gradient_tolerance && speed >= HELD * gradient_norm {
+        // tolerance too. The push is the controller's velocity, in which robots that move
+        // as one share their mean, not the raw gradient.
+        if gradient_norm >= settings.gradient_tolerance && speed >= HELD * push {
             return None;
         }
         Some(if gradient_norm < settings.gradient_tolerance {
@@ -588,8 +589,7 @@ impl VelocityField for GradientField<'_> {
 const VANISHED: f64 = 1e-6;
 
 /// A flow at rest under the filter is held by it ([`Ending::Deadlock`]) when its speed is
-/// below `HELD` times the gradient norm: the filter takes away more than half of the
-/// controller's push.
+/// below `HELD` times the controller's: the filter takes away more than half of its push.
 const HELD: f64 = 0.5;
 
 /// Robots that have met and move on as one.
@@ -1053,6 +1053,7 @@ impl Controller {
                 x: Vec::new(),
                 cost: f64::INFINITY,
                 gradient_norm: f64::INFINITY,
+                push: f64::INFINITY,
                 merged: None,
             }),
         };
@@ -1307,6 +1308,7 @@ mod tests {
                     x: Vec::new(),
                     cost: f64::INFINITY,
                     gradient_norm: f64::INFINITY,
+                    push: f64::INFINITY,
                     merged: None,
                 }),
             }

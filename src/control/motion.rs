@@ -1015,8 +1015,9 @@ struct Run<'a, 'b> {
 
 /// A BDF run counts as stalled when over its last `STALL_WINDOW` accepted steps the time
 /// advanced so little that, at that pace, the rest of the horizon would take more steps
-/// than the step limit leaves, and by less than 1% of the time already elapsed, while
-/// Newton failed at least once every four steps. 1000 steps, not fewer: a 200-robot flow
+/// than the step limit leaves, and by less than 1% of the time already elapsed (in a
+/// filtered stiff flow, or so little that the horizon is a thousand step limits away),
+/// while Newton failed at least once every four steps. 1000 steps, not fewer: a 200-robot flow
 /// slows down for a few hundred steps near t = 0.005 and recovers.
 const STALL_WINDOW: usize = 1000;
 

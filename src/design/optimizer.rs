@@ -115,7 +115,9 @@ pub struct DesignSettings {
 }
 
 /// On a line (`d = 1`), when none of a design's starts succeeds, up to this many rounds of
-/// as many starts run in all, until one does ([`DesignSettings::with_line_rounds`]).
+/// as many starts run in all, until one does ([`DesignSettings::with_line_rounds`]). A
+/// formation target that meets its own constraints gets its own formation instead
+/// ([`DesignReport::certificate`]).
 ///
 /// Why on a line only: there robots cannot pass each other without meeting, so a start
 /// keeps its order, and only starts near a right order succeed. Measured on random 1-D
@@ -149,7 +151,8 @@ impl DesignSettings {
     }
 
     /// On a line, the most rounds of [`DesignSettings::starts`] starts that run while none
-    /// succeeds (≥ 1; 1 runs the starts once, as in 2-D and 3-D; default [`LINE_ROUNDS`]).
+    /// succeeds (≥ 1; 1 runs the starts once, as in 2-D and 3-D; default [`LINE_ROUNDS`]),
+    /// unless the target's own formation is a certificate ([`DesignReport::certificate`]).
     ///
     /// ```
     /// use spectral_design::design::DesignSettings;
@@ -404,7 +407,7 @@ pub struct DesignReport {
     pub cost: SearchCost,
     /// Distinct solutions kept (the best first), one row per robot each.
     pub solutions: Vec<Vec<Vec<f64>>>,
-    /// Every start.
+    /// Every start, and last the certificate when it was used.
     pub runs: Vec<StartResult>,
     /// Wall-clock time of the whole run.
     pub time_s: f64,
@@ -896,10 +899,11 @@ impl<'a> Designer<'a> {
     /// Every start runs, except on the Levenberg–Marquardt path ([`LEVENBERG_FROM`]),
     /// where a start at n = 1000 takes 10–25 s: there the starts run in waves of as many
     /// as the rayon pool has threads, and the run stops after the first wave that brings
-    /// the successes to the number of solutions to keep. On a line, rounds of as many
+    /// the successes to the number of solutions to keep. When no start has succeeded, a
+    /// formation target that meets its own constraints gets its own formation, the check's
+    /// certificate ([`DesignReport::certificate`]). Otherwise, on a line, rounds of as many
     /// starts again follow while none has succeeded ([`LINE_ROUNDS`]), unless the check
-    /// proved the target unrealizable. The report's
-    /// `starts` says how many ran.
+    /// proved the target unrealizable. The report's `starts` says how many ran.
     pub fn run(&self, check: &crate::design::realizability::CheckReport) -> DesignReport {
         let clock = Instant::now();
         let total = self.settings.starts;
@@ -992,7 +996,7 @@ impl<'a> Designer<'a> {
             min_distance: formation.min_distance(model.metric).0,
             violation: best_violation,
             starts: runs.len() - usize::from(certified),
-            stopped_early: runs.len() < total,
+            stopped_early: runs.len() - usize::from(certified) < total,
             certificate: certified,
             successes,
             cost: self.kind,

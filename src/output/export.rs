@@ -894,8 +894,15 @@ pub fn comparison_markdown(run: &crate::pipeline::PipelineRun) -> String {
     if let Some(d) = &r.design {
         let _ = writeln!(
             s,
-            "Design error {:.3e} ({} of {} starts succeeded).\n",
-            d.max_error, d.successes, d.starts
+            "Design error {:.3e} ({} of {} starts succeeded{}).\n",
+            d.max_error,
+            d.successes,
+            d.starts,
+            if d.certificate {
+                "; the design is the target's own formation, the check's certificate"
+            } else {
+                ""
+            }
         );
     }
     let Some(c) = &r.comparison else {
