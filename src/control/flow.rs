@@ -364,7 +364,24 @@ struct LastPoint {
     merged: Option<Merged>,
 }
 
-impl GradientField<'_> {
+impl<'a> GradientField<'a> {
+    /// The field of `controller` descending `cost` (`barred`: with its barrier), with
+    /// nothing evaluated yet.
+    fn new(controller: &'a Controller, cost: &'a dyn SpectralCost, barred: bool) -> Self {
+        GradientField {
+            controller,
+            cost,
+            barred,
+            last: RefCell::new(LastPoint {
+                x: Vec::new(),
+                cost: f64::INFINITY,
+                gradient_norm: f64::INFINITY,
+                push: f64::INFINITY,
+                merged: None,
+            }),
+        }
+    }
+
     /// The rows that keep each of [`Merged`]'s groups at `x` moving as one through the
     /// filter: `u_a − u_b = 0` for each row `b` of a group against its first row `a`.
     fn group_rows(&self, x: &[f64]) -> Vec<HalfSpace> {
@@ -428,11 +445,14 @@ impl VelocityField for GradientField<'_> {
         let norm = e.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
         let mut u: Vec<f64> = e.gradient.iter().map(|g| -g).collect();
         let model = &self.controller.model;
-        let merged = e.value.is_finite().then(|| {
-            let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
-            Merged::find(model.dim, x, &u, &pairs)
-        });
-        let merged = merged.flatten();
+        let merged = e
+            .value
+            .is_finite()
+            .then(|| {
+                let pairs = Merged::met_pairs(model, x, self.controller.merge_gap());
+                Merged::find(model.dim, x, &u, &pairs)
+            })
+            .flatten();
         if let Some(merged) = &merged {
             merged.average_rows(&mut u, 1);
         }
@@ -1045,18 +1065,7 @@ impl Controller {
         } else {
             self.unbarred.as_ref()
         };
-        let field = GradientField {
-            controller: self,
-            cost,
-            barred,
-            last: RefCell::new(LastPoint {
-                x: Vec::new(),
-                cost: f64::INFINITY,
-                gradient_norm: f64::INFINITY,
-                push: f64::INFINITY,
-                merged: None,
-            }),
-        };
+        let field = GradientField::new(self, cost, barred);
         let settings = &self.settings;
         let flow = integrate(
             &field,
@@ -1300,18 +1309,7 @@ mod tests {
     #[test]
     fn a_flow_is_held_only_when_the_filter_takes_most_of_its_push() {
         fn field(c: &Controller) -> GradientField<'_> {
-            GradientField {
-                controller: c,
-                cost: c.cost.as_ref(),
-                barred: true,
-                last: RefCell::new(LastPoint {
-                    x: Vec::new(),
-                    cost: f64::INFINITY,
-                    gradient_norm: f64::INFINITY,
-                    push: f64::INFINITY,
-                    merged: None,
-                }),
-            }
+            GradientField::new(c, c.cost.as_ref(), true)
         }
         let hexagon: Vec<[f64; 2]> = (0..6)
             .map(|k| f64::from(k) * std::f64::consts::FRAC_PI_3)

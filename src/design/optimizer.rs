@@ -960,6 +960,8 @@ impl<'a> Designer<'a> {
         let d = model.dim;
         let eigenvalues = spectrum::eigenvalues(&model.spectral_matrix(&best.x));
         let formation = Formation::new(d, self.physical(&best.x)).expect("kept starts are finite");
+        // The certificate is a run but not a start.
+        let starts = runs.len() - usize::from(certified);
         let successes = runs.iter().filter(|r| r.success).count() - usize::from(certified);
         let mut verdict = check.verdict;
         if verdict == crate::design::realizability::Verdict::Unknown && best.success {
@@ -995,8 +997,8 @@ impl<'a> Designer<'a> {
                 .collect(),
             min_distance: formation.min_distance(model.metric).0,
             violation: best_violation,
-            starts: runs.len() - usize::from(certified),
-            stopped_early: runs.len() - usize::from(certified) < total,
+            starts,
+            stopped_early: starts < total,
             certificate: certified,
             successes,
             cost: self.kind,
