@@ -551,3 +551,51 @@ fn the_shipped_scale_targets_are_designed_from_the_command_line() {
         "at least 1",
     );
 }
+
+/// A moment target of 40 robots in the plane at c = 2 with its moments up to m_6, from
+/// robots uniform in a square at the paper's density. A start much denser than the target
+/// (the old fixed start box) had moments orders of magnitude too large, and L-BFGS's first
+/// step threw the robots beyond reach of each other, where the cost is flat: all 16 starts
+/// ended with the closest pair 10⁷ apart, here and on 20 of 20 such targets. Starts at the
+/// target's density designed 11 of those 20 (3 starts of 16 here).
+#[test]
+fn a_dense_moment_target_is_designed_from_starts_at_its_density() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (n, c) = (40, 2.0);
+    let side = (n as f64 / 10.0).sqrt();
+    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+    let model = spectral_design::NetworkModel::new(2, c, Metric::L2).unwrap();
+    let l = eigenvalues(&model.adjacency(&x));
+    let m = spectral_design::model::spectrum::moments(&l, 6);
+    let json = serde_json::json!({"dim": 2, "c": c, "metric": "l2", "n": n, "moments": m});
+    let t = Target::from_json(&json.to_string()).unwrap();
+    let r = design(&t, 16, 1);
+    assert!(
+        r.max_error <= 1e-8 && r.successes >= 1,
+        "error {:.2e}, {} of {} starts, closest pair {:.3e}",
+        r.max_error,
+        r.successes,
+        r.starts,
+        r.min_distance
+    );
+}
+
+/// The hexagon's spectrum in a workspace fifty times its size: a start spread over the
+/// whole workspace has no links to pull on (no start of 16 succeeded), a start at the
+/// target's density placed inside the workspace has.
+#[test]
+fn a_small_target_in_a_large_workspace_starts_at_its_density() {
+    let hex = Target::load(target("hex.json").as_ref()).unwrap();
+    let l = TargetSpectrum::of(&hex).unwrap().eigenvalues.unwrap();
+    let json = serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": l,
+        "spacing": 0.5, "workspace": {"min": [-50.0, -50.0], "max": [50.0, 50.0]}});
+    let t = Target::from_json(&json.to_string()).unwrap();
+    let r = design(&t, 16, 1);
+    assert!(
+        r.max_error <= 1e-8 && r.violation <= 1e-9 && r.successes >= 8,
+        "error {:.2e}, {} of {} starts",
+        r.max_error,
+        r.successes,
+        r.starts
+    );
+}

@@ -42,7 +42,7 @@ pub const LEVENBERG_FROM: usize = 32;
 /// The moment that measures the weights alone, as `(k, p)` with
 /// `m_k = (2/n) Σ_{i<j} a_ij^p` for every formation: `m_2` of `A` (`p = 2`), or the trace
 /// `m_1` of `L` (`p = 1`; the Laplacian's `m_2` mixes degrees and weights). The start boxes
-/// are sized by it.
+/// and the kicks out of local minima are sized by it.
 fn weight_moment(matrix: NetworkMatrix) -> (usize, i32) {
     match matrix {
         NetworkMatrix::Adjacency => (2, 2),
@@ -548,11 +548,10 @@ impl<'a> Designer<'a> {
         x.iter().map(|v| v / self.unit).collect()
     }
 
-    /// The side of the box random starts are drawn from, and the scale of the kicks out
-    /// of local minima: the typical distance at which the weight matches the target's
-    /// root-mean-square weight `√(m_2/(n−1))` (for the Laplacian its mean weight
-    /// `m_1/(n−1)`, as `m_1 = (2/n) Σ_{i<j} a_ij`), times 1.5.
-    fn start_side(&self) -> f64 {
+    /// The scale of the kicks out of local minima: the typical distance at which the
+    /// weight matches the target's root-mean-square weight `√(m_2/(n−1))` (for the
+    /// Laplacian its mean weight `m_1/(n−1)`, as `m_1 = (2/n) Σ_{i<j} a_ij`), times 1.5.
+    fn kick_side(&self) -> f64 {
         let n = self.target.n;
         let (order, power) = weight_moment(self.target.model.matrix);
         // (n/2) m_k/(n(n−1)/2) is the mean of a_ij^p over the pairs.
@@ -562,23 +561,93 @@ impl<'a> Designer<'a> {
         1.5 * (-rms.ln()).max(0.1) / self.target.model.c
     }
 
-    /// A random start: uniform in the workspace when there is one, else in a box of side
-    /// [`Designer::start_side`] (for the Laplacian, a box matched to the trace,
-    /// [`Designer::moment_matched_start`]).
+    /// A random start at the target's density: robots uniform in a box of side `L`, found
+    /// by bisection so that the start's second moment `m_2 = (1/n) Σ_{i≠j} a_ij²` equals
+    /// the target's (for the Laplacian its trace `m_1 = (1/n) Σ_{i≠j} a_ij`). The start
+    /// then has the target's overall density of strong links, and only their arrangement
+    /// is left to the search. In a workspace the box's sides are capped at the
+    /// workspace's, and the box lies at a uniform random place inside it; a workspace too
+    /// small for the target's density is filled whole.
+    ///
+    /// Why not a fixed box or the whole workspace: a start much denser than the target has
+    /// moments, and gradients, orders of magnitude too large, and L-BFGS's first step threw
+    /// every robot beyond reach of the others, where the cost is flat (60 robots on a
+    /// line, c = 5, moments to m_8: all 512 starts); a start much sparser has no links to
+    /// pull on (the hexagon's spectrum in a 100 × 100 workspace: no start of 16).
+    /// docs/optimizer.md, "Starts at the target's density", has the measurements.
     fn random_start(&self, index: usize) -> Vec<f64> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed);
         rng.set_stream(index as u64);
         let (n, d) = (self.target.n, self.target.model.dim);
-        match &self.target.constraints.workspace {
-            Some(w) => uniform_in_box(&mut rng, n, &w.min, &w.sides()),
-            // For the Laplacian a uniform box of the side below missed 4 of 56 random 1-D
-            // targets with 16 starts; starts matched to the trace m_1 missed none of 211
-            // (1-D to 3-D). For the adjacency matrix the two were even (docs/optimizer.md).
-            None if self.target.model.matrix == NetworkMatrix::Laplacian => {
-                self.moment_matched_start(index)
+        let unit = uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![1.0; d]);
+        let model = self.target.model;
+        let workspace = self.target.constraints.workspace.as_ref();
+        let caps = workspace.map_or(vec![f64::INFINITY; d], |w| w.sides());
+        // The pair distances of the unit start and, in a workspace, their coordinate
+        // differences, once: only the sides change below.
+        let pairs = n * (n - 1) / 2;
+        let mut distances = Vec::with_capacity(pairs);
+        let mut differences = Vec::with_capacity(if workspace.is_some() { pairs * d } else { 0 });
+        for i in 0..n {
+            for j in (i + 1)..n {
+                let (a, b) = (&unit[i * d..(i + 1) * d], &unit[j * d..(j + 1) * d]);
+                distances.push(model.metric.distance(a, b));
+                if workspace.is_some() {
+                    differences.extend(a.iter().zip(b).map(|(p, q)| (p - q).abs()));
+                }
             }
-            None => uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![self.start_side(); d]),
         }
+        let (order, power) = weight_moment(model.matrix);
+        let rate = power as f64 * model.c;
+        let sides_at = |side: f64| -> Vec<f64> { caps.iter().map(|&w| side.min(w)).collect() };
+        let moment_at = |side: f64| -> f64 {
+            let sides = sides_at(side);
+            let sum: f64 = if sides.iter().all(|&s| s == side) {
+                distances
+                    .iter()
+                    .map(|dist| (-rate * side * dist).exp())
+                    .sum()
+            } else {
+                differences
+                    .chunks(d)
+                    .map(|delta| {
+                        let scaled = delta.iter().zip(&sides).map(|(t, s)| t * s);
+                        let dist = match model.metric {
+                            Metric::L1 => scaled.sum::<f64>(),
+                            Metric::L2 => scaled.map(|v| v * v).sum::<f64>().sqrt(),
+                        };
+                        (-rate * dist).exp()
+                    })
+                    .sum()
+            };
+            2.0 * sum / n as f64
+        };
+        let want = self.spectrum.moments.get(order - 1).copied().unwrap_or(0.0);
+        // The moment falls from n − 1 (side 0) towards its value at the workspace's sides
+        // (0 without one); bisect log(side).
+        let (mut lo, mut hi) = (-12.0f64, 12.0f64);
+        for _ in 0..48 {
+            let mid = 0.5 * (lo + hi);
+            if moment_at(mid.exp() / model.c) > want {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let sides = sides_at((0.5 * (lo + hi)).exp() / model.c);
+        let corner: Vec<f64> = match workspace {
+            Some(w) => (0..d)
+                .map(|k| w.min[k] + (caps[k] - sides[k]).max(0.0) * rng.random::<f64>())
+                .collect(),
+            None => vec![0.0; d],
+        };
+        unit.chunks(d)
+            .flat_map(|u| {
+                (0..d)
+                    .map(|k| corner[k] + sides[k] * u[k])
+                    .collect::<Vec<_>>()
+            })
+            .collect()
     }
 
     /// One start: a feasible random start, then rounds of L-BFGS on the augmented
@@ -656,8 +725,8 @@ impl<'a> Designer<'a> {
             if error > POLISH_FROM || (failed && error > SUCCESS_TOLERANCE) {
                 // A local minimum (or a kink where two sorted eigenvalues cross, on which
                 // the line search gives up): hop to a nearby basin with a random kick of up
-                // to a quarter of the start box per coordinate, from the best point so far.
-                let scale = 0.5 * self.start_side();
+                // to a quarter of the kick box per coordinate, from the best point so far.
+                let scale = 0.5 * self.kick_side();
                 x = best.2.clone();
                 for v in x.iter_mut() {
                     *v += scale * (rng.random::<f64>() - 0.5);
@@ -718,7 +787,7 @@ impl<'a> Designer<'a> {
     /// A start by Levenberg–Marquardt on the eigenvalue residuals ([`levenberg`]), from a
     /// uniform random start scaled so that its `m_2` matches the target's.
     fn levenberg_start(&self, index: usize, target: &[f64], clock: Instant) -> StartResult {
-        let x0 = self.moment_matched_start(index);
+        let x0 = self.random_start(index);
         let problem = levenberg::EigenvalueResiduals {
             model: self.target.model,
             target,
@@ -743,51 +812,6 @@ impl<'a> Designer<'a> {
             line_search_failures: 0,
             time_s: clock.elapsed().as_secs_f64(),
         }
-    }
-
-    /// A uniform random start in `[0, L]^d`, `L` found by bisection so that the start's
-    /// second moment `m_2 = (1/n) Σ_{i≠j} a_ij²` equals the target's (for the Laplacian its
-    /// trace `m_1 = (1/n) Σ_{i≠j} a_ij`): the start then has the target's overall density
-    /// of strong links, and only their arrangement is left to the search.
-    fn moment_matched_start(&self, index: usize) -> Vec<f64> {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed);
-        rng.set_stream(index as u64);
-        let (n, d) = (self.target.n, self.target.model.dim);
-        let unit = uniform_in_box(&mut rng, n, &vec![0.0; d], &vec![1.0; d]);
-        let model = self.target.model;
-        // The pair distances of the unit start, once: only the scale changes below.
-        let mut distances = Vec::with_capacity(n * (n - 1) / 2);
-        for i in 0..n {
-            for j in (i + 1)..n {
-                distances.push(
-                    model
-                        .metric
-                        .distance(&unit[i * d..(i + 1) * d], &unit[j * d..(j + 1) * d]),
-                );
-            }
-        }
-        let (order, power) = weight_moment(model.matrix);
-        let power = power as f64;
-        let m2_at = |side: f64| -> f64 {
-            let sum: f64 = distances
-                .iter()
-                .map(|dist| (-power * model.c * side * dist).exp())
-                .sum();
-            2.0 * sum / n as f64
-        };
-        let want = self.spectrum.moments.get(order - 1).copied().unwrap_or(0.0);
-        // The moment falls from n − 1 (side 0) to 0 (side ∞); bisect log(side).
-        let (mut lo, mut hi) = (-12.0f64, 12.0f64);
-        for _ in 0..48 {
-            let mid = 0.5 * (lo + hi);
-            if m2_at(mid.exp() / model.c) > want {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
-        let side = (0.5 * (lo + hi)).exp() / model.c;
-        unit.into_iter().map(|v| v * side).collect()
     }
 
     /// One L-BFGS run of `cost` (plus the augmented-Lagrangian term) from `x`: the best
