@@ -503,6 +503,18 @@ pub fn run_with_progress(
     settings: &PipelineSettings,
     progress: &dyn Fn(f64),
 ) -> Result<PipelineRun, PipelineError> {
+    run_observed(target, start, settings, &|_| {}, progress)
+}
+
+/// [`run_with_progress`], also calling `design` after every finished design start
+/// ([`Designer::run_with_progress`]).
+pub fn run_observed(
+    target: &Target,
+    start: Option<&Formation>,
+    settings: &PipelineSettings,
+    design: &(dyn Fn(crate::design::DesignProgress) + Sync),
+    progress: &dyn Fn(f64),
+) -> Result<PipelineRun, PipelineError> {
     let spectrum = TargetSpectrum::resolve(target);
     let (s, flow_settings, design_settings) = stage_settings(target, settings)?;
     let start = match start {
@@ -551,7 +563,7 @@ pub fn run_with_progress(
     }
 
     let design = match Designer::new(target, &spectrum, design_settings) {
-        Ok(designer) => designer.run(&run.report.check),
+        Ok(designer) => designer.run_with_progress(&run.report.check, design),
         Err(e) => {
             stages.push(StageStatus::failed("design", &one_line(&e)));
             let why = "there is no designed formation to drive to";

@@ -599,3 +599,41 @@ fn a_small_target_in_a_large_workspace_starts_at_its_density() {
         r.starts
     );
 }
+
+/// `run_with_progress` reports every finished start, in order of finishing: the count
+/// climbs by one up to the report's starts, the best error never rises and ends at the
+/// report's, and the successes end at the report's.
+#[test]
+fn design_progress_counts_every_start() {
+    let json = r#"{"dim": 1, "c": 1.0, "metric": "l2", "formation": [[0], [0.4], [1.5], [1.9], [3.2], [3.3], [4.6]]}"#;
+    let formation_target = Target::from_json(json).unwrap();
+    let l = TargetSpectrum::of(&formation_target)
+        .unwrap()
+        .eigenvalues
+        .unwrap();
+    let t = Target::from_json(
+        &serde_json::json!({"dim": 1, "c": 1.0, "metric": "l2", "eigenvalues": l}).to_string(),
+    )
+    .unwrap();
+    let ts = TargetSpectrum::resolve(&t);
+    let settings = DesignSettings::default()
+        .with_starts(4)
+        .unwrap()
+        .with_seed(3);
+    let seen = std::sync::Mutex::new(Vec::new());
+    let r = Designer::new(&t, &ts, settings)
+        .unwrap()
+        .run_with_progress(&check(&t), &|p| seen.lock().unwrap().push(p));
+    let seen = seen.into_inner().unwrap();
+    assert_eq!(seen.len(), r.starts);
+    for (k, p) in seen.iter().enumerate() {
+        assert_eq!(p.starts, k + 1);
+        if k > 0 {
+            assert!(p.best_error <= seen[k - 1].best_error);
+            assert!(p.successes >= seen[k - 1].successes);
+        }
+    }
+    let last = seen.last().unwrap();
+    assert_eq!(last.successes, r.successes);
+    assert_eq!(last.best_error, r.max_error);
+}

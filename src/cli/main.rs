@@ -656,7 +656,9 @@ fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Res
         Err(e) => return Err(bad(path, e)),
     };
     prepare_output(args.out.as_deref())?;
-    let report = designer.run(&check);
+    let line = DesignProgressLine::new(out.json);
+    let report = designer.run_with_progress(&check, &|p| line.at(p));
+    line.finish();
     if let Some(dir) = &args.out {
         write_output(dir, &export::design_files(&target, &report))?;
     }
@@ -739,8 +741,14 @@ fn run_pipeline(
         None => None,
     };
     prepare_output(run.out.as_deref())?;
+    let line = DesignProgressLine::new(out.json);
     let bar = FlowProgress::new(settings.horizon(), out.json);
-    let result = pipeline::run_with_progress(&target, start.as_ref(), &settings, &|t| bar.at(t));
+    let result =
+        pipeline::run_observed(&target, start.as_ref(), &settings, &|p| line.at(p), &|t| {
+            line.finish();
+            bar.at(t)
+        });
+    line.finish();
     bar.finish();
     let result = result.map_err(|e| {
         // A start the controller refuses is the start file's fault.
@@ -866,6 +874,66 @@ impl FlowProgress {
 
     fn finish(&self) {
         self.bar.finish_and_clear();
+    }
+}
+
+/// A progress line for a design on stderr: starts finished, successes and the best error
+/// so far. Like [`FlowProgress`] it appears only once the design has run for a second,
+/// and never under `--json` or when stderr is not a terminal. Called from the threads
+/// that run the starts, hence atomics rather than cells.
+struct DesignProgressLine {
+    bar: indicatif::ProgressBar,
+    clock: std::time::Instant,
+    allowed: bool,
+    shown: std::sync::atomic::AtomicBool,
+    done: std::sync::atomic::AtomicBool,
+}
+
+impl DesignProgressLine {
+    fn new(json: bool) -> DesignProgressLine {
+        use std::io::IsTerminal;
+        let bar =
+            indicatif::ProgressBar::with_draw_target(None, indicatif::ProgressDrawTarget::hidden())
+                .with_style(
+                    indicatif::ProgressStyle::with_template(
+                        "design {spinner} {msg}, {elapsed} elapsed",
+                    )
+                    .expect("a valid template"),
+                );
+        DesignProgressLine {
+            bar,
+            clock: std::time::Instant::now(),
+            allowed: !json && std::io::stderr().is_terminal(),
+            shown: std::sync::atomic::AtomicBool::new(false),
+            done: std::sync::atomic::AtomicBool::new(false),
+        }
+    }
+
+    fn at(&self, p: spectral_design::design::DesignProgress) {
+        use std::sync::atomic::Ordering::Relaxed;
+        if !self.allowed || self.done.load(Relaxed) {
+            return;
+        }
+        // The message first: the line's first draw must already carry it.
+        self.bar.set_message(format!(
+            "{} starts, {} succeeded, best error {:.1e}",
+            p.starts, p.successes, p.best_error
+        ));
+        if !self.shown.load(Relaxed) && self.clock.elapsed().as_secs_f64() > 1.0 {
+            self.bar
+                .set_draw_target(indicatif::ProgressDrawTarget::stderr());
+            // The spinner and the clock move between finished starts too.
+            self.bar
+                .enable_steady_tick(std::time::Duration::from_millis(250));
+            self.shown.store(true, Relaxed);
+        }
+    }
+
+    /// Clear the line (once the design is over: the flow's bar follows in the pipeline).
+    fn finish(&self) {
+        if !self.done.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            self.bar.finish_and_clear();
+        }
     }
 }
 

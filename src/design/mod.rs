@@ -13,5 +13,7 @@ mod levenberg;
 pub mod optimizer;
 pub mod realizability;
 
-pub use optimizer::{DesignError, DesignReport, DesignSettings, Designer, LINE_ROUNDS, SearchCost};
+pub use optimizer::{
+    DesignError, DesignProgress, DesignReport, DesignSettings, Designer, LINE_ROUNDS, SearchCost,
+};
 pub use realizability::{CheckReport, Condition, TargetSpectrum, Verdict, check, check_spectrum};

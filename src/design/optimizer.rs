@@ -366,6 +366,18 @@ pub struct StartResult {
     pub time_s: f64,
 }
 
+/// How far a design run has come, for a progress display
+/// ([`Designer::run_with_progress`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DesignProgress {
+    /// Starts finished so far.
+    pub starts: usize,
+    /// How many of them succeeded.
+    pub successes: usize,
+    /// The smallest spectral error of a finished start (feasible or not), `∞` before any.
+    pub best_error: f64,
+}
+
 /// The outcome of a design run.
 #[derive(Debug, Clone, Serialize)]
 pub struct DesignReport {
@@ -929,7 +941,35 @@ impl<'a> Designer<'a> {
     /// starts again follow while none has succeeded ([`LINE_ROUNDS`]), unless the check
     /// proved the target unrealizable. The report's `starts` says how many ran.
     pub fn run(&self, check: &crate::design::realizability::CheckReport) -> DesignReport {
+        self.run_with_progress(check, &|_| {})
+    }
+
+    /// [`Designer::run`], calling `progress` after every finished start, for a progress
+    /// display: on a line the rounds can run for minutes. The calls come from the threads
+    /// that ran the starts, one at a time and in the order of their counts; `progress`
+    /// should return quickly.
+    pub fn run_with_progress(
+        &self,
+        check: &crate::design::realizability::CheckReport,
+        progress: &(dyn Fn(DesignProgress) + Sync),
+    ) -> DesignReport {
         let clock = Instant::now();
+        let so_far = std::sync::Mutex::new(DesignProgress {
+            starts: 0,
+            successes: 0,
+            best_error: f64::INFINITY,
+        });
+        let finished = |r: StartResult| {
+            // The callback runs under the lock: calls never overlap and arrive in the
+            // order of their counts, whichever threads finish the starts.
+            let mut p = so_far.lock().unwrap_or_else(|e| e.into_inner());
+            p.starts += 1;
+            p.successes += usize::from(r.success);
+            p.best_error = p.best_error.min(r.error);
+            progress(*p);
+            drop(p);
+            r
+        };
         let total = self.settings.starts;
         let wave = if self.uses_levenberg() {
             rayon::current_num_threads().max(1)
@@ -944,7 +984,7 @@ impl<'a> Designer<'a> {
                 runs.extend(
                     (*next..end)
                         .into_par_iter()
-                        .map(|i| self.search_start(i))
+                        .map(|i| finished(self.search_start(i)))
                         .collect::<Vec<_>>(),
                 );
                 *next = end;
