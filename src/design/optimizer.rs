@@ -624,11 +624,7 @@ impl<'a> Designer<'a> {
                     .chunks(d)
                     .map(|delta| {
                         let scaled = delta.iter().zip(&sides).map(|(t, s)| t * s);
-                        let dist = match model.metric {
-                            Metric::L1 => scaled.sum::<f64>(),
-                            Metric::L2 => scaled.map(|v| v * v).sum::<f64>().sqrt(),
-                        };
-                        (-rate * dist).exp()
+                        (-rate * model.metric.length(scaled)).exp()
                     })
                     .sum()
             };

@@ -36,14 +36,15 @@ impl Metric {
     /// assert_eq!(Metric::L1.distance(&[1.0], &[-1.0]), 2.0);
     /// ```
     pub fn distance(self, a: &[f64], b: &[f64]) -> f64 {
+        self.length(a.iter().zip(b).map(|(p, q)| p - q))
+    }
+
+    /// The length of the vector with coordinates `v` (the distance of two points is the
+    /// length of their difference).
+    pub(crate) fn length(self, v: impl Iterator<Item = f64>) -> f64 {
         match self {
-            Metric::L1 => a.iter().zip(b).map(|(p, q)| (p - q).abs()).sum(),
-            Metric::L2 => a
-                .iter()
-                .zip(b)
-                .map(|(p, q)| (p - q) * (p - q))
-                .sum::<f64>()
-                .sqrt(),
+            Metric::L1 => v.map(f64::abs).sum(),
+            Metric::L2 => v.map(|c| c * c).sum::<f64>().sqrt(),
         }
     }
 
