@@ -11,7 +11,7 @@
 //!   `SCALE_BENCH_FLOW=all`, since one run takes many minutes there;
 //! - **gradient**: one evaluation of the eigenvalue cost (full spectrum) at that start,
 //!   median of 7;
-//! - **QP**: one safety-filter QP on a jittered grid of spacing 0.3, radius 0.25, every
+//! - **QP**: one safety-filter QP on a jittered grid of spacing 0.3, radius 0.28 (`crowd::RADIUS`), every
 //!   robot asked to run to the centroid at twice the speed limit (as `benches/safety.rs`),
 //!   median of 7.
 //!
@@ -153,7 +153,7 @@ fn main() {
             evaluate(&t.model, start.coords(), &eig as &dyn SpectralCost)
         });
         let (x, u) = crowd_of(n);
-        let filter = SafetyFilter::new(0.25, 2).unwrap();
+        let filter = SafetyFilter::new(crowd::RADIUS, 2).unwrap();
         let (_, solved) = filter.filter_counted(&x, &u).unwrap();
         assert!(solved, "the QP case must bind");
         let (qp_s, _) = timed(7, || filter.filter(&x, &u).unwrap());

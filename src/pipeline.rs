@@ -30,7 +30,8 @@ pub use crate::model::target::DEFAULT_FLOW_MOMENTS;
 
 /// The default safety radius as a fraction of the target's spacing. Designed formations
 /// usually have pairs exactly at the spacing; with the radius equal to it, the last
-/// approach to such a pair obeys `ḣ ≥ −γh³` with `h → 0` and never ends (`h ~ 1/√(2γt)`),
+/// approach to such a pair obeys `ḣ ≥ −γh³/r⁴` with `h → 0` and never ends
+/// (`h/r² ~ 1/√(2γt)`),
 /// so the radius keeps a 10% margin below the spacing.
 pub const SAFETY_MARGIN: f64 = 0.9;
 

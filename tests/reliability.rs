@@ -7,7 +7,7 @@ mod common;
 use common::*;
 use spectral_design::control::motion::{Ending, Integration, Velocity, VelocityField, integrate};
 use spectral_design::design::{Verdict, check};
-use spectral_design::{Metric, NetworkModel, Target};
+use spectral_design::{Metric, NetworkModel, SafetyFilter, Target};
 
 fn write(dir: &tempfile::TempDir, name: &str, text: &str) -> String {
     let p = dir.path().join(name);
@@ -296,27 +296,48 @@ fn a_filtered_flow_whose_bdf_stalls_hands_over_to_projected_euler() {
         .unwrap()
         .with_max_steps(100_000)
         .unwrap();
-    let r = handed_to_projected_euler(&t, radius, settings);
+    // The barrier as it was when the sweep found this flow, in absolute units (γh³):
+    // γr²(h/r²)³ with γ·r⁴ in place of γ. In units of r² (the default since 2026-12-23)
+    // the same flow converges by BDF alone, below.
+    let absolute = SafetyFilter::new(radius, 1)
+        .unwrap()
+        .with_gain(spectral_design::control::safety::DEFAULT_GAIN * radius.powi(4))
+        .unwrap();
+    let r = handed_to_projected_euler(&t, absolute, settings.clone());
     assert!(r.motion.converged, "{}", r.motion.stop_reason);
+    let r = filtered_flow(&t, SafetyFilter::new(radius, 1).unwrap(), settings);
+    assert!(r.motion.converged, "{}", r.motion.stop_reason);
+    assert!(r.motion.safety.as_ref().unwrap().min_euclidean_distance >= radius);
+}
+
+/// The flow of `t` through `filter` from the seeded safe start.
+fn filtered_flow(
+    t: &Target,
+    filter: SafetyFilter,
+    settings: spectral_design::FlowSettings,
+) -> spectral_design::FlowReport {
+    use spectral_design::Controller;
+    use spectral_design::design::realizability::TargetSpectrum;
+    use spectral_design::pipeline::random_safe_start;
+    let radius = filter.radius;
+    let controller = Controller::new(t, &TargetSpectrum::resolve(t), settings)
+        .unwrap()
+        .with_safety(filter)
+        .unwrap();
+    let start = random_safe_start(t.n, t.model.dim, 1, Some(radius), None).unwrap();
+    controller.flow(&start).unwrap().report
 }
 
 /// The filtered flow of `t` from the seeded safe start, which must hand BDF's flow over
 /// to projected Euler and keep the radius.
 fn handed_to_projected_euler(
     t: &Target,
-    radius: f64,
+    filter: SafetyFilter,
     settings: spectral_design::FlowSettings,
 ) -> spectral_design::FlowReport {
-    use spectral_design::design::realizability::TargetSpectrum;
-    use spectral_design::pipeline::random_safe_start;
-    use spectral_design::{Controller, Integrator, SafetyFilter};
-    let d = t.model.dim;
-    let controller = Controller::new(t, &TargetSpectrum::resolve(t), settings)
-        .unwrap()
-        .with_safety(SafetyFilter::new(radius, d).unwrap())
-        .unwrap();
-    let start = random_safe_start(t.n, d, 1, Some(radius), None).unwrap();
-    let r = controller.flow(&start).unwrap().report;
+    use spectral_design::Integrator;
+    let radius = filter.radius;
+    let r = filtered_flow(t, filter, settings);
     assert_eq!(
         r.motion.switched_to,
         Some(Integrator::ProjectedEuler),
@@ -351,7 +372,7 @@ fn a_filtered_flow_that_creeps_from_the_start_hands_over_to_projected_euler() {
         .unwrap()
         .with_max_steps(5_000)
         .unwrap();
-    let r = handed_to_projected_euler(&t, radius, settings);
+    let r = handed_to_projected_euler(&t, SafetyFilter::new(radius, 3).unwrap(), settings);
     assert_eq!(
         r.motion.ended_by,
         Ending::Horizon,

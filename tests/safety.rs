@@ -72,6 +72,41 @@ fn check_seeds(file: &str, radius: Option<f64>, seeds: std::ops::RangeInclusive<
 }
 
 #[test]
+fn a_spaced_target_a_hundred_times_smaller_is_reached_as_at_unit_scale() {
+    // grid9-spaced.json with every length divided by 100 (c times 100, so the spectrum is
+    // the same): spacing 0.0045, radius 0.00405. With the pair barrier in absolute units
+    // design-then-go crept at rates of 10⁻¹³ near its goals and ended at the horizon with
+    // eigenvalue error 0.17 (147 s), the flow in a deadlock; in units of r² both motions
+    // behave as at unit scale.
+    let text = std::fs::read_to_string(target("grid9-spaced.json")).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let scale = 0.01;
+    json["c"] = (json["c"].as_f64().unwrap() / scale).into();
+    json["spacing"] = (json["spacing"].as_f64().unwrap() * scale).into();
+    for side in ["min", "max"] {
+        for v in json["workspace"][side].as_array_mut().unwrap() {
+            *v = (v.as_f64().unwrap() * scale).into();
+        }
+    }
+    let small = Target::from_json(&json.to_string()).unwrap();
+    let unit = Target::load(target("grid9-spaced.json").as_ref()).unwrap();
+    for (name, t) in [("unit", &unit), ("small", &small)] {
+        let settings = PipelineSettings::for_target(t);
+        let r = settings.safety().expect("filter on").radius;
+        let run = pipeline::run(t, None, &settings).unwrap();
+        let direct = run.direct.unwrap().report.motion;
+        assert!(direct.converged, "{name}: {}", direct.stop_reason);
+        let error = direct.outcome.max_eigenvalue_error.unwrap();
+        assert!(error < 1e-8, "{name}: eigenvalue error {error}");
+        for motion in [&direct, &run.flow.unwrap().report.motion] {
+            let safety = motion.safety.as_ref().unwrap();
+            assert!(safety.failure.is_none(), "{name}: {:?}", safety.failure);
+            assert!(safety.min_euclidean_distance >= r, "{name}");
+        }
+    }
+}
+
+#[test]
 fn hexagon_paths_keep_the_radius_over_many_seeds() {
     let solves = check_seeds("hex.json", Some(0.3), 1..=12);
     assert!(
@@ -144,7 +179,8 @@ fn the_filter_respects_the_speed_limit_and_changes_only_what_it_must() {
             let dx = [x[2 * i] - x[2 * j], x[2 * i + 1] - x[2 * j + 1]];
             let du = [v[2 * i] - v[2 * j], v[2 * i + 1] - v[2 * j + 1]];
             let h = dx[0] * dx[0] + dx[1] * dx[1] - 0.04;
-            2.0 * (dx[0] * du[0] + dx[1] * du[1]) >= -100.0 * h.powi(3) - 1e-7
+            // The barrier in units of r²: ḣ ≥ −γr²(h/r²)³.
+            2.0 * (dx[0] * du[0] + dx[1] * du[1]) >= -100.0 * 0.04 * (h / 0.04).powi(3) - 1e-7
         });
         speeds && pairs
     };
@@ -237,11 +273,11 @@ fn at_scale_the_nearby_pairs_give_a_velocity_safe_for_every_pair() {
     // 400 robots: the R-tree path. Every one of the 79 800 pair constraints is checked
     // on the returned velocity, not only the nearby ones the QP held.
     let (x, u_hat) = crowd::crowd(20, 20, 1);
-    let filter = SafetyFilter::new(0.25, 2).unwrap();
+    let filter = SafetyFilter::new(crowd::RADIUS, 2).unwrap();
     let (u, solved) = filter.filter_counted(&x, &u_hat).unwrap();
     assert!(solved);
     let n = 400;
-    let (r2, gain) = (0.25f64 * 0.25, filter.gain);
+    let (r2, gain) = (crowd::RADIUS * crowd::RADIUS, filter.gain);
     let mut binding = 0;
     for i in 0..n {
         let ui = &u[2 * i..2 * i + 2];
@@ -251,11 +287,9 @@ fn at_scale_the_nearby_pairs_give_a_velocity_safe_for_every_pair() {
             let h = xij[0] * xij[0] + xij[1] * xij[1] - r2;
             let rate =
                 2.0 * (xij[0] * (u[2 * i] - u[2 * j]) + xij[1] * (u[2 * i + 1] - u[2 * j + 1]));
-            assert!(
-                rate >= -gain * h * h * h - 1e-6,
-                "pair ({i}, {j}): rate {rate}"
-            );
-            if rate <= -gain * h * h * h + 1e-4 {
+            let allowed = gain * r2 * (h / r2).powi(3);
+            assert!(rate >= -allowed - 1e-6, "pair ({i}, {j}): rate {rate}");
+            if rate <= -allowed + 1e-4 {
                 binding += 1;
             }
         }
@@ -263,7 +297,7 @@ fn at_scale_the_nearby_pairs_give_a_velocity_safe_for_every_pair() {
     assert!(binding > 100, "only {binding} constraints bind");
     // Farther than the binding distance no pair can ever bind.
     let far = filter.binding_distance();
-    assert!(far > 0.25 && far < 1.0, "binding distance {far}");
+    assert!(far > crowd::RADIUS && far < 1.0, "binding distance {far}");
 }
 
 /// The paper's flow (`s = 4`) on `density_target(n, seed)` through a filter of radius
@@ -502,7 +536,7 @@ fn the_jacobian_weights_a_robot_held_by_its_speed_limit() {
         let mx = &m * nalgebra::DVector::from_column_slice(x);
         (0..4).map(|k| mx[k] + c[k]).collect()
     };
-    let x = [0.0, 0.0, 0.25, 0.05];
+    let x = [0.0, 0.0, 0.2, 0.05];
     let u = f.filter(&x, &u_hat(&x)).unwrap();
     let speed = |w: &[f64], i: usize| (w[2 * i].powi(2) + w[2 * i + 1].powi(2)).sqrt();
     assert!(
@@ -510,11 +544,11 @@ fn the_jacobian_weights_a_robot_held_by_its_speed_limit() {
         "robot 0 at its limit: {u:?}"
     );
     assert!(speed(&u, 1) < 0.9, "robot 1 below it: {u:?}");
-    let h: f64 = 0.25f64.powi(2) + 0.05f64.powi(2) - 0.04;
-    let lhs = -2.0 * (-0.25 * (u[0] - u[2]) - 0.05 * (u[1] - u[3]));
+    let h: f64 = x[2].powi(2) + x[3].powi(2) - 0.04;
+    let lhs = -2.0 * (-x[2] * (u[0] - u[2]) - x[3] * (u[1] - u[3]));
     // Binding, to the QP's accuracy at the scale of the velocity asked for (50).
     assert!(
-        (lhs - 100.0 * h.powi(3)).abs() < 1e-4,
+        (lhs - 100.0 * 0.04 * (h / 0.04).powi(3)).abs() < 1e-4,
         "the pair row binds: {lhs}"
     );
     let jac = f.jacobian(&x, &u_hat(&x), &m).unwrap();
@@ -602,7 +636,7 @@ fn a_held_step_finds_the_pairs_beyond_its_speed_hint() {
     let (mut x, mut u_hat) = crowd::crowd(20, 20, 1);
     x.extend([20.0, 0.0, 21.0, 0.0]);
     u_hat.extend([1.0, 0.0, -1.0, 0.0]);
-    let f = SafetyFilter::new(0.25, 2).unwrap();
+    let f = SafetyFilter::new(crowd::RADIUS, 2).unwrap();
     let curvature = Curvature::none(x.len());
     let tau = 0.5;
     let (hinted, _) = f
@@ -614,10 +648,10 @@ fn a_held_step_finds_the_pairs_beyond_its_speed_hint() {
     for (a, b) in hinted.iter().zip(&plain) {
         assert!((a - b).abs() < 1e-6, "{a} against {b}");
     }
-    assert!(min_along_step(&x, &plain, tau, 2) >= 0.25);
+    assert!(min_along_step(&x, &plain, tau, 2) >= crowd::RADIUS);
     // Held unfiltered, the far pair would meet.
     let far = [20.0, 0.0, 21.0, 0.0];
-    assert!(min_along_step(&far, &[1.0, 0.0, -1.0, 0.0], tau, 2) < 0.25);
+    assert!(min_along_step(&far, &[1.0, 0.0, -1.0, 0.0], tau, 2) < crowd::RADIUS);
 }
 
 #[test]
@@ -741,6 +775,50 @@ proptest::proptest! {
             .unwrap();
         for (a, b) in hinted.iter().zip(&u) {
             proptest::prop_assert!((a - b).abs() < 1e-6, "{a} against {b}");
+        }
+    }
+
+    /// The filter does not depend on the unit of length: positions, radius, speed limit
+    /// and velocities asked for scaled by `α` (from 10⁻³ to 10³) give the velocities
+    /// scaled by `α`. With the pair barrier in absolute units (`γh³`, before 2026-12-23)
+    /// the allowed rates scaled by `α⁶` instead. (A workspace is left out: it is grown by
+    /// the designer's absolute feasibility tolerance.)
+    #[test]
+    fn the_filter_is_the_same_at_every_scale(
+        n in 2usize..=10,
+        d in 1usize..=3,
+        seed in 0u64..1_000_000,
+        alpha_log in -3.0f64..3.0,
+        fraction in 0.5f64..0.99,
+    ) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>()).collect();
+        let (closest, _, _) = min_euclidean_distance(&x, d);
+        proptest::prop_assume!(closest > 0.02);
+        let r = fraction * closest;
+        // Robots asked to run into each other at up to 3 times the speed limit.
+        let u_hat: Vec<f64> = (0..n * d).map(|_| 6.0 * rng.random::<f64>() - 3.0).collect();
+        let alpha = 10f64.powf(alpha_log);
+        let filter = |scale: f64| {
+            SafetyFilter::new(scale * r, d)
+                .unwrap()
+                .with_max_speed(scale)
+                .unwrap()
+        };
+        let scaled = |v: &[f64]| v.iter().map(|c| alpha * c).collect::<Vec<f64>>();
+        let (u, solved) = filter(1.0).filter_counted(&x, &u_hat).unwrap();
+        let (ua, solved_a) = filter(alpha).filter_counted(&scaled(&x), &scaled(&u_hat)).unwrap();
+        proptest::prop_assert_eq!(solved, solved_a);
+        // The QPs' data are the same up to rounding, and their interior-point solutions
+        // the same to the solver's accuracy (differences of up to 2·10⁻⁶ seen, against
+        // 0.1–1 where the rates scaled as α⁶).
+        for (a, b) in ua.iter().zip(&u) {
+            proptest::prop_assert!(
+                (a / alpha - b).abs() < 1e-4,
+                "α = {alpha}: {} against {b}",
+                a / alpha
+            );
         }
     }
 }

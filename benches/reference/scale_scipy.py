@@ -14,8 +14,9 @@
     qp        one safety-filter QP at the start, as SafetyFilter::filter in
               src/control/safety.rs: pairs within the binding distance D from
               scipy.spatial.cKDTree.query_pairs, the rows that can bind, the QP in
-              u / ||u_hat||_inf, solved with Clarabel's Python package. r = 0.9 x the
-              start's closest distance, gamma = 100, v = 1, u_hat = every robot heading to
+              u / ||u_hat||_inf, solved with Clarabel's Python package. r = 0.28 (the
+              crowd's radius, benches/common/crowd.rs), gamma = 100 with the pair rate
+              gamma r^2 (h/r^2)^3, v = 1, u_hat = every robot heading to
               the centroid at speed 2 (benches/safety.rs).
 
 stdout: one JSON object; diagnostics on stderr. See README.md beside this file.
@@ -212,13 +213,19 @@ def work_flow(target: Target, x0: np.ndarray, max_seconds: float) -> dict:
 # qp: SafetyFilter::filter (src/control/safety.rs), without a workspace
 # --------------------------------------------------------------------------------------
 
-QP_GAIN, QP_MAX_SPEED, QP_RADIUS_FRACTION, QP_ASKED_SPEED = 100.0, 1.0, 0.9, 2.0
+QP_GAIN, QP_MAX_SPEED, QP_RADIUS, QP_ASKED_SPEED = 100.0, 1.0, 0.28, 2.0
+
+
+def pair_rate(h, r: float, gamma: float):
+    """SafetyFilter::pair_rate: the barrier gamma h^3 with h in units of r^2."""
+    r2 = r * r
+    return gamma * r2 * (h / r2) ** 3
 
 
 def binding_distance(r: float, gamma: float, v: float) -> float:
-    """SafetyFilter::binding_distance: the root beyond r of gamma (D^2 - r^2)^3 = 4 v D,
+    """SafetyFilter::binding_distance: the root beyond r of pair_rate(D^2 - r^2) = 4 v D,
     by the same doubling and 100 bisections, times 1 + 1e-9."""
-    f = lambda dd: gamma * (dd * dd - r * r) ** 3 - 4.0 * v * dd  # noqa: E731
+    f = lambda dd: pair_rate(dd * dd - r * r, r, gamma) - 4.0 * v * dd  # noqa: E731
     hi = 2.0 * r
     while f(hi) < 0.0:
         hi *= 2.0
@@ -257,8 +264,8 @@ def build_qp(X: np.ndarray, u_hat: np.ndarray, r: float, gamma: float, v: float)
         raise RuntimeError(f"robots {i[k]} and {j[k]} are {math.sqrt(dist2[k]):.4g} apart, "
                            f"closer than the safety radius {r}")
     h = dist2 - r2
-    bound = gamma * h * h * h
-    # rows(): a pair can bind only if gamma h^3 < 4 v ||x_ij|| (Cauchy-Schwarz).
+    bound = pair_rate(h, r, gamma)
+    # rows(): a pair can bind only if its rate is below 4 v ||x_ij|| (Cauchy-Schwarz).
     can_bind = bound < 4.0 * v * np.sqrt(dist2)
     i, j, xij, dist2, bound = i[can_bind], j[can_bind], xij[can_bind], dist2[can_bind], \
         bound[can_bind]
@@ -269,15 +276,17 @@ def build_qp(X: np.ndarray, u_hat: np.ndarray, r: float, gamma: float, v: float)
     u_flat = u_hat.reshape(-1)
     sigma = max(float(np.max(np.abs(u_flat))) if nd else 0.0, 1e-300)
     reach = 2.0 * float(np.linalg.norm(u_flat))
-    keep = bound < 2.0 * math.sqrt(2.0) * np.sqrt(dist2) * reach
-    i, j, xij, bound = i[keep], j[keep], xij[keep], bound[keep]
+    norm = 2.0 * math.sqrt(2.0) * np.sqrt(dist2)
+    keep = bound < norm * reach
+    i, j, xij, bound, norm = i[keep], j[keep], xij[keep], bound[keep], norm[keep]
     m_pairs = i.size
-    # Pair row p: -2 x_ij on u_i, +2 x_ij on u_j, right-hand side gamma h^3 / sigma.
+    # Pair row p, normalised: -2 x_ij on u_i, +2 x_ij on u_j, right-hand side its rate,
+    # all divided by the row's norm 2 sqrt(2) ||x_ij|| (and the bound by sigma).
     cols = np.arange(d)
     ri = np.repeat(np.arange(m_pairs), 2 * d)
     ci = np.concatenate([i[:, None] * d + cols, j[:, None] * d + cols], axis=1).reshape(-1)
-    vals = np.concatenate([-2.0 * xij, 2.0 * xij], axis=1).reshape(-1)
-    b = [bound / sigma]
+    vals = (np.concatenate([-2.0 * xij, 2.0 * xij], axis=1) / norm[:, None]).reshape(-1)
+    b = [bound / norm / sigma]
     cones_spec = [("nonnegative", m_pairs)] if m_pairs else []
     m = m_pairs
     soc = v < reach
@@ -321,7 +330,7 @@ def work_qp(rows: np.ndarray) -> dict:
     X = np.asarray(rows, dtype=float)
     n, d = X.shape
     dmin = float(cKDTree(X).query(X, k=2)[0][:, 1].min())  # closest Euclidean pair
-    r, gamma, v = QP_RADIUS_FRACTION * dmin, QP_GAIN, QP_MAX_SPEED
+    r, gamma, v = QP_RADIUS, QP_GAIN, QP_MAX_SPEED
     to_centre = X.mean(axis=0) - X
     norm = np.maximum(np.linalg.norm(to_centre, axis=1), 1e-9)
     u_hat = QP_ASKED_SPEED * to_centre / norm[:, None]

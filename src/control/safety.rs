@@ -90,17 +90,19 @@ pub enum SafetyError {
 /// ```
 /// use spectral_design::control::safety::SafetyFilter;
 /// let f = SafetyFilter::new(0.2, 2).unwrap().with_max_speed(0.5).unwrap();
-/// // Two robots 0.3 apart asked to run into each other at full speed are slowed down.
-/// let x = [0.0, 0.0, 0.3, 0.0];
+/// // Two robots 0.21 apart asked to run into each other at full speed are slowed down
+/// // to the barrier's rate: 2·0.21·(u₀ − u₁) ≤ γr²(h/r²)³ = 0.0043.
+/// let x = [0.0, 0.0, 0.21, 0.0];
 /// let u = f.filter(&x, &[1.0, 0.0, -1.0, 0.0]).unwrap();
-/// assert!(u[0] - u[2] < 1.0 && u[0].abs() <= 0.5 + 1e-7);
+/// assert!(u[0] - u[2] < 0.011 && u[0].abs() <= 0.5 + 1e-7);
 /// assert!(SafetyFilter::new(0.0, 2).is_err());
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SafetyFilter {
     /// Safety radius `r` (Euclidean): no two robots come closer.
     pub radius: f64,
-    /// Barrier gain `γ` (the Robotarium's default is 100).
+    /// Barrier gain `γ`, a rate in 1/time: pairs obey `ḣ ≥ −γr²(h/r²)³`, faces `ḣ ≥ −γh`
+    /// (the Robotarium's default is 100).
     pub gain: f64,
     /// Per-robot speed limit `v_max` (Euclidean norm of each robot's velocity).
     pub max_speed: f64,
@@ -181,7 +183,7 @@ impl SafetyFilter {
     /// use spectral_design::control::safety::SafetyFilter;
     /// let f = SafetyFilter::new(0.2, 1).unwrap().with_max_iterations(1).unwrap();
     /// // Too few iterations to solve a QP that binds: reported, not guessed.
-    /// assert!(f.filter(&[0.0, 0.3], &[0.5, -0.5]).is_err());
+    /// assert!(f.filter(&[0.0, 0.21], &[0.5, -0.5]).is_err());
     /// assert!(SafetyFilter::new(0.2, 1).unwrap().with_max_iterations(0).is_err());
     /// ```
     pub fn with_max_iterations(mut self, iterations: u32) -> Result<SafetyFilter, SafetyError> {
@@ -256,14 +258,15 @@ impl SafetyFilter {
     /// workspace and `keep` for the whole step, not just at its start,
     ///
     /// ```text
-    /// min ½uᵀ(I + τH₊)u − ûᵀu  subject to  −2x_ijᵀ(u_i − u_j) ≤ min(γh_ij³, h_ij/τ),
+    /// min ½uᵀ(I + τH₊)u − ûᵀu  subject to  −2x_ijᵀ(u_i − u_j) ≤ min(b(h_ij), h_ij/τ),
     ///                                       faces s·u_k ≤ min(γh, h/τ),  ‖u_i‖ ≤ v_max.
     /// ```
     ///
     /// Its KKT conditions are those of implicit Euler on the filtered flow,
-    /// `u = Π(û(x + τu))`, with `û` linearized at `x`; at `τ = 0` it is
+    /// `u = Π(û(x + τu))`, with `û` linearized at `x`, and `b(h) = γr²(h/r²)³`
+    /// ([`SafetyFilter::pair_rate`]); at `τ = 0` it is
     /// [`SafetyFilter::filter_keeping`]. Along the step `h_ij` falls by at most
-    /// `τ'·min(γh³, h/τ) ≤ h` at time `τ' ≤ τ` (the square of `τ'(u_i − u_j)` only adds),
+    /// `τ'·min(b(h), h/τ) ≤ h` at time `τ' ≤ τ` (the square of `τ'(u_i − u_j)` only adds),
     /// so no pair comes closer than `r` on the whole segment (docs/safety.md, "Steps that
     /// hold a velocity"). `keep`'s bounds are the caller's, for the step.
     ///
@@ -308,15 +311,43 @@ impl SafetyFilter {
         }
     }
 
+    /// The rate a pair's `h = ‖x_ij‖² − r²` may fall at, `ḣ ≥ −γ r² (h/r²)³`: the
+    /// Robotarium's cubic barrier `γh³` with `h` in units of `r²`. In absolute units the
+    /// rate depends on the unit of length (it scales as `α⁶` where the velocities scale as
+    /// `α`), and at radii of 10⁻² robots a few percent beyond the radius could approach
+    /// at 10⁻⁷ and never reached their goals. In units of `r²` the filter is the same at
+    /// every scale, and `γ` is a rate in 1/time, as for the faces (docs/safety.md, "The
+    /// barrier in units of `r²`"). At `r = 1` it is `γh³`.
+    ///
+    /// ```
+    /// use spectral_design::control::safety::SafetyFilter;
+    /// let f = SafetyFilter::new(1.0, 2).unwrap();
+    /// assert!((f.pair_rate(0.5) - 100.0 * 0.125).abs() < 1e-12);
+    /// // Every length times 10: h times 100, and the rate (a length² per time) too.
+    /// let g = SafetyFilter::new(10.0, 2).unwrap();
+    /// assert!((g.pair_rate(50.0) - 100.0 * f.pair_rate(0.5)).abs() < 1e-9);
+    /// ```
+    pub fn pair_rate(&self, h: f64) -> f64 {
+        let r2 = self.radius * self.radius;
+        self.gain * r2 * (h / r2).powi(3)
+    }
+
+    /// `d/dh` of [`SafetyFilter::pair_rate`].
+    fn pair_rate_slope(&self, h: f64) -> f64 {
+        let r2 = self.radius * self.radius;
+        3.0 * self.gain * (h / r2).powi(2)
+    }
+
     /// The distance `D` beyond which a pair's constraint cannot bind: the root beyond `r`
-    /// of `γ(D² − r²)³ = 4 v D`. Both robots move at most `v`, so `|ḣ| ≤ 4 v D`, and a pair
-    /// whose allowed rate `γh³` exceeds that is never the one that stops a velocity.
+    /// of `γr²((D² − r²)/r²)³ = 4 v D`. Both robots move at most `v`, so `|ḣ| ≤ 4 v D`, and
+    /// a pair whose allowed rate ([`SafetyFilter::pair_rate`]) exceeds that is never the
+    /// one that stops a velocity.
     /// Only pairs closer than `D` are looked up ([`for_each_pair_within`]).
     ///
     /// [`for_each_pair_within`]: crate::model::neighbours::for_each_pair_within
     pub fn binding_distance(&self) -> f64 {
-        let (r, g, v) = (self.radius, self.gain, self.max_speed);
-        let f = |dd: f64| g * (dd * dd - r * r).powi(3) - 4.0 * v * dd;
+        let (r, v) = (self.radius, self.max_speed);
+        let f = |dd: f64| self.pair_rate(dd * dd - r * r) - 4.0 * v * dd;
         // f(r) < 0, f decreases and then increases without bound: one root beyond r.
         let mut hi = 2.0 * r;
         while f(hi) < 0.0 {
@@ -361,8 +392,9 @@ impl SafetyFilter {
             Some(Held { tau, .. }) if h > 0.0 => bound.min(h / tau),
             _ => bound,
         };
-        // Rows of the pair constraints −2 x_ijᵀ(u_i − u_j) ≤ γ h³. With ‖u_i‖ ≤ v a pair
-        // can bind only if γh³ < 4v‖x_ij‖ (Cauchy–Schwarz), so the others are dropped:
+        // Rows of the pair constraints −2 x_ijᵀ(u_i − u_j) ≤ γr²(h/r²)³. With ‖u_i‖ ≤ v a
+        // pair can bind only if that rate is below 4v‖x_ij‖ (Cauchy–Schwarz), so the others
+        // are dropped:
         // the filtered velocity is the same, and the QP stays small for spread formations.
         // The same pass finds the closest pair, for the safety check: a pair closer than
         // the radius is always within the binding distance, so it is always visited.
@@ -381,7 +413,7 @@ impl SafetyFilter {
                 closest = (dist2, i, j);
             }
             let h = dist2 - r2;
-            let bound = capped(self.gain * h * h * h, h);
+            let bound = capped(self.pair_rate(h), h);
             if bound >= 4.0 * reach_speed * dist2.sqrt() {
                 return;
             }
@@ -506,15 +538,17 @@ impl SafetyFilter {
             if !keep(p.bound, norm) {
                 continue;
             }
+            // Normalised, as the other rows are, so that the scaled QP is the same at
+            // every unit of length (the row scales as the length, its bound as its square).
             for (k, c) in p.xij[..d].iter().enumerate() {
                 ri.push(m);
                 ci.push(p.i * d + k);
-                vals.push(-2.0 * c);
+                vals.push(-2.0 * c / norm);
                 ri.push(m);
                 ci.push(p.j * d + k);
-                vals.push(2.0 * c);
+                vals.push(2.0 * c / norm);
             }
-            b.push(p.bound / sigma);
+            b.push(p.bound / norm / sigma);
             m += 1;
         }
         for f in &rows.faces {
@@ -693,8 +727,9 @@ impl SafetyFilter {
                 a[bi + k] = -2.0 * p.xij[k];
                 a[bj + k] = 2.0 * p.xij[k];
                 lhs += a[bi + k] * u[bi + k] + a[bj + k] * u[bj + k];
-                // ∂b/∂x_i = 6γh² x_ij, ∂(a·u)/∂x_i = −2(u_i − u_j); the negatives for j.
-                let value = 6.0 * self.gain * p.h * p.h * p.xij[k] + 2.0 * (u[bi + k] - u[bj + k]);
+                // ∂b/∂x_i = 2 b'(h) x_ij, ∂(a·u)/∂x_i = −2(u_i − u_j); the negatives for j.
+                let value =
+                    2.0 * self.pair_rate_slope(p.h) * p.xij[k] + 2.0 * (u[bi + k] - u[bj + k]);
                 g[bi + k] = value;
                 g[bj + k] = -value;
             }
@@ -944,7 +979,7 @@ impl Curvature {
 }
 
 /// A pair row of the QP: robots `i < j`, `x_ij = x_i − x_j`, `h = ‖x_ij‖² − r²`, and its
-/// bound `γh³`.
+/// bound `γr²(h/r²)³`.
 struct PairRow {
     i: usize,
     j: usize,
@@ -1087,12 +1122,15 @@ mod tests {
     #[test]
     fn head_on_pair_is_slowed_to_the_barrier_rate() {
         let f = SafetyFilter::new(0.2, 1).unwrap();
-        let x = [0.0, 0.3];
+        let x = [0.0, 0.21];
         let u = f.filter(&x, &[0.5, -0.5]).unwrap();
-        let h: f64 = 0.09 - 0.04;
-        // 2(x_0 − x_1)(u_0 − u_1) ≥ −γh³ holds with equality at the optimum.
+        let h: f64 = 0.21 * 0.21 - 0.04;
+        // 2(x_0 − x_1)(u_0 − u_1) ≥ −γr²(h/r²)³ holds with equality at the optimum.
         let lhs = 2.0 * (x[0] - x[1]) * (u[0] - u[1]);
-        assert!((lhs + 100.0 * h.powi(3)).abs() < 1e-6, "{lhs}");
+        assert!(
+            (lhs + 100.0 * 0.04 * (h / 0.04).powi(3)).abs() < 1e-6,
+            "{lhs}"
+        );
         assert!((u[0] + u[1]).abs() < 1e-7);
     }
 
