@@ -89,6 +89,41 @@ fn random_realizable_targets_are_solved_by_16_starts() {
 }
 
 #[test]
+fn a_spaced_design_is_polished_to_full_precision() {
+    // 30 robots, a sparse Laplacian spectrum (c ≈ 4) and a spacing that does not bind at
+    // the solution, from a random sweep. L-BFGS brings the starts to residuals of
+    // 10⁻⁷–10⁻³, and the constrained Gauss–Newton polish must take them the rest of the
+    // way. Its QP used to be solved unscaled, where Clarabel's absolute tolerances made
+    // any small step "optimal": 0 of 16 starts succeeded (best 4.1e-7), against 1 of 16
+    // for the same target without the spacing (where the polish is an SVD step).
+    let t = Target::from_json(
+        r#"{"name": "gen6 s61 t28", "dim": 2, "c": 3.993, "metric": "l2", "matrix": "laplacian",
+            "eigenvalues": [1.3392173231241726e-17, 0.00509810457459207, 0.01069915200426363,
+            0.01647303699185803, 0.03288921012703605, 0.044164056429173995, 0.045236942031657464,
+            0.05851589927760213, 0.07326222874290834, 0.07555618166212182, 0.0793791221160319,
+            0.1328296811306949, 0.13909967918833602, 0.1470395344044076, 0.15845822509106472,
+            0.22193998100055343, 0.3246958155135652, 0.33703362485403826, 0.35737504420474697,
+            0.3692996880850073, 0.45171015857993263, 0.5182450460124324, 0.696480104937973,
+            0.7347144373604417, 0.7508802180822018, 0.8740629945176501, 0.9174893165289462,
+            0.9240800567334194, 1.2571739463038165, 1.3284984673212648],
+            "spacing": 0.10585}"#,
+    )
+    .unwrap();
+    let report = design(&t, 16, 1);
+    assert_eq!(
+        report.verdict,
+        Verdict::Realizable,
+        "error {}, {} of 16 starts",
+        report.max_error,
+        report.successes
+    );
+    assert!(report.max_error < 1e-10, "error {}", report.max_error);
+    assert!(report.min_distance >= 0.10585 * (1.0 - 1e-9));
+    // Most starts end at a design, not one in sixteen.
+    assert!(report.successes >= 8, "{} of 16 starts", report.successes);
+}
+
+#[test]
 fn the_hexagon_spectrum_is_recovered() {
     let t = Target::load(target("hex.json").as_ref()).unwrap();
     let r = design(&t, 16, 7);

@@ -1164,9 +1164,17 @@ fn constrained_step(
     for i in 0..dim {
         jtj[(i, i)] += tau;
     }
-    let jtr = jac.transpose() * nalgebra::DVector::from_column_slice(r);
-    // Variable z = −δ: minimise ½ zᵀ(JᵀJ + τI)z + (Jᵀr)ᵀz; only the upper triangle of P
-    // is read by Clarabel.
+    // The QP is solved for z/ρ, ρ = ‖r‖_∞: Clarabel's tolerances are absolute (about
+    // 1e-8), and near a solution (residuals of 10⁻⁷, a cost of 10⁻¹⁴) the unscaled QP's
+    // "optimal" step was any small step, which never improved the residuals.
+    let rho = r.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if !(rho > 0.0 && rho.is_finite()) {
+        return None;
+    }
+    let jtr =
+        jac.transpose() * nalgebra::DVector::from_iterator(r.len(), r.iter().map(|v| v / rho));
+    // Variable z = −δ/ρ: minimise ½ zᵀ(JᵀJ + τI)z + (Jᵀr/ρ)ᵀz; only the upper triangle of
+    // P is read by Clarabel.
     let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
     for j in 0..dim {
         for i in 0..=j {
@@ -1180,13 +1188,16 @@ fn constrained_step(
     let p = CscMatrix::new_from_triplets(dim, dim, pi, pj, pv);
     let q: Vec<f64> = jtr.iter().copied().collect();
     let mut rows = qp::Rows::default();
-    // g + ∇g·z ≤ 0
-    cs.for_each(x, |_, g, dg| rows.push(dg.iter().copied(), -g));
+    // g + ∇g·ρz ≤ 0
+    cs.for_each(x, |_, g, dg| rows.push(dg.iter().copied(), -g / rho));
     let m = rows.len();
     let (a, b) = rows.into_matrix(dim);
     // A failed step ends the polish; the point before it is kept.
     let z = qp::solve(&p, &q, &a, &b, &[NonnegativeConeT(m)], qp::settings(None)).ok()?;
-    Some(nalgebra::DVector::from_iterator(dim, z.iter().map(|z| -z)))
+    Some(nalgebra::DVector::from_iterator(
+        dim,
+        z.iter().map(|z| -rho * z),
+    ))
 }
 
 /// Whether two formations are the same up to a rigid motion and a relabelling, judged by
