@@ -732,6 +732,20 @@ fn an_l1_tie_moves_as_one_through_the_filter() {
     const TEXT: &str = r#"{"name": "sweep 23", "dim": 2, "c": 0.907, "metric": "l1", "formation": [[0.245527656143186, 0.5271313863202076], [0.7120058726425117, 0.39997285585681136], [0.18486508234693552, 0.10406573889398772], [0.28917984918955353, 0.18776473892583942], [0.5287653339847501, 0.957522828192731], [0.7875391634379012, 0.2233997844346168], [0.039382089490928585, 0.07432607743270415], [0.47903083802664104, 0.39967155336212734], [0.7501500784598772, 0.0922129930118329], [0.27980837468432423, 0.7538249616121329], [0.6244331581440895, 0.5679653006402761], [0.9911297431526627, 0.12457585946493277], [0.2148736013778453, 0.6216883495852419], [0.6214035998254606, 1.077351014728258], [1.0744085696551515, 0.6455411680666571], [0.8341633416121537, 0.7666150795511916], [0.14612369420174123, 0.6620532730243979], [0.3361033343419588, 0.3945798634953143], [0.17179118224225273, 0.009160565347763622], [0.938347887218087, 0.7882057315917403], [0.8268354776266174, 0.31660679306274375], [0.45880753172977323, 0.19357603502064585], [0.6619257147218626, 0.9224695623527326], [0.856101917929231, 1.0264536437094736]], "spacing": 0.06377900234263613}"#;
 }
 
+/// `n` robots uniform in the unit box of `d` dimensions, drawn from `seed`, their closest
+/// Euclidean distance, and the generator for the property's further draws.
+fn random_unit_formation(
+    n: usize,
+    d: usize,
+    seed: u64,
+) -> (Vec<f64>, f64, rand_chacha::ChaCha8Rng) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>()).collect();
+    let (closest, _, _) = min_euclidean_distance(&x, d);
+    (x, closest, rng)
+}
+
 proptest::proptest! {
     #![proptest_config(common::property_cases(64))]
 
@@ -748,11 +762,9 @@ proptest::proptest! {
         stiffness_log in 0.0f64..4.0,
     ) {
         use nalgebra::DMatrix;
-        use rand::{Rng, SeedableRng};
+        use rand::Rng;
         use spectral_design::control::safety::Curvature;
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>()).collect();
-        let (closest, _, _) = min_euclidean_distance(&x, d);
+        let (x, closest, mut rng) = random_unit_formation(n, d, seed);
         proptest::prop_assume!(closest > 0.02);
         let r = 0.8 * closest;
         let u_hat: Vec<f64> = (0..n * d).map(|_| 10.0 * rng.random::<f64>() - 5.0).collect();
@@ -791,10 +803,8 @@ proptest::proptest! {
         alpha_log in -3.0f64..3.0,
         fraction in 0.5f64..0.99,
     ) {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>()).collect();
-        let (closest, _, _) = min_euclidean_distance(&x, d);
+        use rand::Rng;
+        let (x, closest, mut rng) = random_unit_formation(n, d, seed);
         proptest::prop_assume!(closest > 0.02);
         let r = fraction * closest;
         // Robots asked to run into each other at up to 3 times the speed limit.
