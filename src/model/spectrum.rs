@@ -547,7 +547,7 @@ impl LapackScratch {
 }
 
 unsafe extern "C" {
-    /// OpenBLAS's own call (the system OpenBLAS, linked through `openblas-src`); the
+    /// OpenBLAS's own call (the system OpenBLAS, linked by build.rs); the
     /// thread count is process-wide, and it only stores the number for later calls.
     safe fn openblas_set_num_threads(threads: std::ffi::c_int);
 }
