@@ -97,6 +97,7 @@ pub struct PipelineSettings {
     safety: Option<SafetyFilter>,
     integrator: Integrator,
     samples: usize,
+    max_steps: Option<usize>,
 }
 
 impl PipelineSettings {
@@ -135,6 +136,7 @@ impl PipelineSettings {
                 }),
             integrator: Integrator::Auto,
             samples: crate::control::motion::DEFAULT_SAMPLES,
+            max_steps: None,
         }
     }
 
@@ -149,6 +151,15 @@ impl PipelineSettings {
     pub fn with_samples(mut self, samples: usize) -> Result<Self, PipelineError> {
         FlowSettings::default().with_samples(samples)?;
         self.samples = samples;
+        Ok(self)
+    }
+
+    /// The gradient flow's step limit (≥ 1; default [`FlowSettings::with_max_steps`]'s):
+    /// a flow that reaches it stops there and says so. The direct motion, a linear
+    /// go-to-goal field, needs no limit of its own.
+    pub fn with_max_steps(mut self, steps: usize) -> Result<Self, PipelineError> {
+        FlowSettings::default().with_max_steps(steps)?;
+        self.max_steps = Some(steps);
         Ok(self)
     }
 
@@ -647,6 +658,10 @@ fn stage_settings(
         .with_moments(s)?
         .with_integrator(settings.integrator)
         .with_samples(settings.samples)?;
+    let flow = match settings.max_steps {
+        Some(steps) => flow.with_max_steps(steps)?,
+        None => flow,
+    };
     let design = DesignSettings::default()
         .with_starts(settings.starts)?
         .with_seed(settings.seed);

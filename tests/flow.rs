@@ -554,3 +554,41 @@ fn flow_bad_input_exits_2() {
         "cannot read",
     );
 }
+
+/// `--max-steps N` is the gradient flow's step limit in `flow`, the pipeline and the
+/// sweep: a flow that reaches it stops there, says so, and the run exits 0. The explicit
+/// Dormand–Prince on rgg10 is the case it exists for (920 000 steps to t = 5 from the
+/// sweep's seed 2; 300 steps reach t ≈ 0.002 here). 0 is refused.
+#[test]
+fn the_step_limit_flag_stops_the_flow_and_says_so() {
+    let rgg10 = target("rgg10.json");
+    let limited = ["--integrator", "dopri5", "--max-steps", "300"];
+    let flow = json_ok(&run(&[&["flow", &rgg10, "--json"][..], &limited].concat()));
+    assert_eq!(flow["ended_by"], "step_limit", "{flow}");
+    assert_eq!(flow["steps"], 300);
+    assert!(
+        flow["stop_reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("the step limit (300 steps) was reached at t = ")
+    );
+    let pipeline = json_ok(&run(&[&[&rgg10[..], "--json"][..], &limited].concat()));
+    assert_eq!(pipeline["flow"]["ended_by"], "step_limit");
+    assert_eq!(pipeline["flow"]["steps"], 300);
+    let sweep = run(&[
+        &["sweep", &rgg10, "--seeds", "1..2", "--starts", "2"][..],
+        &limited,
+    ]
+    .concat());
+    assert_eq!(
+        sweep.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&sweep.stderr)
+    );
+    assert_flag_error(
+        &run(&["flow", &rgg10, "--max-steps", "0"]),
+        "--max-steps",
+        "at least 1",
+    );
+}

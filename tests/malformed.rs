@@ -317,6 +317,13 @@ fn fuzz_case(
             "2".into(),
         ],
     };
+    // A valid target is legitimate input, and its flow may legitimately take the
+    // million-step default: Dopri5 needs 920 000 steps (58 s) for rgg10's seed-2 flow at
+    // horizon 5 (and 27 s at horizon 0.5), which once ran past `LIMIT` here. The step
+    // limit bounds every flow's work instead; the fuzzed flags follow it.
+    if command >= 2 {
+        args.extend(["--max-steps".to_string(), "50000".to_string()]);
+    }
     for f in flags {
         args.extend(FLAGS[*f].iter().map(|s| s.to_string()));
     }
