@@ -97,7 +97,7 @@ pub struct PipelineSettings {
     safety: Option<SafetyFilter>,
     integrator: Integrator,
     samples: usize,
-    max_steps: Option<usize>,
+    max_steps: usize,
 }
 
 impl PipelineSettings {
@@ -136,7 +136,7 @@ impl PipelineSettings {
                 }),
             integrator: Integrator::Auto,
             samples: crate::control::motion::DEFAULT_SAMPLES,
-            max_steps: None,
+            max_steps: crate::control::motion::DEFAULT_MAX_STEPS,
         }
     }
 
@@ -154,12 +154,13 @@ impl PipelineSettings {
         Ok(self)
     }
 
-    /// The gradient flow's step limit (≥ 1; default [`FlowSettings::with_max_steps`]'s):
+    /// The gradient flow's step limit (default [`crate::control::motion::DEFAULT_MAX_STEPS`],
+    /// at least 1):
     /// a flow that reaches it stops there and says so. The direct motion, a linear
     /// go-to-goal field, needs no limit of its own.
     pub fn with_max_steps(mut self, steps: usize) -> Result<Self, PipelineError> {
         FlowSettings::default().with_max_steps(steps)?;
-        self.max_steps = Some(steps);
+        self.max_steps = steps;
         Ok(self)
     }
 
@@ -657,11 +658,8 @@ fn stage_settings(
         .with_horizon(settings.horizon)?
         .with_moments(s)?
         .with_integrator(settings.integrator)
-        .with_samples(settings.samples)?;
-    let flow = match settings.max_steps {
-        Some(steps) => flow.with_max_steps(steps)?,
-        None => flow,
-    };
+        .with_samples(settings.samples)?
+        .with_max_steps(settings.max_steps)?;
     let design = DesignSettings::default()
         .with_starts(settings.starts)?
         .with_seed(settings.seed);

@@ -154,11 +154,11 @@ struct MotionArgs {
     /// start and the end.
     #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_SAMPLES, value_parser = count)]
     samples: usize,
-    /// Step limit of the gradient flow [default: 1000000]: a flow that reaches it stops
-    /// there and says so (the explicit Dormand–Prince can need a million steps on a stiff
-    /// flow, about a minute for 10 robots).
-    #[arg(long, value_name = "N", value_parser = count)]
-    max_steps: Option<usize>,
+    /// Step limit of the gradient flow: a flow that reaches it stops there and says so
+    /// (the explicit Dormand–Prince can need a million steps on a stiff flow, about a
+    /// minute for 10 robots).
+    #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_MAX_STEPS, value_parser = count)]
+    max_steps: usize,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy)]
@@ -462,12 +462,10 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         .with_cost(cost)
         .with_integrator(args.motion.integrator.method())
         .with_samples(args.motion.samples)
+        .and_then(|s| s.with_max_steps(args.motion.max_steps))
         .map_err(|e| bad(path, e))?;
     if let Some(h) = args.horizon {
         settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
-    }
-    if let Some(steps) = args.motion.max_steps {
-        settings = settings.with_max_steps(steps).map_err(|e| bad(path, e))?;
     }
     if let Some(e) = args.epsilon {
         settings = settings.with_epsilon(e).map_err(|e| bad(path, e))?;
@@ -702,13 +700,11 @@ fn pipeline_settings_for(
     let mut settings = PipelineSettings::for_constraints(model, constraints)
         .with_starts(args.starts.unwrap_or(DEFAULT_STARTS))
         .and_then(|s| s.with_samples(args.motion.samples))
+        .and_then(|s| s.with_max_steps(args.motion.max_steps))
         .map_err(|e| bad(path, e))?
         .with_integrator(args.motion.integrator.method());
     if let Some(h) = args.horizon {
         settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
-    }
-    if let Some(steps) = args.motion.max_steps {
-        settings = settings.with_max_steps(steps).map_err(|e| bad(path, e))?;
     }
     let wants_filter =
         args.safety_radius.is_some() || (!args.no_safety && settings.safety().is_some());

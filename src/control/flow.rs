@@ -16,8 +16,8 @@ use crate::control::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale_for,
 };
 use crate::control::motion::{
-    DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport, Velocity,
-    VelocityField, integrate,
+    DEFAULT_MAX_STEPS, DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport,
+    Velocity, VelocityField, integrate,
 };
 use crate::control::safety::{HalfSpace, SafetyError, SafetyFilter};
 use crate::design::realizability::TargetSpectrum;
@@ -163,7 +163,7 @@ impl Default for FlowSettings {
             gradient_tolerance: 1e-9,
             rtol: 1e-6,
             atol: 1e-8,
-            max_steps: 1_000_000,
+            max_steps: DEFAULT_MAX_STEPS,
             integrator: Integrator::Auto,
             samples: DEFAULT_SAMPLES,
         }
@@ -226,7 +226,7 @@ impl FlowSettings {
         Ok(self)
     }
 
-    /// Largest number of accepted integration steps (default 1 000 000).
+    /// Largest number of accepted integration steps (default [`DEFAULT_MAX_STEPS`]).
     pub fn with_max_steps(mut self, steps: usize) -> Result<Self, FlowError> {
         self.max_steps = SettingError::at_least("the step limit", steps, 1)?;
         Ok(self)

@@ -195,6 +195,9 @@ impl Integrator {
 /// The default number of trajectory samples.
 pub const DEFAULT_SAMPLES: usize = 2000;
 
+/// The default step limit of a motion: a motion that reaches it stops there and says so.
+pub const DEFAULT_MAX_STEPS: usize = 1_000_000;
+
 /// Integration settings shared by every controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Integration {
@@ -213,7 +216,7 @@ pub struct Integration {
 }
 
 impl Integration {
-    /// Settings with the default method ([`Integrator::Auto`]), a step limit of 10⁶ and
+    /// Settings with the default method ([`Integrator::Auto`]), [`DEFAULT_MAX_STEPS`] and
     /// [`DEFAULT_SAMPLES`] samples.
     ///
     /// ```
@@ -226,7 +229,7 @@ impl Integration {
             horizon,
             rtol,
             atol,
-            max_steps: 1_000_000,
+            max_steps: DEFAULT_MAX_STEPS,
             integrator: Integrator::Auto,
             samples: DEFAULT_SAMPLES,
         }

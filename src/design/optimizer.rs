@@ -871,7 +871,7 @@ impl<'a> Designer<'a> {
             let r = s.values.iter().zip(target).map(|(l, t)| l - t).collect();
             (r, s, a)
         };
-        let worst = |r: &[f64]| r.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let worst = max_abs;
         let cs = self.constraint_set();
         let constrained = cs.count() > 0;
         let mut x = x.to_vec();
@@ -1149,6 +1149,11 @@ pub(crate) fn project(cs: &ConstraintSet<'_>, x: &[f64]) -> Option<Vec<f64>> {
     (cs.violation(&y) <= FEASIBILITY_TOLERANCE).then_some(y)
 }
 
+/// `‖r‖_∞`, the polish's measure of its residuals (a NaN entry is passed over).
+fn max_abs(r: &[f64]) -> f64 {
+    r.iter().fold(0.0f64, |m, v| m.max(v.abs()))
+}
+
 /// The Gauss–Newton step `δ` (to subtract) that minimises `½‖r − Jδ‖² + (τ/2)‖δ‖²`
 /// subject to the constraints linearised at `x`, `g_j(x) + ∇g_j·(−δ) ≤ 0`, by Clarabel.
 /// `τ` is a small Levenberg damping for the rigid-motion null space.
@@ -1167,7 +1172,7 @@ fn constrained_step(
     // The QP is solved for z/ρ, ρ = ‖r‖_∞: Clarabel's tolerances are absolute (about
     // 1e-8), and near a solution (residuals of 10⁻⁷, a cost of 10⁻¹⁴) the unscaled QP's
     // "optimal" step was any small step, which never improved the residuals.
-    let rho = r.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let rho = max_abs(r);
     if !(rho > 0.0 && rho.is_finite()) {
         return None;
     }
