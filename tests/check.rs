@@ -381,3 +381,109 @@ fn moments_with_a_sevenfold_root_are_checked_without_hanging() {
         "{failed:?}"
     );
 }
+
+/// A formation of `n` robots at the paper's density (c = 1, ℓ2) under `matrix`, drawn
+/// with ChaCha8 from `seed`, written as the spectrum target of its eigenvalues with
+/// `extra` fields; returns the JSON.
+fn spectrum_json_at_density(n: usize, seed: u64, matrix: &str) -> String {
+    use rand::{Rng, SeedableRng};
+    use spectral_design::{Metric, NetworkMatrix, NetworkModel};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let side = (n as f64 / 10.0).sqrt();
+    let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+    let mut model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+    if matrix == "laplacian" {
+        model = model.with_matrix(NetworkMatrix::Laplacian);
+    }
+    let l = spectral_design::model::spectrum::eigenvalues(&model.spectral_matrix(&x));
+    serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2", "matrix": matrix, "eigenvalues": l})
+        .to_string()
+}
+
+/// From a few hundred robots on the high moments of a real spectrum exceed the double
+/// range (`m_k ≈ ρ^k/n`, ρ ≈ 50 for the Laplacian at the paper's density). The Laplacian's
+/// "moments positive" read `m_181 = ∞` against a NaN tolerance and called a 300-robot
+/// formation's own spectrum unrealizable; the report listed `∞` (JSON `null`) for 120 of
+/// its moments. Now the sign of such a moment is judged on `(1/n)Σ(λ_i/ρ)^k`.
+#[test]
+fn spectra_whose_high_moments_overflow_are_checked_on_scaled_moments() {
+    for matrix in ["laplacian", "adjacency"] {
+        // ρ ≈ 50 (Laplacian, 300 robots), ρ ≈ 53 (adjacency, 1000 robots).
+        let n = if matrix == "laplacian" { 300 } else { 1000 };
+        let json = spectrum_json_at_density(n, 3, matrix);
+        let t = Target::from_json(&json).unwrap();
+        let ts = spectral_design::TargetSpectrum::resolve(&t);
+        let finite = ts.finite_moments();
+        assert!(
+            finite < n,
+            "{matrix}: every moment finite, the test needs overflow"
+        );
+        let r = check(&t);
+        assert_eq!(r.verdict, Verdict::Unknown, "{matrix}: {:#?}", r.checks);
+        assert!(
+            r.checks.iter().all(|c| c.passed),
+            "{matrix}: {:#?}",
+            r.checks
+        );
+        assert_eq!(r.moments.len(), finite, "{matrix}");
+        assert!(r.moments.iter().all(|m| m.is_finite()), "{matrix}");
+        assert!(
+            r.notes.iter().any(|s| s.contains(&format!(
+                "m_{} to m_{n} exceed the double range",
+                finite + 1
+            ))),
+            "{matrix}: {:?}",
+            r.notes
+        );
+    }
+}
+
+/// The scaled moments still fail what the overflowed ones should: a spectrum whose most
+/// negative eigenvalue dominates has odd moments `−∞`, which no matrix of positive
+/// weights has (and no Laplacian, which is semidefinite).
+#[test]
+fn an_overflowed_negative_moment_still_fails_its_sign_condition() {
+    let n = 300;
+    let mut l: Vec<f64> = (0..n).map(|i| 1.0 + 40.0 * i as f64 / n as f64).collect();
+    l[0] = -60.0;
+    for (matrix, name) in [
+        ("adjacency", "closed walks positive"),
+        ("laplacian", "moments positive"),
+    ] {
+        let json = serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2", "matrix": matrix,
+            "eigenvalues": l})
+        .to_string();
+        let r = check(&Target::from_json(&json).unwrap());
+        assert_eq!(r.verdict, Verdict::Unrealizable);
+        let c = r.checks.iter().find(|c| c.name == name).unwrap();
+        assert!(!c.passed, "{matrix}: {c:?}");
+        assert!(c.detail.contains("beyond the double range"), "{c:?}");
+    }
+}
+
+/// The command line on such a target: the check's JSON holds numbers only, its text no
+/// 300-digit moments; a flow or a moment-cost design asking for moments beyond the
+/// double range gets a one-line error, exit 2.
+#[test]
+fn the_command_line_reports_overflowing_moments_plainly() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("laplacian300.json");
+    std::fs::write(&file, spectrum_json_at_density(300, 3, "laplacian")).unwrap();
+    let path = file.to_string_lossy();
+    let v = json_ok(&run(&["check", "--json", &path]));
+    assert_eq!(v["verdict"], "unknown", "{v:#}");
+    let moments = v["moments"].as_array().unwrap();
+    assert!(
+        moments.len() > 100 && moments.iter().all(|m| m.is_f64()),
+        "{moments:?}"
+    );
+    let text = run(&["check", &path]);
+    let stdout = String::from_utf8_lossy(&text.stdout);
+    let line = stdout.lines().find(|l| l.starts_with("moments:")).unwrap();
+    assert!(!line.contains("inf") && line.contains("e1"), "{line}");
+    assert!(line.len() < 20 * moments.len(), "{} characters", line.len());
+    let flow = run(&["flow", &path, "--moments", "250", "--horizon", "0.01"]);
+    assert_bad_input(&flow, &path, "exceed the double range");
+    let design = run(&["optimize", &path, "--cost", "moments"]);
+    assert_bad_input(&design, &path, "exceed the double range");
+}

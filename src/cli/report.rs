@@ -4,11 +4,15 @@ use std::fmt::Write;
 
 use spectral_design::Integrator;
 use spectral_design::design::CheckReport;
+use spectral_design::design::realizability::Num;
 use spectral_design::pipeline::format_quantity;
 
-/// A list of numbers at a fixed precision.
+/// A list of numbers at a fixed precision, scientific beyond 10⁷ ([`Num`]).
 pub fn numbers(v: &[f64], precision: usize) -> String {
-    let parts: Vec<String> = v.iter().map(|x| format!("{x:.precision$}")).collect();
+    let parts: Vec<String> = v
+        .iter()
+        .map(|&x| format!("{:.precision$}", Num(x)))
+        .collect();
     format!("[{}]", parts.join(", "))
 }
 

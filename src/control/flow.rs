@@ -87,6 +87,9 @@ pub enum FlowError {
         /// Robots.
         n: usize,
     },
+    /// Moments asked for beyond the double range.
+    #[error(transparent)]
+    MomentOverflow(#[from] crate::design::realizability::MomentOverflow),
     /// A start coordinate too large for the model (the weights underflow to zero).
     #[error(
         "start formation: robot {robot} has coordinate {value:e}; coordinates must be within \
@@ -879,7 +882,7 @@ impl Controller {
                 n,
             });
         }
-        let target_moments: Vec<f64> = spectrum.moments[..s].to_vec();
+        let target_moments: Vec<f64> = spectrum.leading_moments(s)?.to_vec();
         // The Laplacian's eigenvalues sit near the weighted degrees, so its unscaled
         // moments grow like (mean degree)^k and the paper's cost makes the flow fast
         // and stiff: on a 10-robot target the explicit integrator needed 10⁵ steps for

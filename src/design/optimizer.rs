@@ -80,6 +80,9 @@ pub enum DesignError {
     /// The eigenvalue cost on a target without real eigenvalues.
     #[error("the eigenvalue cost needs the full target spectrum")]
     NeedsSpectrum(#[source] SpectrumError),
+    /// A moment cost on moments beyond the double range.
+    #[error("the moment cost cannot be set up")]
+    MomentOverflow(#[from] crate::design::realizability::MomentOverflow),
 }
 
 /// Which cost the spectral search minimises.
@@ -484,8 +487,8 @@ impl<'a> Designer<'a> {
             .moments_to_match
             .unwrap_or(target.moments_available())
             .min(spectrum.moments.len());
-        let moments = spectrum.moments[..s].to_vec();
         let sigma = crate::control::costs::moment_scale_for(target.model.matrix, target.n, s);
+        let moments = || spectrum.leading_moments(s).map(<[f64]>::to_vec);
         let cost: Box<dyn SpectralCost> = match kind {
             SearchCost::Eigen => Box::new(EigenvalueCost::new(
                 spectrum
@@ -493,10 +496,10 @@ impl<'a> Designer<'a> {
                     .map_err(DesignError::NeedsSpectrum)?
                     .to_vec(),
             )),
-            SearchCost::Moments => Box::new(MomentCost::paper(moments).with_scale(sigma)?),
-            SearchCost::Weighted => {
-                Box::new(MomentCost::relative_for(target.model.matrix, moments).with_scale(sigma)?)
-            }
+            SearchCost::Moments => Box::new(MomentCost::paper(moments()?).with_scale(sigma)?),
+            SearchCost::Weighted => Box::new(
+                MomentCost::relative_for(target.model.matrix, moments()?).with_scale(sigma)?,
+            ),
         };
         // The spectrum depends on positions only through c·x, so a target can be searched
         // at any scale and scaled back exactly. L-BFGS's first step (the raw gradient) and

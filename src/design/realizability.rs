@@ -146,6 +146,45 @@ impl TargetSpectrum {
         }
     }
 
+    /// How many of the leading moments `m_1, m_2, …` are finite. For a spectrum of
+    /// radius `ρ > 1` the power sum `Σλ_i^k`, about `ρ^k`, is beyond the double range
+    /// (1.8·10³⁰⁸) once `k > 308/log₁₀ρ`: from `m_181` on for the Laplacian of 300
+    /// robots at the paper's density (`ρ ≈ 51`), from `m_179` for the adjacency matrix
+    /// of 1000 (`ρ ≈ 53`; docs/realizability.md, "Moments beyond the double range").
+    ///
+    /// ```
+    /// use spectral_design::{Target, TargetSpectrum};
+    /// let l: Vec<f64> = (0..300).map(|i| i as f64 / 6.0).collect();
+    /// let t = Target::from_json(&format!(r#"{{"dim": 2, "c": 1, "metric": "l2",
+    ///     "matrix": "laplacian", "eigenvalues": {l:?}}}"#)).unwrap();
+    /// let ts = TargetSpectrum::resolve(&t);
+    /// assert_eq!(ts.moments.len(), 300);
+    /// assert!(ts.finite_moments() < 300 && ts.moments[ts.finite_moments() - 1].is_finite());
+    /// ```
+    pub fn finite_moments(&self) -> usize {
+        self.moments
+            .iter()
+            .position(|m| !m.is_finite())
+            .unwrap_or(self.moments.len())
+    }
+
+    /// The first `s` moments, for a cost to match; an error when some of them are beyond
+    /// the double range ([`TargetSpectrum::finite_moments`]).
+    pub fn leading_moments(&self, s: usize) -> Result<&[f64], MomentOverflow> {
+        let finite = self.finite_moments();
+        if s > finite {
+            return Err(MomentOverflow {
+                asked: s,
+                finite,
+                radius: self
+                    .eigenvalues
+                    .as_deref()
+                    .map_or(f64::NAN, |l| l.iter().fold(0.0f64, |a, v| a.max(v.abs()))),
+            });
+        }
+        Ok(&self.moments[..s.min(self.moments.len())])
+    }
+
     /// The eigenvalues, or why the target does not determine real ones: its moments have
     /// no real spectrum ([`TargetSpectrum::failure`]), or they are truncated.
     pub fn eigenvalues_or_why(&self) -> Result<&[f64], SpectrumError> {
@@ -168,11 +207,17 @@ impl TargetSpectrum {
         let n = l.len();
         let m = moments(&l, n);
         let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs())) + precision.delta;
-        // |d m_k / d λ_i| ≤ (k/n) ρ^{k-1}, summed over n values each off by ≤ δ.
+        // |d m_k / d λ_i| ≤ (k/n) ρ^{k-1}, summed over n values each off by ≤ δ. Exact
+        // values carry none of it: written as a product, ρ^{k−1} beyond the double range
+        // times δ = 0 would be NaN.
         let tol = (1..=n)
             .map(|k| {
-                k as f64 * rho.powi(k as i32 - 1) * precision.delta
-                    + NUMERICAL * (1.0 + rho.powi(k as i32))
+                let rounding = if precision.delta > 0.0 {
+                    k as f64 * rho.powi(k as i32 - 1) * precision.delta
+                } else {
+                    0.0
+                };
+                rounding + NUMERICAL * (1.0 + rho.powi(k as i32))
             })
             .collect();
         TargetSpectrum {
@@ -287,9 +332,16 @@ pub fn eigenvalue_uncertainty(eigenvalues: &[f64], tolerance: &[f64]) -> Vec<f64
         .collect()
 }
 
-/// A number for a condition's detail: fixed-point at the asked precision while that is
-/// readable, scientific beyond `10⁷` (a target may hold any finite number).
-struct Num(f64);
+/// A number for a condition's detail or a report's list: fixed-point at the asked
+/// precision while that is readable, scientific beyond `10⁷` (a target may hold any
+/// finite number, and moments grow like `ρ^k`).
+///
+/// ```
+/// use spectral_design::design::realizability::Num;
+/// assert_eq!(format!("{:.4}", Num(37.09669)), "37.0967");
+/// assert_eq!(format!("{:.4}", Num(1.2345e190)), "1.2345e190");
+/// ```
+pub struct Num(pub f64);
 
 impl std::fmt::Display for Num {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -299,6 +351,61 @@ impl std::fmt::Display for Num {
         } else {
             write!(f, "{:.*}", p, self.0)
         }
+    }
+}
+
+/// Moments asked for beyond the double range ([`TargetSpectrum::finite_moments`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "{asked} moments asked for, but m_{} and beyond exceed the double range (spectral \
+     radius {radius:.4}, m_k ≈ radius^k/n): at most {finite} can be matched",
+    finite + 1
+)]
+pub struct MomentOverflow {
+    /// Moments asked for.
+    pub asked: usize,
+    /// The leading moments that are finite.
+    pub finite: usize,
+    /// The spectral radius `max |λ_i|`.
+    pub radius: f64,
+}
+
+/// `m_k` (`k ≥ 1`) and its tolerance for a sign condition (`m_k > 0`). Beyond the double
+/// range `m_k` is `±∞`, or NaN where terms of both signs overflow; its sign is then that
+/// of the scaled moment `σ_k = (1/n) Σ (λ_i/ρ)^k` (`ρ` the radius, with the rounding), judged
+/// against the tolerance divided by `ρ^k` alike, and the margin is `±∞` by that verdict.
+/// The third value is `σ_k` when it was used.
+fn sign_margin(ts: &TargetSpectrum, k: usize) -> (f64, f64, Option<f64>) {
+    let (m, t) = (ts.moments[k - 1], ts.moments_tolerance[k - 1]);
+    let Some(l) = ts
+        .eigenvalues
+        .as_deref()
+        .filter(|_| !(m.is_finite() && t.is_finite()))
+    else {
+        return (m, t, None);
+    };
+    let delta = ts.precision.delta;
+    let rho = l.iter().fold(0.0f64, |a, v| a.max(v.abs())) + delta;
+    let power = k as i32;
+    let sigma = l.iter().map(|v| (v / rho).powi(power)).sum::<f64>() / l.len() as f64;
+    let tau = k as f64 * delta / rho + NUMERICAL * (1.0 + rho.powi(-power));
+    let margin = if sigma >= -tau {
+        f64::INFINITY
+    } else {
+        f64::NEG_INFINITY
+    };
+    (margin, 0.0, Some(sigma))
+}
+
+/// `m_k = …` for a condition's detail: the value, or beyond the double range the scaled
+/// moment [`sign_margin`] judged it by.
+fn moment_text(k: usize, m: f64, scaled: Option<f64>) -> String {
+    match scaled {
+        Some(sigma) => format!(
+            "m_{k} beyond the double range, (1/n)Σ(λ_i/ρ)^{k} = {:.6}",
+            Num(sigma)
+        ),
+        None => format!("m_{k} = {:.6}", Num(m)),
     }
 }
 
@@ -493,6 +600,15 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
             verdict = Verdict::Realizable;
         }
     }
+    let finite = ts.finite_moments();
+    if finite < ts.moments.len() {
+        notes.push(format!(
+            "m_{} to m_{} exceed the double range and are not listed; their sign conditions \
+             are judged on the scaled moments (1/n)Σ(λ_i/ρ)^k",
+            finite + 1,
+            ts.moments.len()
+        ));
+    }
     if verdict == Verdict::Unknown {
         notes.push(
             "every necessary condition holds; `spectral-design optimize` searches for a \
@@ -507,7 +623,7 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
         verdict,
         checks,
         eigenvalues: ts.eigenvalues.clone(),
-        moments: ts.moments.clone(),
+        moments: ts.moments[..ts.finite_moments()].to_vec(),
         precision: ts.precision.explanation(what),
         notes,
     }
@@ -685,39 +801,32 @@ fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &mut Vec<Cond
     // Closed walks of length k ≥ 2 have positive weight; for n = 2 only even k exist.
     // Within a range they can all be 0 (robots out of each other's range): m_k ≥ 0.
     let ranged = target.model.range.is_some();
-    let mut worst = (f64::INFINITY, 0usize, 0.0);
+    let mut worst = (f64::INFINITY, 0usize, 0.0, None);
     for k in 2..=m.len() {
-        let weak = if ranged {
+        let (margin, t, scaled) = if n == 2 && k % 2 == 1 {
+            (-m[k - 1].abs(), tol[k - 1], None)
+        } else {
+            sign_margin(ts, k)
+        };
+        let weak = if ranged && scaled.is_none() {
             NUMERICAL * (1.0 + m[k - 1].abs())
         } else {
             0.0
         };
-        let (margin, t) = if n == 2 && k % 2 == 1 {
-            (-m[k - 1].abs(), tol[k - 1] + weak)
-        } else {
-            (m[k - 1], tol[k - 1] + weak)
-        };
+        let t = t + weak;
         if margin + t < worst.0 + worst.2 {
-            worst = (margin, k, t);
+            worst = (margin, k, t, scaled);
         }
     }
     if worst.1 > 0 {
         let k = worst.1;
+        let tightest = moment_text(k, m[k - 1], worst.3);
         let detail = if n == 2 {
-            format!(
-                "n = 2: even moments > 0, odd moments = 0 (tightest m_{k} = {:.6})",
-                Num(m[k - 1])
-            )
+            format!("n = 2: even moments > 0, odd moments = 0 (tightest {tightest})")
         } else if ranged {
-            format!(
-                "A ≥ 0 entrywise, so every m_k ≥ 0 for k ≥ 2 (smallest m_{k} = {:.6})",
-                Num(m[k - 1])
-            )
+            format!("A ≥ 0 entrywise, so every m_k ≥ 0 for k ≥ 2 (smallest {tightest})")
         } else {
-            format!(
-                "A has positive entries, so every m_k > 0 for k ≥ 2 (smallest m_{k} = {:.6})",
-                Num(m[k - 1])
-            )
+            format!("A has positive entries, so every m_k > 0 for k ≥ 2 (smallest {tightest})")
         };
         checks.push(Condition::new(
             "closed walks positive",

@@ -2,7 +2,10 @@
 //! `L = D − A` with weights `0 < a_ij < 1`: the counterparts of the adjacency conditions,
 //! derived in docs/realizability.md ("The Laplacian").
 
-use super::{Condition, NUMERICAL, Num, Support, TargetSpectrum, closest_to_failing};
+use super::{
+    Condition, NUMERICAL, Num, Support, TargetSpectrum, closest_to_failing, moment_text,
+    sign_margin,
+};
 use crate::model::target::{Spec, Target};
 
 /// `tr(L_K^k)/n` for the complete graph's Laplacian `L_K = nI − 11ᵀ` (unit weights): its
@@ -103,14 +106,17 @@ pub(super) fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &m
     // L ⪰ 0 and L ≠ 0 (every weight is positive): every moment is positive. Within a
     // range every weight may be 0: L ⪰ 0 alone gives m_k ≥ 0.
     let ranged = target.model.range.is_some();
-    let candidates: Vec<(usize, f64, f64)> = (0..m.len())
-        .map(|k| {
-            let weak = if ranged {
+    let signs: Vec<(f64, f64, Option<f64>)> = (1..=m.len()).map(|k| sign_margin(ts, k)).collect();
+    let candidates: Vec<(usize, f64, f64)> = signs
+        .iter()
+        .enumerate()
+        .map(|(k, &(margin, t, scaled))| {
+            let weak = if ranged && scaled.is_none() {
                 NUMERICAL * (1.0 + m[k].abs())
             } else {
                 0.0
             };
-            (k, m[k], tol[k] + weak)
+            (k, margin, t + weak)
         })
         .collect();
     if !candidates.is_empty() {
@@ -124,7 +130,10 @@ pub(super) fn moment_conditions(target: &Target, ts: &TargetSpectrum, checks: &m
             name,
             margin,
             slack,
-            format!("{why} (smallest m_{} = {:.6})", at + 1, Num(m[at])),
+            format!(
+                "{why} (smallest {})",
+                moment_text(at + 1, m[at], signs[at].2)
+            ),
         ));
     }
     if matches!(target.spec, Spec::Moments(_)) {
