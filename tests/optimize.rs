@@ -561,6 +561,71 @@ fn two_hundred_robots_are_designed_and_the_run_stops_after_a_success() {
     assert!(r.successes >= 1);
 }
 
+/// From `CONSTRAINED_LEVENBERG_FROM` robots on, targets with a spacing and a workspace
+/// are designed by Levenberg–Marquardt steps projected onto the constraints, with rows for
+/// nearby pairs only. Before, they ran L-BFGS on the augmented Lagrangian with a row for
+/// every pair: a 200-robot target with its formation's own tight constraints got no
+/// result in 200 s, a 300-robot one none in 300 s. Both matrices, 2-D and 3-D, both
+/// metrics; the spacing at 0.9 of the formation's closest pair (0.999 for one) and the
+/// workspace 0.05 beyond its bounding box, so that the constraints are nearly active.
+#[test]
+fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
+    use spectral_design::{NetworkMatrix, NetworkModel};
+    let n0 = spectral_design::design::optimizer::CONSTRAINED_LEVENBERG_FROM;
+    let cases = [
+        (n0, 2, Metric::L2, NetworkMatrix::Adjacency, 0.999),
+        (150, 3, Metric::L1, NetworkMatrix::Adjacency, 0.9),
+        (160, 2, Metric::L1, NetworkMatrix::Laplacian, 0.9),
+        (200, 2, Metric::L2, NetworkMatrix::Adjacency, 0.9),
+    ];
+    for (k, (n, d, metric, matrix, share)) in cases.into_iter().enumerate() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(300 + k as u64);
+        let side = (n as f64 / 10.0).powf(1.0 / d as f64);
+        let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>() * side).collect();
+        let f = Formation::new(d, x).unwrap();
+        let model = NetworkModel::new(d, 1.0, metric)
+            .unwrap()
+            .with_matrix(matrix);
+        let l = eigenvalues(&model.spectral_matrix(f.coords()));
+        let (lo, hi): (Vec<f64>, Vec<f64>) = (0..d)
+            .map(|r| {
+                let c = (0..n).map(|i| f.position(i)[r]);
+                (
+                    c.clone().fold(f64::INFINITY, f64::min) - 0.05,
+                    c.fold(f64::NEG_INFINITY, f64::max) + 0.05,
+                )
+            })
+            .unzip();
+        let spacing = share * f.min_distance(metric).0;
+        let json = serde_json::json!({"dim": d, "c": 1.0, "metric": metric.name(),
+            "matrix": if matrix == NetworkMatrix::Laplacian { "laplacian" } else { "adjacency" },
+            "eigenvalues": l, "spacing": spacing, "workspace": {"min": lo, "max": hi}});
+        let t = Target::from_json(&json.to_string()).unwrap();
+        let ts = TargetSpectrum::resolve(&t);
+        let r = Designer::new(&t, &ts, DesignSettings::default().with_seed(1))
+            .unwrap()
+            .run(&check(&t));
+        let what = format!("n = {n}, d = {d}, {metric:?}, {matrix:?}");
+        assert!(r.max_error <= 1e-8, "{what}: error {:e}", r.max_error);
+        assert!(r.violation <= 1e-9, "{what}: violation {:e}", r.violation);
+        assert_eq!(r.verdict, Verdict::Realizable, "{what}");
+        // Re-checked from the formation itself: every pair, every face.
+        let designed = Formation::from_rows(&r.formation).unwrap();
+        assert!(
+            t.constraints.violation(&designed, metric) <= 1e-9,
+            "{what}: {:e}",
+            t.constraints.violation(&designed, metric)
+        );
+        let got = eigenvalues(&model.spectral_matrix(designed.coords()));
+        let worst = got
+            .iter()
+            .zip(&l)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-8, "{what}: re-checked error {worst:e}");
+    }
+}
+
 #[test]
 fn the_shipped_scale_targets_are_designed_from_the_command_line() {
     // One thread: one start per wave, so the run stops after the first success.

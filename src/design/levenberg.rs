@@ -146,12 +146,19 @@ impl EigenvalueResiduals<'_> {
 
     /// Levenberg–Marquardt from `x0` until the max eigenvalue error is at most `tolerance`,
     /// the damping says no step can help, or `max_steps` steps were tried.
+    ///
+    /// Every trial point goes through `feasible` before it is evaluated: the identity
+    /// without constraints, the projection onto them with ([`crate::design::optimizer`]'s
+    /// constrained starts); `None` rejects the step as a worse point would be. A projected
+    /// step is judged by the reduction it actually achieves, against the one predicted for
+    /// the step before its projection.
     pub fn solve(
         &self,
         x0: Vec<f64>,
         tolerance: f64,
         max_steps: usize,
         parallelism: Parallelism,
+        feasible: &dyn Fn(Vec<f64>) -> Option<Vec<f64>>,
     ) -> Option<Outcome> {
         let n = self.target.len();
         let c = self.model.c;
@@ -203,7 +210,7 @@ impl EigenvalueResiduals<'_> {
             // Predicted ‖r‖² − ‖r − Jδ‖², with Jδ = JJᵀy = r − μy.
             let predicted = p.squared_norm() - mu * mu * y.iter().map(|v| v * v).sum::<f64>();
             evaluations += 1;
-            let next = self.evaluate(trial, &mut ws);
+            let next = feasible(trial).and_then(|t| self.evaluate(t, &mut ws));
             let rho = match &next {
                 Some(q) if predicted > 0.0 => (p.squared_norm() - q.squared_norm()) / predicted,
                 _ => -1.0,

@@ -39,6 +39,12 @@ use crate::model::{qp, spectrum};
 /// the ℓ1 cube) L-BFGS solves more starts (docs/optimizer.md).
 pub const LEVENBERG_FROM: usize = 32;
 
+/// From this many robots on, a target with a spacing or a workspace is designed by
+/// Levenberg–Marquardt steps projected onto the constraints ([`Designer::run_start`]);
+/// below, by L-BFGS on the augmented Lagrangian (docs/optimizer.md, "Large formations
+/// with constraints").
+pub const CONSTRAINED_LEVENBERG_FROM: usize = NEAR_PAIRS_FROM;
+
 /// The moment that measures the weights alone, as `(k, p)` with
 /// `m_k = (2/n) Σ_{i<j} a_ij^p` for every formation: `m_2` of `A` (`p = 2`), or the trace
 /// `m_1` of `L` (`p = 1`; the Laplacian's `m_2` mixes degrees and weights). The start boxes
@@ -198,19 +204,73 @@ impl DesignSettings {
     }
 }
 
-/// The constraints as smooth functions `g_j(x) ≤ 0`: `r − ‖x_i − x_j‖` for every pair and
-/// the box faces.
+/// From this many robots on, a QP over the constraints writes spacing rows only for the
+/// pairs near each other ([`ConstraintSet::near`]), and the violation is found with the
+/// neighbour index: at 300 robots the n(n − 1)/2 = 44 850 rows of every pair made each
+/// projection a QP of 46 000 rows, nearly all of them pairs far beyond the spacing.
+pub(crate) const NEAR_PAIRS_FROM: usize = 100;
+
+/// The pairs [`ConstraintSet::near`] keeps: those closer than this many spacings.
+const NEAR_REACH: f64 = 3.0;
+
+/// The constraints as smooth functions `g_j(x) ≤ 0`: `r − ‖x_i − x_j‖` for the pairs (every
+/// pair, or those of [`ConstraintSet::near`]) and the box faces.
 pub(crate) struct ConstraintSet<'a> {
     pub(crate) constraints: &'a Constraints,
     pub(crate) metric: Metric,
     pub(crate) dim: usize,
     pub(crate) n: usize,
+    /// The pairs with a spacing row; `None` for every pair.
+    pub(crate) pairs: Option<Vec<(usize, usize)>>,
 }
 
-impl ConstraintSet<'_> {
+impl<'a> ConstraintSet<'a> {
+    /// The constraints with a row for every pair.
+    pub(crate) fn new(
+        constraints: &'a Constraints,
+        metric: Metric,
+        dim: usize,
+        n: usize,
+    ) -> ConstraintSet<'a> {
+        ConstraintSet {
+            constraints,
+            metric,
+            dim,
+            n,
+            pairs: None,
+        }
+    }
+
+    /// The same constraints with spacing rows only for the pairs closer than
+    /// [`NEAR_REACH`] spacings at `x`, from [`NEAR_PAIRS_FROM`] robots on (every pair
+    /// below). A pair further apart cannot bind in a move of less than a spacing per robot,
+    /// and one that does come closer after a longer move is caught by
+    /// [`ConstraintSet::violation`], which always sees every pair: [`project`] picks the
+    /// pairs again at each of its iterates.
+    pub(crate) fn near(&self, x: &[f64]) -> ConstraintSet<'a> {
+        let r = self.constraints.spacing;
+        let mut near = ConstraintSet::new(self.constraints, self.metric, self.dim, self.n);
+        if self.n < NEAR_PAIRS_FROM || r <= 0.0 {
+            return near;
+        }
+        let (d, reach) = (self.dim, NEAR_REACH * r);
+        let mut pairs = Vec::new();
+        // The index is Euclidean; ℓ1 distances are no shorter, so no ℓ1 pair is missed.
+        crate::model::neighbours::for_each_pair_within(x, d, reach, |p, q| {
+            let (xp, xq) = (&x[p * d..(p + 1) * d], &x[q * d..(q + 1) * d]);
+            if self.metric.distance(xp, xq) < reach {
+                pairs.push((p, q));
+            }
+        });
+        near.pairs = Some(pairs);
+        near
+    }
+
     pub(crate) fn count(&self) -> usize {
         let pairs = if self.constraints.spacing > 0.0 {
-            self.n * (self.n - 1) / 2
+            self.pairs
+                .as_ref()
+                .map_or(self.n * (self.n - 1) / 2, Vec::len)
         } else {
             0
         };
@@ -228,20 +288,33 @@ impl ConstraintSet<'_> {
         let mut j = 0;
         let mut grad: Vec<(usize, f64)> = Vec::with_capacity(2 * d);
         let r = self.constraints.spacing;
+        let mut pair = |p: usize, q: usize, j: usize| {
+            let (xp, xq) = (&x[p * d..(p + 1) * d], &x[q * d..(q + 1) * d]);
+            let dist = self.metric.distance(xp, xq);
+            let mut dir = [0.0; 3];
+            self.metric.distance_gradient(xp, xq, &mut dir[..d]);
+            grad.clear();
+            for (k, dk) in dir[..d].iter().enumerate() {
+                grad.push((p * d + k, -dk));
+                grad.push((q * d + k, *dk));
+            }
+            visit(j, r - dist, &grad);
+        };
         if r > 0.0 {
-            for p in 0..n {
-                for q in (p + 1)..n {
-                    let (xp, xq) = (&x[p * d..(p + 1) * d], &x[q * d..(q + 1) * d]);
-                    let dist = self.metric.distance(xp, xq);
-                    let mut dir = [0.0; 3];
-                    self.metric.distance_gradient(xp, xq, &mut dir[..d]);
-                    grad.clear();
-                    for (k, dk) in dir[..d].iter().enumerate() {
-                        grad.push((p * d + k, -dk));
-                        grad.push((q * d + k, *dk));
+            match &self.pairs {
+                None => {
+                    for p in 0..n {
+                        for q in (p + 1)..n {
+                            pair(p, q, j);
+                            j += 1;
+                        }
                     }
-                    visit(j, r - dist, &grad);
-                    j += 1;
+                }
+                Some(pairs) => {
+                    for &(p, q) in pairs {
+                        pair(p, q, j);
+                        j += 1;
+                    }
                 }
             }
         }
@@ -257,9 +330,29 @@ impl ConstraintSet<'_> {
         }
     }
 
+    /// The largest `g_j(x)` over every constraint, every pair included whatever
+    /// [`ConstraintSet::pairs`] holds (0 when all hold).
     pub(crate) fn violation(&self, x: &[f64]) -> f64 {
+        let r = self.constraints.spacing;
+        if self.n < NEAR_PAIRS_FROM || r <= 0.0 {
+            let mut worst: f64 = 0.0;
+            self.for_each(x, |_, g, _| worst = worst.max(g));
+            return worst;
+        }
+        // Only pairs closer than r can violate; the faces are as in the set without pairs.
+        let near = ConstraintSet {
+            pairs: Some(Vec::new()),
+            ..ConstraintSet::new(self.constraints, self.metric, self.dim, self.n)
+        };
         let mut worst: f64 = 0.0;
-        self.for_each(x, |_, g, _| worst = worst.max(g));
+        near.for_each(x, |_, g, _| worst = worst.max(g));
+        let d = self.dim;
+        crate::model::neighbours::for_each_pair_within(x, d, r, |p, q| {
+            let dist = self
+                .metric
+                .distance(&x[p * d..(p + 1) * d], &x[q * d..(q + 1) * d]);
+            worst = worst.max(r - dist);
+        });
         worst
     }
 }
@@ -400,7 +493,8 @@ pub struct DesignReport {
     /// When the check proves the target unrealizable: the conditions that fail. The
     /// formation is then the nearest the search found.
     pub unrealizable_because: Vec<String>,
-    /// Its moments `m_1..m_n`.
+    /// Its moments `m_1..m_n`, as far as they are within the double range
+    /// ([`spectrum::finite_moments`]).
     pub moments: Vec<f64>,
     /// Smallest distance between two robots (target metric).
     pub min_distance: f64,
@@ -533,12 +627,12 @@ impl<'a> Designer<'a> {
     }
 
     fn constraint_set(&self) -> ConstraintSet<'_> {
-        ConstraintSet {
-            constraints: &self.target.constraints,
-            metric: self.target.model.metric,
-            dim: self.target.model.dim,
-            n: self.target.n,
-        }
+        ConstraintSet::new(
+            &self.target.constraints,
+            self.target.model.metric,
+            self.target.model.dim,
+            self.target.n,
+        )
     }
 
     /// The spectral error of a formation, stacked positions in the target's units
@@ -787,42 +881,94 @@ impl<'a> Designer<'a> {
         })
     }
 
-    /// Whether the starts run Levenberg–Marquardt ([`LEVENBERG_FROM`]).
+    /// Whether the starts run Levenberg–Marquardt: from [`LEVENBERG_FROM`] robots on, and
+    /// with a spacing or a workspace from [`CONSTRAINED_LEVENBERG_FROM`].
     fn uses_levenberg(&self) -> bool {
+        let from = if self.constraint_set().count() == 0 {
+            LEVENBERG_FROM
+        } else {
+            CONSTRAINED_LEVENBERG_FROM
+        };
         self.spectrum.eigenvalues.is_some()
-            && self.constraint_set().count() == 0
             && self.kind == SearchCost::Eigen
-            && self.target.n >= LEVENBERG_FROM
+            && self.target.n >= from
     }
 
     /// A start by Levenberg–Marquardt on the eigenvalue residuals ([`levenberg`]), from a
-    /// uniform random start scaled so that its `m_2` matches the target's.
+    /// uniform random start scaled so that its `m_2` matches the target's. With
+    /// constraints the start and every trial point are projected onto them ([`project`]).
     fn levenberg_start(&self, index: usize, target: &[f64], clock: Instant) -> StartResult {
-        let x0 = self.random_start(index);
+        let cs = self.constraint_set();
+        let constrained = cs.count() > 0;
+        let mut x0 = self.random_start(index);
+        if constrained {
+            x0 = project(&cs, &x0).unwrap_or(x0);
+        }
         let problem = levenberg::EigenvalueResiduals {
             model: self.target.model,
             target,
+        };
+        let feasible = |x: Vec<f64>| {
+            if !constrained || cs.violation(&x) <= 0.0 {
+                return Some(x);
+            }
+            let x = self.placed(x);
+            if cs.violation(&x) <= 0.0 {
+                Some(x)
+            } else {
+                project(&cs, &x)
+            }
         };
         let outcome = problem.solve(
             x0.clone(),
             1e-2 * SUCCESS_TOLERANCE,
             200,
             self.settings.parallelism,
+            &feasible,
         );
         let (x, error, evaluations) = match outcome {
             Some(o) => (o.x, o.error, o.evaluations),
             None => (x0, f64::NAN, 1),
         };
+        let violation = cs.violation(&x);
         StartResult {
             start: index,
-            success: error <= SUCCESS_TOLERANCE,
+            success: error <= SUCCESS_TOLERANCE && violation <= FEASIBILITY_TOLERANCE,
             x,
             error,
-            violation: 0.0,
+            violation,
             evaluations,
             line_search_failures: 0,
             time_s: clock.elapsed().as_secs_f64(),
         }
+    }
+
+    /// `x` translated so that its bounding box is centred in the workspace (the spectrum
+    /// does not change). Levenberg–Marquardt's minimum-norm steps never move the
+    /// formation as a whole, so without this a formation that meets the spacing but sits
+    /// off-centre in a tight box would only be deformed into it by the projection, step
+    /// after step: 16 of 16 starts stalled at errors of 1e-3 to 1e-1 on 160 robots in
+    /// their own bounding box grown by 0.05 (ℓ1 Laplacian), where without the box 2 of 2
+    /// succeeded. Turning ℓ2 formations to the angle at which the box overflows least as
+    /// well was tried and dropped: at 1000 robots 1 of 10 starts succeeded (552 s)
+    /// against 2 of 2 with the translation alone (docs/optimizer.md).
+    fn placed(&self, mut x: Vec<f64>) -> Vec<f64> {
+        let Some(w) = &self.target.constraints.workspace else {
+            return x;
+        };
+        let d = self.target.model.dim;
+        for k in 0..d {
+            let (lo, hi) = x
+                .iter()
+                .skip(k)
+                .step_by(d)
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                    (a.min(v), b.max(v))
+                });
+            let shift = 0.5 * (w.min[k] + w.max[k]) - 0.5 * (lo + hi);
+            x.iter_mut().skip(k).step_by(d).for_each(|v| *v += shift);
+        }
+        x
     }
 
     /// One L-BFGS run of `cost` (plus the augmented-Lagrangian term) from `x`: the best
@@ -1047,7 +1193,7 @@ impl<'a> Designer<'a> {
         DesignReport {
             verdict,
             formation: formation.rows(),
-            moments: spectrum::moments(&eigenvalues, self.target.n),
+            moments: spectrum::finite_moments(&eigenvalues, self.target.n),
             eigenvalues,
             target_eigenvalues: self.spectrum.eigenvalues.clone(),
             max_error: best_error,
@@ -1133,7 +1279,7 @@ pub(crate) fn project(cs: &ConstraintSet<'_>, x: &[f64]) -> Option<Vec<f64>> {
     }
     for _ in 0..30 {
         let mut rows = qp::Rows::default();
-        cs.for_each(&y, |_, g, dg| {
+        cs.near(&y).for_each(&y, |_, g, dg| {
             // g(y) + ∇g·(z − y) ≤ 0  ⇔  ∇g·z ≤ ∇g·y − g(y).
             let rhs: f64 = dg.iter().map(|&(k, v)| v * y[k]).sum::<f64>() - g;
             rows.push(dg.iter().copied(), rhs);
@@ -1197,7 +1343,8 @@ fn constrained_step(
     let q: Vec<f64> = jtr.iter().copied().collect();
     let mut rows = qp::Rows::default();
     // g + ∇g·ρz ≤ 0
-    cs.for_each(x, |_, g, dg| rows.push(dg.iter().copied(), -g / rho));
+    cs.near(x)
+        .for_each(x, |_, g, dg| rows.push(dg.iter().copied(), -g / rho));
     let m = rows.len();
     let (a, b) = rows.into_matrix(dim);
     // A failed step ends the polish; the point before it is kept.

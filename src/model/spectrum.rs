@@ -635,6 +635,24 @@ pub fn moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
     m
 }
 
+/// [`moments`] `m_1..m_s` up to the first that is beyond the double range: for a spectrum
+/// of radius `ρ > 1` the power sums overflow once `k > 308/log₁₀ρ` (from `m_181` for
+/// the Laplacian of 300 robots at the paper's density; docs/realizability.md, "Moments
+/// beyond the double range"). What reports list.
+///
+/// ```
+/// use spectral_design::model::spectrum::finite_moments;
+/// // m_1 = (1e200 + 2)/2; m_2 would need (1e200)² = 1e400.
+/// assert_eq!(finite_moments(&[1e200, 2.0], 3), vec![5e199]);
+/// ```
+pub fn finite_moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
+    let mut m = moments(eigenvalues, s);
+    if let Some(k) = m.iter().position(|v| !v.is_finite()) {
+        m.truncate(k);
+    }
+    m
+}
+
 /// The moments `m_1..m_s` straight from the matrix, `tr(A^k)/n`, by repeated
 /// multiplication. An independent route to the same numbers as [`moments`] of the
 /// eigenvalues, used to cross-check them.

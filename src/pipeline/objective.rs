@@ -149,7 +149,7 @@ pub fn run_objective(
     };
     let designed =
         Formation::from_rows(&report.formation).expect("the designer returns n rows of dim");
-    let moments = crate::model::spectrum::moments(&report.eigenvalues, target.n);
+    let moments = crate::model::spectrum::finite_moments(&report.eigenvalues, target.n);
     let direct = drive(
         &model,
         target.constraints.workspace.as_ref(),

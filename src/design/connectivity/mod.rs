@@ -639,12 +639,7 @@ impl Search {
     }
 
     fn constraint_set(&self) -> ConstraintSet<'_> {
-        ConstraintSet {
-            constraints: &self.inner,
-            metric: self.model.metric,
-            dim: self.dim(),
-            n: self.n,
-        }
+        ConstraintSet::new(&self.inner, self.model.metric, self.dim(), self.n)
     }
 
     /// A random feasible start (search units): random sequential addition of robots,

@@ -334,12 +334,7 @@ pub(crate) fn solve(
             Metric::L1 => d as f64,
             Metric::L2 => (d as f64).sqrt(),
         };
-    let cs = ConstraintSet {
-        constraints: step.constraints,
-        metric: step.metric,
-        dim: d,
-        n: m + 1,
-    };
+    let cs = ConstraintSet::new(step.constraints, step.metric, d, m + 1);
     cs.for_each(x, |_, g, dg| {
         // g + ∇g·δ ≤ 0 with δ = ρu: ∇g·u ≤ −g/ρ. For a pair, ∇g·δ is the change of the
         // supporting bound nᵀ(x_p − x_q) ≤ ‖x_p − x_q‖, so the row is conservative.

@@ -85,12 +85,7 @@ pub(crate) fn run(
     let clock = Instant::now();
     let d = model.dim;
     let n = x0.len() / d;
-    let cs = || ConstraintSet {
-        constraints: inner,
-        metric: model.metric,
-        dim: d,
-        n,
-    };
+    let cs = || ConstraintSet::new(inner, model.metric, d, n);
     let mut x = x0.to_vec();
     let mut multipliers = vec![0.0; cs().count()];
     // The search's unit length is the spacing, so constraint values are of order one.
