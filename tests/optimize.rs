@@ -561,6 +561,24 @@ fn two_hundred_robots_are_designed_and_the_run_stops_after_a_success() {
     assert!(r.successes >= 1);
 }
 
+/// `n` robots uniform in a `(n/10)^{1/d}` cube (about the paper's density), drawn with
+/// ChaCha8 from `seed`, and the model (c = 1) of `metric` and `matrix`.
+fn density_formation(
+    n: usize,
+    d: usize,
+    metric: Metric,
+    matrix: spectral_design::NetworkMatrix,
+    seed: u64,
+) -> (Formation, spectral_design::NetworkModel) {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let side = (n as f64 / 10.0).powf(1.0 / d as f64);
+    let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>() * side).collect();
+    let model = spectral_design::NetworkModel::new(d, 1.0, metric)
+        .unwrap()
+        .with_matrix(matrix);
+    (Formation::new(d, x).unwrap(), model)
+}
+
 /// From `CONSTRAINED_LEVENBERG_FROM` robots on, targets with a spacing and a workspace
 /// are designed by Levenberg–Marquardt steps projected onto the constraints, with rows for
 /// nearby pairs only. Before, they ran L-BFGS on the augmented Lagrangian with a row for
@@ -570,7 +588,7 @@ fn two_hundred_robots_are_designed_and_the_run_stops_after_a_success() {
 /// workspace 0.05 beyond its bounding box, so that the constraints are nearly active.
 #[test]
 fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
-    use spectral_design::{NetworkMatrix, NetworkModel};
+    use spectral_design::NetworkMatrix;
     let n0 = spectral_design::design::optimizer::CONSTRAINED_LEVENBERG_FROM;
     let cases = [
         (n0, 2, Metric::L2, NetworkMatrix::Adjacency, 0.999),
@@ -579,13 +597,7 @@ fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
         (200, 2, Metric::L2, NetworkMatrix::Adjacency, 0.9),
     ];
     for (k, (n, d, metric, matrix, share)) in cases.into_iter().enumerate() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(300 + k as u64);
-        let side = (n as f64 / 10.0).powf(1.0 / d as f64);
-        let x: Vec<f64> = (0..n * d).map(|_| rng.random::<f64>() * side).collect();
-        let f = Formation::new(d, x).unwrap();
-        let model = NetworkModel::new(d, 1.0, metric)
-            .unwrap()
-            .with_matrix(matrix);
+        let (f, model) = density_formation(n, d, metric, matrix, 300 + k as u64);
         let l = eigenvalues(&model.spectral_matrix(f.coords()));
         let (lo, hi): (Vec<f64>, Vec<f64>) = (0..d)
             .map(|r| {
@@ -736,4 +748,67 @@ fn design_progress_counts_every_start() {
     let last = seen.last().unwrap();
     assert_eq!(last.successes, r.successes);
     assert_eq!(last.best_error, r.max_error);
+}
+
+/// Truncated-moment targets (`m_1..m_6`) are designed by Levenberg–Marquardt on the
+/// moment residuals `(m_k − m*_k)/max(1, |m*_k|)`, with and without constraints, at sizes
+/// from 20 to 150 robots. Before, they ran L-BFGS on the paper's moment cost and every
+/// such target missed: a 150-robot target ended at an absolute moment error of 9.7
+/// (`m_6 ≈ 5·10⁶`) after 44 s, a 20-robot one at 1.1e-3, a 40-robot one with its
+/// formation's spacing and workspace at 2e-5 (16 starts each; docs/optimizer.md, "Moment
+/// targets"). The moments are re-checked here from the formation by matrix powers,
+/// `tr(M^k)/n`, not by the library's eigenvalue route.
+#[test]
+fn six_moment_targets_are_designed_with_and_without_constraints() {
+    use spectral_design::NetworkMatrix;
+    let cases = [
+        (20, 2, Metric::L2, NetworkMatrix::Adjacency, false),
+        (150, 2, Metric::L2, NetworkMatrix::Adjacency, false),
+        (100, 3, Metric::L1, NetworkMatrix::Adjacency, false),
+        (60, 2, Metric::L2, NetworkMatrix::Laplacian, false),
+        (40, 2, Metric::L2, NetworkMatrix::Adjacency, true),
+    ];
+    for (k, (n, d, metric, matrix, constrained)) in cases.into_iter().enumerate() {
+        let (f, model) = density_formation(n, d, metric, matrix, 500 + k as u64);
+        let powers = |x: &[f64]| -> Vec<f64> {
+            let m = model.spectral_matrix(x);
+            let mut p = nalgebra::DMatrix::identity(n, n);
+            (1..=6)
+                .map(|_| {
+                    p = &p * &m;
+                    p.trace() / n as f64
+                })
+                .collect()
+        };
+        let want = powers(f.coords());
+        let mut json = serde_json::json!({"dim": d, "c": 1.0, "metric": metric.name(),
+            "matrix": if matrix == NetworkMatrix::Laplacian { "laplacian" } else { "adjacency" },
+            "n": n, "moments": want});
+        if constrained {
+            let extra = own_constraints(&f, metric, 0.05);
+            let fields: serde_json::Value =
+                serde_json::from_str(&format!("{{{}}}", &extra[1..])).unwrap();
+            json.as_object_mut()
+                .unwrap()
+                .extend(fields.as_object().unwrap().clone());
+        }
+        let t = Target::from_json(&json.to_string()).unwrap();
+        let r = design(&t, 16, 1);
+        let what = format!("n = {n}, d = {d}, {metric:?}, {matrix:?}, constrained {constrained}");
+        assert!(r.max_error <= 1e-8, "{what}: error {:e}", r.max_error);
+        assert_eq!(r.verdict, Verdict::Realizable, "{what}");
+        let designed = Formation::from_rows(&r.formation).unwrap();
+        assert!(
+            t.constraints.violation(&designed, metric) <= 1e-9,
+            "{what}: violation {:e}",
+            t.constraints.violation(&designed, metric)
+        );
+        let first = usize::from(matrix == NetworkMatrix::Adjacency);
+        for (j, (got, want)) in powers(designed.coords()).iter().zip(&want).enumerate() {
+            if j >= first {
+                let scaled = (got - want).abs() / want.abs().max(1.0);
+                assert!(scaled <= 1e-8, "{what}: m_{} off by {scaled:e}", j + 1);
+            }
+        }
+    }
 }

@@ -116,7 +116,7 @@ fn a_moments_target_reports_a_moment_error() {
     let out = run(&["optimize", &target("hex-moments4.json"), "--starts", "2"]);
     assert_eq!(out.status.code(), Some(0));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("max moment error:"), "{text}");
+    assert!(text.contains("max scaled moment error:"), "{text}");
     assert!(!text.contains("max eigenvalue error"), "{text}");
     let v = json(&run(&[
         "optimize",

@@ -4,8 +4,9 @@
 //! The problem (`FormationProblem`: spectral cost plus an augmented-Lagrangian term for
 //! the constraints) is kept apart from the solver (argmin's L-BFGS with a More–Thuente line
 //! search) and from the loop that runs it ([`Designer`]: multi-start, multiplier updates,
-//! and Clarabel projections that make each iterate exactly feasible). docs/optimizer.md
-//! explains the method and why it was chosen.
+//! and Clarabel projections that make each iterate exactly feasible). Large targets and
+//! truncated-moment targets take Levenberg–Marquardt instead (`design::levenberg`).
+//! docs/optimizer.md explains the methods and why they were chosen.
 
 use std::cell::{Cell, RefCell};
 use std::time::Instant;
@@ -29,6 +30,11 @@ use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel, unif
 use crate::model::spectrum::Parallelism;
 use crate::model::target::{Constraints, Spec, Target};
 use crate::model::{qp, spectrum};
+
+/// The step limit of a Levenberg–Marquardt start on moment residuals: their steps can
+/// converge only linearly (runs that reached 1e-11 took 300–800 steps), and a step costs
+/// the `s` matrix powers, not an eigendecomposition with eigenvectors.
+const MOMENT_STEPS: usize = 1000;
 
 /// From this many robots on, targets with a known spectrum and no constraints are
 /// designed by Levenberg–Marquardt on the eigenvalue residuals (docs/optimizer.md). Measured
@@ -485,8 +491,9 @@ pub struct DesignReport {
     pub eigenvalues: Vec<f64>,
     /// Target eigenvalues, when known.
     pub target_eigenvalues: Option<Vec<f64>>,
-    /// The spectral error of the best formation: `max |λ_i − λ*_i|`, or the largest moment
-    /// error for targets without a known spectrum (see `error_measure`).
+    /// The spectral error of the best formation: `max |λ_i − λ*_i|`, or the largest scaled
+    /// moment error `|m_k − m*_k| / max(1, |m*_k|)` for targets without a known spectrum
+    /// (see `error_measure`).
     pub max_error: f64,
     /// What `max_error` measures.
     pub error_measure: crate::design::realizability::ErrorMeasure,
@@ -532,6 +539,8 @@ pub struct Designer<'a> {
     settings: DesignSettings,
     cost: Box<dyn SpectralCost>,
     kind: SearchCost,
+    /// The moments the moment costs match, `m_1..m_s`.
+    matched: usize,
 }
 
 impl<'a> Designer<'a> {
@@ -623,6 +632,7 @@ impl<'a> Designer<'a> {
             settings,
             cost,
             kind,
+            matched: s,
         })
     }
 
@@ -772,13 +782,37 @@ impl<'a> Designer<'a> {
     /// [`Designer::run_start`] in search units.
     fn search_start(&self, index: usize) -> StartResult {
         let clock = Instant::now();
+        if !self.uses_levenberg() {
+            return self.lbfgs_start(index, clock);
+        }
+        let first = self.levenberg_start(index, clock);
+        if first.success || self.spectrum.eigenvalues.is_some() || self.target.n >= LEVENBERG_FROM {
+            return first;
+        }
+        // Below LEVENBERG_FROM robots a moment start that Levenberg–Marquardt did not
+        // solve runs the L-BFGS search as well, from the same random start: there L-BFGS
+        // solves some targets that Levenberg–Marquardt does not (a 12-robot Laplacian with
+        // a spacing: 16 of 16 starts against 0), while from 32 robots on it solved none
+        // that the other missed, and a start of it costs up to seconds (docs/optimizer.md,
+        // "Moment targets"). The better of the two is kept.
+        let second = self.lbfgs_start(index, clock);
+        let rank = |r: &StartResult| (r.violation > FEASIBILITY_TOLERANCE, r.error);
+        let evaluations = first.evaluations + second.evaluations;
+        let mut kept = if rank(&second) < rank(&first) {
+            second
+        } else {
+            first
+        };
+        kept.evaluations = evaluations;
+        kept.time_s = clock.elapsed().as_secs_f64();
+        kept
+    }
+
+    /// A start by L-BFGS on the spectral cost and the augmented Lagrangian, with
+    /// projections, polish and kicks ([`Designer::run_start`]).
+    fn lbfgs_start(&self, index: usize, clock: Instant) -> StartResult {
         let cs = self.constraint_set();
         let constrained = cs.count() > 0;
-        if let Some(target) = self.spectrum.eigenvalues.as_deref()
-            && self.uses_levenberg()
-        {
-            return self.levenberg_start(index, target, clock);
-        }
         let mut x = self.random_start(index);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.settings.seed ^ 0x5eed);
         rng.set_stream(index as u64);
@@ -881,33 +915,38 @@ impl<'a> Designer<'a> {
         })
     }
 
-    /// Whether the starts run Levenberg–Marquardt: from [`LEVENBERG_FROM`] robots on, and
-    /// with a spacing or a workspace from [`CONSTRAINED_LEVENBERG_FROM`].
+    /// Whether the starts run Levenberg–Marquardt. Targets with a known spectrum do from
+    /// [`LEVENBERG_FROM`] robots on, and with a spacing or a workspace from
+    /// [`CONSTRAINED_LEVENBERG_FROM`]; truncated-moment targets searched by their moments
+    /// (the default) do at every size, with constraints or without (docs/optimizer.md,
+    /// "Moment targets", says why).
     fn uses_levenberg(&self) -> bool {
-        let from = if self.constraint_set().count() == 0 {
-            LEVENBERG_FROM
-        } else {
-            CONSTRAINED_LEVENBERG_FROM
-        };
-        self.spectrum.eigenvalues.is_some()
-            && self.kind == SearchCost::Eigen
-            && self.target.n >= from
+        let constrained = self.constraint_set().count() > 0;
+        let n = self.target.n;
+        match self.spectrum.eigenvalues {
+            Some(_) => {
+                let from = if constrained {
+                    CONSTRAINED_LEVENBERG_FROM
+                } else {
+                    LEVENBERG_FROM
+                };
+                self.kind == SearchCost::Eigen && n >= from
+            }
+            None => self.kind == SearchCost::Moments,
+        }
     }
 
-    /// A start by Levenberg–Marquardt on the eigenvalue residuals ([`levenberg`]), from a
-    /// uniform random start scaled so that its `m_2` matches the target's. With
-    /// constraints the start and every trial point are projected onto them ([`project`]).
-    fn levenberg_start(&self, index: usize, target: &[f64], clock: Instant) -> StartResult {
+    /// A start by Levenberg–Marquardt ([`levenberg`]) on the eigenvalue residuals, or on
+    /// the moment residuals of a truncated-moment target, from a uniform random start
+    /// scaled so that its `m_2` matches the target's. With constraints the start and every
+    /// trial point are projected onto them ([`project`]).
+    fn levenberg_start(&self, index: usize, clock: Instant) -> StartResult {
         let cs = self.constraint_set();
         let constrained = cs.count() > 0;
         let mut x0 = self.random_start(index);
         if constrained {
             x0 = project(&cs, &x0).unwrap_or(x0);
         }
-        let problem = levenberg::EigenvalueResiduals {
-            model: self.target.model,
-            target,
-        };
         let feasible = |x: Vec<f64>| {
             if !constrained || cs.violation(&x) <= 0.0 {
                 return Some(x);
@@ -919,13 +958,31 @@ impl<'a> Designer<'a> {
                 project(&cs, &x)
             }
         };
-        let outcome = problem.solve(
-            x0.clone(),
-            1e-2 * SUCCESS_TOLERANCE,
-            200,
-            self.settings.parallelism,
-            &feasible,
-        );
+        let tolerance = 1e-2 * SUCCESS_TOLERANCE;
+        let outcome = match self.spectrum.eigenvalues.as_deref() {
+            Some(target) => levenberg::EigenvalueResiduals {
+                model: self.target.model,
+                target,
+            }
+            .solve(
+                x0.clone(),
+                tolerance,
+                200,
+                self.settings.parallelism,
+                &feasible,
+            ),
+            // The residuals come from the matrix powers; the error reported is the
+            // target's own measure, from the eigenvalues, as for every other start.
+            None => levenberg::MomentResiduals {
+                model: self.target.model,
+                target: &self.spectrum.moments[..self.matched],
+            }
+            .solve(x0.clone(), tolerance, MOMENT_STEPS, &feasible)
+            .map(|o| levenberg::Outcome {
+                error: self.search_error(&o.x),
+                ..o
+            }),
+        };
         let (x, error, evaluations) = match outcome {
             Some(o) => (o.x, o.error, o.evaluations),
             None => (x0, f64::NAN, 1),

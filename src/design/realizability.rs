@@ -1081,19 +1081,25 @@ pub fn packing_condition(n: usize, r: f64, sides: &[f64], metric: Metric) -> Con
 pub enum ErrorMeasure {
     /// `max_i |λ_i − λ*_i|` over sorted eigenvalues: the target spectrum is known.
     Eigenvalues,
-    /// `max_k |m_k − m*_k|`, `k = 2..s`: a truncated-moment target (or moments with no
-    /// real spectrum). `m_1` is left out for the adjacency matrix: it is 0 for every
-    /// formation (`a_ii = 0`), and a target with `m*_1 ≠ 0` already fails the check's
-    /// trace condition. For the Laplacian, `k = 1..s`: its trace varies.
+    /// `max_k |m_k − m*_k| / max(1, |m*_k|)`, `k = 2..s`: a truncated-moment target (or
+    /// moments with no real spectrum). Moments up to 1 count absolutely, larger ones
+    /// relatively: the moments grow like `ρ^k` (`m_6 ≈ 5·10⁶` for 150 robots at the
+    /// paper's density), and computed in doubles `m_k` is known only to about
+    /// `10⁻¹⁵ m_k`, so an absolute `10⁻⁸` is out of reach from a few hundred on (before
+    /// 2026-12-24 the measure was absolute, docs/optimizer.md, "Moment targets"). `m_1` is
+    /// left out for the adjacency matrix: it is 0 for every formation (`a_ii = 0`), and a
+    /// target with `m*_1 ≠ 0` already fails the check's trace condition. For the
+    /// Laplacian, `k = 1..s`: its trace varies.
     Moments,
 }
 
 impl ErrorMeasure {
-    /// The measure's name for tables: "max eigenvalue error" or "max moment error".
+    /// The measure's name for tables: "max eigenvalue error" or "max scaled moment
+    /// error".
     pub fn label(self) -> &'static str {
         match self {
             ErrorMeasure::Eigenvalues => "max eigenvalue error",
-            ErrorMeasure::Moments => "max moment error",
+            ErrorMeasure::Moments => "max scaled moment error",
         }
     }
 }
@@ -1108,14 +1114,19 @@ impl TargetSpectrum {
     }
 
     /// The spectral error of a formation with ascending eigenvalues `got`: against the
-    /// target eigenvalues when known, else against the moments `m_2..m_s`
-    /// ([`ErrorMeasure`]).
+    /// target eigenvalues when known, else against the moments `m_2..m_s`, each relative to
+    /// `max(1, |m*_k|)` ([`ErrorMeasure`]).
     ///
     /// ```
     /// use spectral_design::{design::realizability::TargetSpectrum, Target};
     /// let t = Target::from_json(r#"{"dim": 1, "c": 1, "metric": "l2",
     ///     "eigenvalues": [-0.5, 0.5]}"#).unwrap();
     /// assert!((TargetSpectrum::of(&t).unwrap().error(&[-0.4, 0.4]) - 0.1).abs() < 1e-15);
+    /// // m*_2 = 4 > 1: the error of m_2 = 4.41 is relative, 0.41/4.
+    /// let t = Target::from_json(r#"{"dim": 2, "c": 1, "metric": "l2",
+    ///     "n": 4, "moments": [0, 4]}"#).unwrap();
+    /// let got = TargetSpectrum::of(&t).unwrap().error(&[-2.1, -2.1, 2.1, 2.1]);
+    /// assert!((got - 0.41 / 4.0).abs() < 1e-14);
     /// ```
     pub fn error(&self, got: &[f64]) -> f64 {
         match &self.eigenvalues {
@@ -1125,7 +1136,7 @@ impl TargetSpectrum {
                     .iter()
                     .zip(&self.moments)
                     .skip(usize::from(self.matrix.is_adjacency()))
-                    .map(|(a, b)| (a - b).abs()),
+                    .map(|(a, b)| (a - b).abs() / b.abs().max(1.0)),
             ),
         }
     }
