@@ -379,3 +379,34 @@ fn a_start_outside_f_is_contracted_first() {
     assert!((v["t_final"].as_f64().unwrap() - (t0 + 20.0)).abs() < 1e-9);
     assert_eq!(v["decentralized"]["unbarred_robot_steps"], 0);
 }
+
+/// `--max-steps` bounds the decentralized controller's control steps as it bounds the
+/// centralized flow's integration steps; before, it was ignored with `--decentralized`
+/// (the hexagon's horizon of 500 at the default period 0.01 is 50 000 control steps).
+#[test]
+fn the_step_limit_bounds_the_control_steps() {
+    let hex = target("hex.json");
+    let v = json_ok(&run(&[
+        "flow",
+        hex.as_str(),
+        "--decentralized",
+        "--max-steps",
+        "40",
+        "--json",
+    ]));
+    assert_eq!(
+        v["decentralized"]["control_steps"], 40,
+        "{}",
+        v["decentralized"]
+    );
+    assert_eq!(v["ended_by"], "step_limit", "{}", v["stop_reason"]);
+    let reason = v["stop_reason"].as_str().unwrap();
+    assert!(
+        reason.starts_with("the step limit (40 control steps) was reached at t = "),
+        "{reason}"
+    );
+    // Forty steps of the default period 0.01 end at t = 0.4, far from the horizon.
+    let t = v["t_final"].as_f64().unwrap();
+    assert!((t - 0.4).abs() < 1e-9, "t_final {t}");
+    assert_eq!(v["converged"], false);
+}

@@ -156,7 +156,7 @@ struct MotionArgs {
     samples: usize,
     /// Step limit of the gradient flow: a flow that reaches it stops there and says so
     /// (the explicit Dormand–Prince can need a million steps on a stiff flow, about a
-    /// minute for 10 robots).
+    /// minute for 10 robots). With --decentralized it bounds the control steps.
     #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_MAX_STEPS, value_parser = count)]
     max_steps: usize,
 }

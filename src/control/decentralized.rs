@@ -776,7 +776,22 @@ impl<'a> DecentralizedController<'a> {
         let mut consensus_error = Vec::new();
         let mut next_record = t0;
         let record_every = horizon / law.samples.max(1) as f64;
+        let mut ending = (Ending::Horizon, "horizon reached".to_string());
         while t < horizon * (1.0 - 1e-12) {
+            // The flow's step limit bounds the control steps: at a small control period
+            // a long horizon is millions of them, each a round of messages.
+            if step >= law.max_steps {
+                ending = (
+                    Ending::StepLimit,
+                    format!(
+                        "the step limit ({} control steps) was reached at t = {} before the \
+                         horizon",
+                        law.max_steps,
+                        crate::control::motion::Time(t)
+                    ),
+                );
+                break;
+            }
             let dt = period.min(horizon - t);
             let robots_clock = Instant::now();
             let (velocities, mut counts) = self.velocities(&x, &mut memory);
@@ -806,12 +821,7 @@ impl<'a> DecentralizedController<'a> {
             step += 1;
             recorder.step(t, &x);
         }
-        let motion = recorder.finish(
-            Ending::Horizon,
-            "horizon reached".into(),
-            step as u64,
-            Integrator::SampledData,
-        );
+        let motion = recorder.finish(ending.0, ending.1, step as u64, Integrator::SampledData);
         let motion = match entry {
             Some(entry) => entry.then(motion),
             None => motion,

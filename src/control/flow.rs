@@ -822,6 +822,9 @@ pub(crate) struct Law<'a> {
     pub barrier_epsilon: Option<f64>,
     pub horizon: f64,
     pub samples: usize,
+    /// The step limit ([`FlowSettings::with_max_steps`]); for the decentralized
+    /// controller, of its control steps.
+    pub max_steps: usize,
     pub sigma: f64,
 }
 
@@ -842,6 +845,7 @@ impl Controller {
             barrier_epsilon: self.barrier.as_ref().map(Barrier::epsilon),
             horizon: self.settings.horizon,
             samples: self.settings.samples,
+            max_steps: self.settings.max_steps,
             sigma: self.sigma,
         }
     }
