@@ -162,10 +162,7 @@ impl TargetSpectrum {
     /// assert!(ts.finite_moments() < 300 && ts.moments[ts.finite_moments() - 1].is_finite());
     /// ```
     pub fn finite_moments(&self) -> usize {
-        self.moments
-            .iter()
-            .position(|m| !m.is_finite())
-            .unwrap_or(self.moments.len())
+        crate::model::spectrum::finite_prefix(&self.moments)
     }
 
     /// The first `s` moments, for a cost to match; an error when some of them are beyond

@@ -647,10 +647,24 @@ pub fn moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
 /// ```
 pub fn finite_moments(eigenvalues: &[f64], s: usize) -> Vec<f64> {
     let mut m = moments(eigenvalues, s);
-    if let Some(k) = m.iter().position(|v| !v.is_finite()) {
-        m.truncate(k);
-    }
+    m.truncate(finite_prefix(&m));
     m
+}
+
+/// How many of `m_1, m_2, …` come before the first that is beyond the double range: the
+/// moments that reports list and costs may match ([`finite_moments`],
+/// [`crate::design::TargetSpectrum::finite_moments`]).
+///
+/// ```
+/// use spectral_design::model::spectrum::finite_prefix;
+/// assert_eq!(finite_prefix(&[1.0, 2.0, f64::INFINITY, 3.0]), 2);
+/// assert_eq!(finite_prefix(&[1.0, 2.0]), 2);
+/// ```
+pub fn finite_prefix(moments: &[f64]) -> usize {
+    moments
+        .iter()
+        .position(|m| !m.is_finite())
+        .unwrap_or(moments.len())
 }
 
 /// The moments `m_1..m_s` straight from the matrix, `tr(A^k)/n`, by repeated
