@@ -746,10 +746,10 @@ fn compare(
         ));
     }
     if let Some(w) = &target.constraints.workspace {
-        let tolerance = crate::control::safety::WORKSPACE_TOLERANCE * (1.0 + w.scale());
+        let limit = crate::control::safety::workspace_limit(w);
         for (name, m) in [("flow", &flow.motion), ("design-then-go", &direct.motion)] {
             let out = m.path.max_workspace_violation;
-            if out > tolerance {
+            if out > limit {
                 notes.push(format!(
                     "the {name} takes robots outside the workspace, by up to {out:.3e} ({} at \
                      the end){}",

@@ -320,9 +320,14 @@ fn fuzz_case(
     // A valid target is legitimate input, and its flow may legitimately take the
     // million-step default: Dopri5 needs 920 000 steps (58 s) for rgg10's seed-2 flow at
     // horizon 5 (and 27 s at horizon 0.5), which once ran past `LIMIT` here. The step
-    // limit bounds every flow's work instead; the fuzzed flags follow it.
+    // limit bounds every flow's work instead; the fuzzed flags follow it. 5 000, not
+    // 50 000: a filtered step solves three or four QPs, and grid9-spaced with one
+    // eigenvalue far out of reach (-7, -4824 or -8137 spliced into its list) has its robots
+    // jammed against the filter at radius 0.01, where BDF steps of 2·10⁻⁴ cost 1.5 ms each:
+    // 50 000 steps took 34 to 83 s (flow --horizon 5 --safety-radius 0.01), past `LIMIT`
+    // under load, with nothing wrong. 5 000 end such a run in a few seconds.
     if command >= 2 {
-        args.extend(["--max-steps".to_string(), "50000".to_string()]);
+        args.extend(["--max-steps".to_string(), "5000".to_string()]);
     }
     for f in flags {
         args.extend(FLAGS[*f].iter().map(|s| s.to_string()));

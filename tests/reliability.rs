@@ -236,6 +236,31 @@ fn flow_with_a_safety_radius_keeps_the_radius_and_the_workspace() {
 }
 
 #[test]
+fn a_filtered_flow_within_the_filters_tolerance_is_reported_inside_the_workspace() {
+    // grid9-spaced's filtered flow ends steps up to 2.4e-9 outside its box: the filter
+    // keeps the box grown by 2.1e-9 and a step may end slightly beyond that. The motion
+    // accepts such steps, and the report called the same path "WORKSPACE LEFT: robots went
+    // up to 0.0000 outside", with the filter on and telling the user to turn it on.
+    let file = target("grid9-spaced.json");
+    let args = ["flow", &file, "--horizon", "5", "--safety-radius", "0.01"];
+    let v = json_ok(&run(&[&args[..], &["--json"]].concat()));
+    let w = Target::from_json(&std::fs::read_to_string(&file).unwrap())
+        .unwrap()
+        .constraints
+        .workspace
+        .unwrap();
+    let limit = spectral_design::control::safety::workspace_limit(&w);
+    let out = v["max_workspace_violation"].as_f64().unwrap();
+    assert!(out <= limit, "{out} > {limit}");
+    let text = String::from_utf8_lossy(&run(&args).stdout).into_owned();
+    assert!(!text.contains("WORKSPACE LEFT"), "{text}");
+    assert!(
+        text.contains("workspace: every robot stayed inside along the whole path"),
+        "{text}"
+    );
+}
+
+#[test]
 fn a_filtered_flow_by_projected_euler_ends_where_bdf_ends() {
     // `--integrator projected-euler`: one safety QP per step, its velocity held over the
     // step. The hexagon through the filter ends at the same state as with BDF (the

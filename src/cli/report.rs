@@ -167,16 +167,31 @@ pub fn flow_table(
             "not converged"
         }
     );
-    if target.constraints.workspace.is_some() {
+    if let Some(w) = &target.constraints.workspace {
         let (most, last) = (
             r.motion.path.max_workspace_violation,
             r.motion.path.final_workspace_violation,
         );
-        if most > 1e-9 {
+        // The limit the motion itself holds a filtered path to: rounding-level excursions
+        // are not a robot leaving the box.
+        let limit = spectral_design::control::safety::workspace_limit(w);
+        if most > limit {
             let _ = writeln!(
                 s,
-                "WORKSPACE LEFT: robots went up to {most:.4} outside the workspace ({last:.4} at \
-                 the end); the safety filter (--safety-radius) keeps them inside"
+                "WORKSPACE LEFT: robots went up to {} outside the workspace ({} at the end){}",
+                format_quantity(most),
+                format_quantity(last),
+                if r.motion.safety.is_some() {
+                    ""
+                } else {
+                    "; the safety filter (--safety-radius) keeps them inside"
+                }
+            );
+        } else if most > 0.0 {
+            let _ = writeln!(
+                s,
+                "workspace: every robot stayed inside along the whole path, up to {most:.1e} \
+                 (within the tolerance {limit:.1e})"
             );
         } else {
             let _ = writeln!(

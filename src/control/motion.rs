@@ -27,7 +27,7 @@ use nalgebra::DMatrix;
 use serde::Serialize;
 
 use crate::control::safety::{
-    Curvature, HalfSpace, SafetyError, SafetyFilter, SafetyReport, WORKSPACE_TOLERANCE,
+    Curvature, HalfSpace, SafetyError, SafetyFilter, SafetyReport, workspace_limit,
 };
 use crate::model::network::{Metric, NetworkModel};
 use crate::model::target::Workspace;
@@ -1132,7 +1132,7 @@ impl<'a, 'b> Run<'a, 'b> {
                 from = to;
             }
             if let Some(w) = &f.workspace {
-                let limit = 2.0 * WORKSPACE_TOLERANCE * (1.0 + w.scale());
+                let limit = workspace_limit(w);
                 if path.iter().any(|y| w.furthest_outside(y).1 > limit) {
                     return Some("outside the workspace");
                 }

@@ -32,8 +32,19 @@ use crate::model::target::Workspace;
 /// the workspace it keeps them in: the tolerance to which designs meet their constraints
 /// ([`crate::design::optimizer::FEASIBILITY_TOLERANCE`]), so that a goal the designer placed on a
 /// face can be reached. The filter's QP, solved to about `1e-10` and pulling robots back
-/// at the rate `γ`, keeps them well inside that.
+/// at the rate `γ`, keeps a continuous motion inside the box grown by that; an integrated
+/// one may end a step slightly beyond it ([`workspace_limit`]).
 pub const WORKSPACE_TOLERANCE: f64 = crate::design::optimizer::FEASIBILITY_TOLERANCE;
+
+/// How far outside the workspace `w` a robot may be on a filtered path and still count as
+/// inside: twice [`WORKSPACE_TOLERANCE`] at the box's scale. The filter keeps the box grown
+/// by once that, and an integrated step may end beyond the grown box by its own error
+/// (2.4·10⁻⁹ against the grown box's 2.1·10⁻⁹ on `grid9-spaced`'s flow); a step that goes
+/// further is rejected. Reports judge every path, filtered or not, by this limit, so that
+/// what the motion accepted is not reported as leaving the box.
+pub fn workspace_limit(w: &Workspace) -> f64 {
+    2.0 * WORKSPACE_TOLERANCE * (1.0 + w.scale())
+}
 
 /// Why the filter gave no velocity.
 #[derive(Debug, Error)]
