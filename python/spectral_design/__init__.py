@@ -6,9 +6,11 @@ prints with ``--json``, as dicts, with numeric vectors and matrices as NumPy arr
 - ``spectrum(formation, c=1.0, metric="l2")`` -> (eigenvalues, moments)
 - ``check(target)`` -> dict with ``verdict`` and the necessary ``checks``
 - ``optimize(target, starts=16, seed=1)`` -> dict with ``formation`` as an (n, d) array
-- ``flow(target, start=None, seed=1, moments=None, cost="moments", horizon=2000.0)``
-  -> dict with the trajectory as ``t`` (T,) and ``x`` (T, n, d)
-- ``pipeline(target, seed=1)`` -> dict; ``["flow"]`` and ``["direct"]`` carry ``t``, ``x``
+- ``flow(target, start=None, seed=1, moments=None, cost="moments", horizon=2000.0,
+  max_steps=None, safety_radius=None)`` -> dict with the trajectory as ``t`` (T,) and
+  ``x`` (T, n, d)
+- ``pipeline(target, seed=1, max_steps=None)`` -> dict; ``["flow"]`` and ``["direct"]``
+  carry ``t``, ``x``
 
 A target is a path (``str`` or ``os.PathLike``) to a target file, or a dict in the same
 schema (docs/target.schema.json); NumPy arrays and scalars may stand for its lists and
@@ -62,6 +64,9 @@ def _whole(name: str, value: Any, least: int) -> Any:
 def spectrum(formation, c=1.0, metric="l2", matrix="adjacency"):
     """The eigenvalues (ascending) and the moments m_1..m_n of a formation's network.
 
+    The moments stop before the first beyond the double range (as the CLI lists them):
+    for a large Laplacian, m_k overflows for large k.
+
     ``formation`` is an (n, d) array of positions, d = 1, 2 or 3. The network has the
     weights a_ij = exp(-c * ||x_i - x_j||) in the ``metric`` ("l1" or "l2"), a_ii = 0;
     ``matrix`` is "adjacency" (A) or "laplacian" (L = D - A). m_k = tr(M^k) / n.
@@ -90,7 +95,16 @@ def optimize(target, starts=None, seed=1):
     return _native.optimize(_target(target), _whole("starts", starts, 1), _whole("seed", seed, 0))
 
 
-def flow(target, start=None, seed=1, moments=None, cost="moments", horizon=2000.0):
+def flow(
+    target,
+    start=None,
+    seed=1,
+    moments=None,
+    cost="moments",
+    horizon=2000.0,
+    max_steps=None,
+    safety_radius=None,
+):
     """The paper's gradient controller u = -grad(f_s + b_s) (``spectral-design flow --json``).
 
     From ``start`` (an (n, d) array; default a random start in the unit square or cube
@@ -99,6 +113,12 @@ def flow(target, start=None, seed=1, moments=None, cost="moments", horizon=2000.
     the moments), up to ``horizon``. The report (``final_formation``,
     ``max_eigenvalue_error``, ``ended_by``, ...) with the trajectory as ``t`` (T,) and
     ``x`` (T, n, d).
+
+    ``max_steps`` bounds the integrator's steps (default 1 000 000; a run that reaches it
+    ends with ``ended_by == "step_limit"``). ``safety_radius`` turns on the safety
+    filter, as ``flow --safety-radius``: no two robots come closer than it (Euclidean),
+    and the robots stay in the target's workspace; the random start then keeps the
+    radius, inside the workspace.
     """
     if start is not None:
         start = _positions(start, "start")
@@ -109,16 +129,21 @@ def flow(target, start=None, seed=1, moments=None, cost="moments", horizon=2000.
         _whole("moments", moments, 1),
         cost,
         float(horizon),
+        _whole("max_steps", max_steps, 1),
+        None if safety_radius is None else float(safety_radius),
     )
 
 
-def pipeline(target, seed=1):
+def pipeline(target, seed=1, max_steps=None):
     """The whole job of ``spectral-design TARGET --json``.
 
     Check, design, then the gradient flow and design-then-go from one random start
-    (``seed``), with the safety filter on when the target has a spacing. ``["flow"]`` and
+    (``seed``), with the safety filter on when the target has a spacing; ``max_steps``
+    bounds each motion's integrator steps (default 1 000 000). ``["flow"]`` and
     ``["direct"]`` hold each motion's report and its trajectory as ``t`` (T,) and ``x``
     (T, n, d); ``["comparison"]`` compares them. On a connectivity objective there is no
     gradient flow: ``["design"]`` and ``["direct"]``.
     """
-    return _native.pipeline(_target(target), _whole("seed", seed, 0))
+    return _native.pipeline(
+        _target(target), _whole("seed", seed, 0), _whole("max_steps", max_steps, 1)
+    )

@@ -21,12 +21,12 @@ use spectral_design::design::connectivity::{
 };
 use spectral_design::design::{DesignError, check_spectrum};
 use spectral_design::model::error::one_line;
-use spectral_design::model::spectrum::{eigenvalues, moments};
+use spectral_design::model::spectrum::{eigenvalues, finite_moments};
 use spectral_design::model::target::Job;
-use spectral_design::pipeline::{self as stages, PipelineError};
+use spectral_design::pipeline::{self as stages, PipelineError, random_safe_start};
 use spectral_design::{
     Controller, DesignSettings, Designer, FlowSettings, Formation, Metric, NetworkMatrix,
-    NetworkModel, PipelineSettings, Target, TargetSpectrum,
+    NetworkModel, PipelineSettings, SafetyFilter, Target, TargetSpectrum,
 };
 
 /// The design starts of a spectrum target, as in the CLI.
@@ -217,7 +217,8 @@ fn metric(name: &str) -> PyResult<Metric> {
     }
 }
 
-/// The eigenvalues (ascending) and moments `m_1..m_n` of a formation's network.
+/// The eigenvalues (ascending) and moments `m_1..m_n` of a formation's network, the moments
+/// up to the first beyond the double range (as the CLI's reports list them).
 #[pyfunction]
 #[pyo3(signature = (formation, c = 1.0, metric = "l2", matrix = "adjacency"))]
 fn spectrum<'py>(
@@ -242,7 +243,7 @@ fn spectrum<'py>(
         .with_matrix(matrix);
     let (values, m) = py.detach(|| {
         let values = eigenvalues(&model.spectral_matrix(f.coords()));
-        let m = moments(&values, values.len());
+        let m = finite_moments(&values, values.len());
         (values, m)
     });
     Ok((
@@ -322,7 +323,11 @@ fn optimize<'py>(
 
 /// The paper's gradient flow (`spectral-design flow --json`), with the trajectory.
 #[pyfunction]
-#[pyo3(signature = (target, start = None, seed = 1, moments = None, cost = "moments", horizon = 2000.0))]
+#[pyo3(signature = (
+    target, start = None, seed = 1, moments = None, cost = "moments", horizon = 2000.0,
+    max_steps = None, safety_radius = None
+))]
+#[allow(clippy::too_many_arguments)] // a Python signature of keyword arguments
 fn flow<'py>(
     py: Python<'py>,
     target: &Bound<'py, PyAny>,
@@ -331,6 +336,8 @@ fn flow<'py>(
     moments: Option<usize>,
     cost: &str,
     horizon: f64,
+    max_steps: Option<usize>,
+    safety_radius: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let g = given(py, target)?;
     let t = g.spectrum_target("flow")?;
@@ -352,7 +359,21 @@ fn flow<'py>(
     if let Some(s) = moments {
         settings = settings.with_moments(s).map_err(|e| g.bad(&e))?;
     }
-    let controller = Controller::new(t, &spectrum, settings).map_err(|e| g.bad(&e))?;
+    if let Some(k) = max_steps {
+        settings = settings.with_max_steps(k).map_err(|e| g.bad(&e))?;
+    }
+    let mut controller = Controller::new(t, &spectrum, settings).map_err(|e| g.bad(&e))?;
+    if let Some(r) = safety_radius {
+        // As `flow --safety-radius`: the filter keeps the target's workspace too.
+        let filter =
+            SafetyFilter::new(r, t.model.dim).and_then(|f| match &t.constraints.workspace {
+                Some(w) => f.with_workspace(w.clone()),
+                None => Ok(f),
+            });
+        controller = controller
+            .with_safety(filter.map_err(|e| g.bad(&e))?)
+            .map_err(|e| g.bad(&e))?;
+    }
     let start = match &start {
         Some(x) => {
             let f = formation(x, "start")?;
@@ -361,7 +382,18 @@ fn flow<'py>(
                 .map_err(|e| PyValueError::new_err(format!("start: {}", one_line(&e))))?;
             f
         }
-        None => random_start(t.n, t.model.dim, seed),
+        // As the CLI's: with a radius, a random start that keeps it (in the workspace).
+        None => match safety_radius {
+            Some(r) => random_safe_start(
+                t.n,
+                t.model.dim,
+                seed,
+                Some(r),
+                t.constraints.workspace.as_ref(),
+            )
+            .map_err(|e| g.bad(&e))?,
+            None => random_start(t.n, t.model.dim, seed),
+        },
     };
     let flow = py
         .detach(|| controller.flow(&start))
@@ -374,19 +406,23 @@ fn flow<'py>(
 /// The whole job (the bare `spectral-design TARGET --json`): check, design, and both
 /// motions, each with its trajectory as `t` and `x` under `flow` and `direct`.
 #[pyfunction]
-#[pyo3(signature = (target, seed = 1))]
+#[pyo3(signature = (target, seed = 1, max_steps = None))]
 fn pipeline<'py>(
     py: Python<'py>,
     target: &Bound<'py, PyAny>,
     seed: u64,
+    max_steps: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let g = given(py, target)?;
     match &g.job {
         Job::Spectrum(t) => {
-            let settings = PipelineSettings::for_constraints(&t.model, &t.constraints)
+            let mut settings = PipelineSettings::for_constraints(&t.model, &t.constraints)
                 .with_starts(DEFAULT_STARTS)
                 .map_err(|e| g.bad(&e))?
                 .with_seed(seed);
+            if let Some(k) = max_steps {
+                settings = settings.with_max_steps(k).map_err(|e| g.bad(&e))?;
+            }
             let run = py
                 .detach(|| stages::run(t, None, &settings))
                 .map_err(|e: PipelineError| g.bad(&e))?;
@@ -401,8 +437,11 @@ fn pipeline<'py>(
             Ok(out)
         }
         Job::Objective(t) => {
-            let settings =
+            let mut settings =
                 PipelineSettings::for_constraints(&t.model, &t.constraints).with_seed(seed);
+            if let Some(k) = max_steps {
+                settings = settings.with_max_steps(k).map_err(|e| g.bad(&e))?;
+            }
             let design = ConnectivitySettings::default().with_seed(seed);
             let run = py
                 .detach(|| stages::run_objective(t, None, &settings, &design))

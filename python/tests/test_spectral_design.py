@@ -130,6 +130,51 @@ def test_flow_eigen_cost_and_seeded_start():
     assert run["x"].shape[1:] == (7, 2)
 
 
+def test_flow_max_steps_ends_at_the_step_limit():
+    run = sd.flow(TARGETS / "hex.json", seed=1, max_steps=20)
+    assert run["ended_by"] == "step_limit"
+    assert run["t"][-1] < 2000.0
+    # The same flow without the limit reaches the horizon or converges.
+    assert sd.flow(TARGETS / "hex.json", seed=1)["ended_by"] in ("horizon", "converged")
+
+
+def test_flow_with_a_safety_radius_keeps_it_and_the_workspace():
+    target = json.loads((TARGETS / "line5-l1.json").read_text())
+    run = sd.flow(TARGETS / "line5-l1.json", seed=1, safety_radius=0.5)
+    assert run["safety"]["filter"]["radius"] == 0.5
+    assert run["safety"]["filter"]["workspace"]["max"] == target["workspace"]["max"]
+    x = run["x"]
+    n = x.shape[1]
+    closest = min(np.linalg.norm(x[:, i] - x[:, j], axis=1).min() for i in range(n) for j in range(i))
+    assert closest >= 0.5, closest
+    lo, hi = np.array(target["workspace"]["min"]), np.array(target["workspace"]["max"])
+    assert np.all(x >= lo - 1e-8) and np.all(x <= hi + 1e-8)
+    # Without the filter the same flow leaves the workspace (tests/reliability.rs).
+    free = sd.flow(TARGETS / "line5-l1.json", seed=1)
+    assert free["safety"] is None
+    assert free["max_workspace_violation"] > 1e-3
+
+
+def test_pipeline_max_steps_bounds_both_motions():
+    job = sd.pipeline(TARGETS / "hex.json", seed=1, max_steps=20)
+    assert job["flow"]["ended_by"] == "step_limit"
+
+
+def test_spectrum_stops_before_moments_beyond_the_double_range():
+    # A 300-robot Laplacian at the paper's density: its spectral radius is far above 1,
+    # and m_k overflows long before k = 300.
+    x = np.random.default_rng(1).uniform(0, np.sqrt(30), size=(300, 2))
+    values, moments = sd.spectrum(x, matrix="laplacian")
+    assert values.shape == (300,)
+    assert 2 < moments.shape[0] < 300
+    assert np.all(np.isfinite(moments))
+    k = moments.shape[0]
+    with np.errstate(over="ignore"):
+        beyond = np.mean(values ** (k + 1))
+    assert not np.isfinite(beyond)
+    np.testing.assert_allclose(moments[:3], [np.mean(values**j) for j in (1, 2, 3)], rtol=1e-12)
+
+
 def test_pipeline_returns_both_motions():
     job = sd.pipeline(TARGETS / "hex.json", seed=1)
     assert job["check"]["verdict"] == "realizable"
@@ -165,6 +210,9 @@ def test_3d_targets_give_3d_arrays():
         (lambda: sd.flow(TARGETS / "hex.json", start=np.zeros(3)), "start: expected an (n, d) array"),
         (lambda: sd.flow(TARGETS / "connectivity" / "seven.json"), "asks for an `objective`"),
         (lambda: sd.optimize(TARGETS / "hex.json", starts=0), "starts must be an integer from 1 up"),
+        (lambda: sd.flow(TARGETS / "hex.json", max_steps=0), "max_steps must be an integer from 1 up"),
+        (lambda: sd.flow(TARGETS / "hex.json", safety_radius=-1.0), "hex.json: the safety radius must be a finite number > 0"),
+        (lambda: sd.pipeline(TARGETS / "hex.json", max_steps=1.5), "max_steps must be an integer"),
         (lambda: sd.optimize(TARGETS / "hex.json", seed=-1), "seed must be an integer from 0 up"),
         (lambda: sd.spectrum(np.zeros((3, 2)), metric="l7"), "metric must be"),
         (lambda: sd.spectrum(np.zeros((3, 2)), c=float("nan")), "model:"),
