@@ -64,7 +64,8 @@ pub use objective::{
 /// No random start could be drawn.
 #[derive(Debug, Clone, PartialEq, Error)]
 #[error(
-    "cannot draw {n} robots {radius} apart at random in the {}; give a start formation",
+    "cannot draw {n} robots {} apart at random in the {}; give a start formation",
+    format_setting(*radius),
     if *in_workspace { "workspace" } else { "start box" }
 )]
 pub struct StartError {
@@ -739,7 +740,7 @@ fn compare(
             match &settings.safety {
                 Some(f) => format!(
                     "the safety filter keeps every pair at least {} apart (Euclidean)",
-                    f.radius
+                    format_setting(f.radius)
                 ),
                 None => "the safety filter was off".into(),
             }
@@ -785,7 +786,7 @@ fn compare(
             notes.push(format!(
                 "the designed formation has two robots {designed_gap:.4} apart, inside the \
                  safety radius {}; the filter keeps the robots from reaching it exactly",
-                f.radius
+                format_setting(f.radius)
             ));
         }
     }
@@ -815,6 +816,23 @@ fn compare(
         direct: direct_summary,
         notes,
     }
+}
+
+/// A setting, or a quantity derived from settings, as it would be written: rounded to 12
+/// significant digits, so that the default safety radius 0.9 × 0.4 reads `0.36`, not
+/// `0.36000000000000004`.
+///
+/// ```
+/// use spectral_design::pipeline::format_setting;
+/// assert_eq!(format_setting(0.9 * 0.4), "0.36");
+/// assert_eq!(format_setting(0.01), "0.01");
+/// assert_eq!(format_setting(100.0), "100");
+/// assert_eq!(format_setting(1.0 / 3.0), "0.333333333333");
+/// ```
+pub fn format_setting(v: f64) -> String {
+    format!("{:.11e}", v)
+        .parse::<f64>()
+        .map_or_else(|_| v.to_string(), |r| r.to_string())
 }
 
 /// A quantity for a table: four decimals in `[1e-3, 1e4)`, else scientific.

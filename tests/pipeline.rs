@@ -138,6 +138,26 @@ fn bare_command_prints_the_comparison_table() {
 }
 
 #[test]
+fn the_default_safety_radius_is_printed_as_written() {
+    // line5-l1's default radius is 0.9 × its spacing 0.4, which is 0.36000000000000004 in
+    // doubles; the table, its notes and comparison.md printed that.
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().to_string_lossy().into_owned();
+    let out = run(&[&target("line5-l1.json"), "--out", &out_dir]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("safety: filter on, radius 0.36\n"), "{text}");
+    let markdown = std::fs::read_to_string(dir.path().join("comparison.md")).unwrap();
+    assert!(
+        markdown.contains("Safety filter on, radius 0.36."),
+        "{markdown}"
+    );
+    for printed in [&*text, &markdown] {
+        assert!(!printed.contains("0.3600000"), "{printed}");
+    }
+}
+
+#[test]
 fn a_fixed_seed_gives_identical_output() {
     let a = run(&[&target("ring8.json"), "--seed", "3", "--json"]);
     let b = run(&[&target("ring8.json"), "--seed", "3", "--json"]);

@@ -5,7 +5,7 @@ use std::fmt::Write;
 use spectral_design::Integrator;
 use spectral_design::design::CheckReport;
 use spectral_design::design::realizability::Num;
-use spectral_design::pipeline::format_quantity;
+use spectral_design::pipeline::{format_quantity, format_setting};
 
 /// A list of numbers at a fixed precision, scientific beyond 10⁷ ([`Num`]).
 pub fn numbers(v: &[f64], precision: usize) -> String {
@@ -136,9 +136,9 @@ pub fn flow_table(
             s,
             "safety filter: radius {}, gain {}, speed limit {}; closest pair {:.4}; {} QPs \
              solved, {} velocities passed unchanged",
-            f.filter.radius,
-            f.filter.gain,
-            f.filter.max_speed,
+            format_setting(f.filter.radius),
+            format_setting(f.filter.gain),
+            format_setting(f.filter.max_speed),
             f.min_euclidean_distance,
             f.qp_solves,
             f.passed_unchanged
@@ -387,7 +387,7 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
     };
     match c.safety_radius {
         Some(radius) => {
-            let _ = writeln!(s, "safety: filter on, radius {radius}");
+            let _ = writeln!(s, "safety: filter on, radius {}", format_setting(radius));
         }
         None => {
             let _ = writeln!(s, "safety: filter off");
@@ -619,7 +619,7 @@ pub fn objective_pipeline_table(
         s,
         "safety: {}",
         match r.safety_radius {
-            Some(radius) => format!("filter on, radius {radius}"),
+            Some(radius) => format!("filter on, radius {}", format_setting(radius)),
             None => "filter off".into(),
         }
     );

@@ -910,7 +910,11 @@ pub fn comparison_markdown(run: &crate::pipeline::PipelineRun) -> String {
     };
     let _ = writeln!(s, "Errors are measured against {}.\n", c.target_spectrum);
     if let Some(radius) = c.safety_radius {
-        let _ = writeln!(s, "Safety filter on, radius {radius}.\n");
+        let _ = writeln!(
+            s,
+            "Safety filter on, radius {}.\n",
+            crate::pipeline::format_setting(radius)
+        );
     }
     let _ = writeln!(s, "| | gradient flow | design then go |\n|---|---|---|");
     for (what, f, d) in c.rows() {
