@@ -289,7 +289,8 @@ enum Command {
         /// Target file (schema: docs/targets.md).
         target: PathBuf,
     },
-    /// Find feasible formations with the target spectrum (multi-start L-BFGS, Clarabel
+    /// Find feasible formations with the target spectrum (multi-start: L-BFGS on small
+    /// eigenvalue targets, Levenberg–Marquardt on large ones and on moment targets; Clarabel
     /// projections for spacing and workspace), or for an objective target the formation
     /// with the largest algebraic connectivity (iterated SDP, Clarabel's PSD cone).
     Optimize {
