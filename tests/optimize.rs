@@ -652,11 +652,16 @@ fn the_shipped_scale_targets_are_designed_from_the_command_line() {
     assert!(v["max_error"].as_f64().unwrap() <= 1e-8, "{v}");
     assert_eq!(v["verdict"], "realizable");
     assert!(v["starts"].as_u64().unwrap() < 16 && v["stopped_early"] == true);
-    // 1000 robots with the default settings (about 20–30 s on 2 cores).
+    // 1000 robots with the default settings (about 20–40 s on 2 cores). From
+    // `PARALLEL_FROM` robots the starts run one at a time, each on every thread, and the
+    // first one succeeds here: one start ran (a wave of two ran two, and took 1.8 times
+    // as long).
     let out = run(&["optimize", &target("scale/rgg1000.json"), "--json"]);
     let v = json_ok(&out);
     assert!(v["max_error"].as_f64().unwrap() <= 1e-8, "{v}");
     assert_eq!(v["formation"].as_array().unwrap().len(), 1000);
+    assert_eq!(v["starts"], 1, "{}", v["starts"]);
+    assert_eq!(v["stopped_early"], true);
     assert_flag_error(
         &run(&["optimize", &target("scale/rgg200.json"), "--threads", "0"]),
         "--threads",

@@ -1136,8 +1136,10 @@ impl<'a> Designer<'a> {
     ///
     /// Every start runs, except on the Levenberg–Marquardt path ([`LEVENBERG_FROM`]),
     /// where a start at n = 1000 takes 10–25 s: there the starts run in waves of as many
-    /// as the rayon pool has threads, and the run stops after the first wave that brings
-    /// the successes to the number of solutions to keep. When no start has succeeded, a
+    /// as the rayon pool has threads (one at a time from
+    /// [`crate::model::spectrum::PARALLEL_FROM`] robots, where a start's linear algebra
+    /// takes the threads), and the run stops after the first wave that brings the
+    /// successes to the number of solutions to keep. When no start has succeeded, a
     /// formation target that meets its own constraints gets its own formation, the check's
     /// certificate ([`DesignReport::certificate`]). Otherwise, on a line, rounds of as many
     /// starts again follow while none has succeeded ([`LINE_ROUNDS`]), unless the check
@@ -1173,22 +1175,38 @@ impl<'a> Designer<'a> {
             r
         };
         let total = self.settings.starts;
-        let wave = if self.uses_levenberg() {
-            rayon::current_num_threads().max(1)
-        } else {
+        // Where one start's linear algebra runs on several threads (from `PARALLEL_FROM`
+        // robots), the starts run one at a time on the calling thread, which decomposes
+        // with LAPACK on all of them (`EigenWorkspace`: not from inside a rayon task):
+        // the first success, which nearly every large run stops at, comes sooner than
+        // from a wave of starts that share the cores. Measured (`optimize --json`, 2
+        // cores): rgg1000 37.6 s against 68.8 s, 600 and 800 robots 8.5 and 28.0 s
+        // against 17.9 and 49.6 s, 600 robots with spacing and workspace 11.6 s against
+        // 15.6 s, each at half the peak memory. Below, a start is sequential and the
+        // starts of a wave share the pool.
+        let one_at_a_time = self.settings.parallelism.threads(self.target.n) > 1;
+        let wave = if !self.uses_levenberg() {
             total
+        } else if one_at_a_time {
+            1
+        } else {
+            rayon::current_num_threads().max(1)
         };
         let mut runs: Vec<StartResult> = Vec::new();
         let mut next = 0;
         let run_until = |runs: &mut Vec<StartResult>, next: &mut usize, last: usize, keep| {
             while *next < last && runs.iter().filter(|r| r.success).count() < keep {
                 let end = (*next + wave).min(last);
-                runs.extend(
-                    (*next..end)
-                        .into_par_iter()
-                        .map(|i| finished(self.search_start(i)))
-                        .collect::<Vec<_>>(),
-                );
+                if one_at_a_time {
+                    runs.extend((*next..end).map(|i| finished(self.search_start(i))));
+                } else {
+                    runs.extend(
+                        (*next..end)
+                            .into_par_iter()
+                            .map(|i| finished(self.search_start(i)))
+                            .collect::<Vec<_>>(),
+                    );
+                }
                 *next = end;
             }
         };
