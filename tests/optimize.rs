@@ -595,6 +595,9 @@ fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
         (150, 3, Metric::L1, NetworkMatrix::Adjacency, 0.9),
         (160, 2, Metric::L1, NetworkMatrix::Laplacian, 0.9),
         (200, 2, Metric::L2, NetworkMatrix::Adjacency, 0.9),
+        // Below `n0`, L-BFGS on the augmented Lagrangian, whose starts also stop early
+        // (all 16 ran before: 9.2 s here for one formation).
+        (60, 2, Metric::L2, NetworkMatrix::Adjacency, 0.9),
     ];
     for (k, (n, d, metric, matrix, share)) in cases.into_iter().enumerate() {
         let (f, model) = density_formation(n, d, metric, matrix, 300 + k as u64);
@@ -621,6 +624,11 @@ fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
         assert!(r.max_error <= 1e-8, "{what}: error {:e}", r.max_error);
         assert!(r.violation <= 1e-9, "{what}: violation {:e}", r.violation);
         assert_eq!(r.verdict, Verdict::Realizable, "{what}");
+        assert!(
+            r.stopped_early && r.starts < 16,
+            "{what}: {} starts",
+            r.starts
+        );
         // Re-checked from the formation itself: every pair, every face.
         let designed = Formation::from_rows(&r.formation).unwrap();
         assert!(

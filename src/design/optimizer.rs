@@ -1134,8 +1134,9 @@ impl<'a> Designer<'a> {
 
     /// Run the starts (in parallel) and collect the report.
     ///
-    /// Every start runs, except on the Levenberg–Marquardt path ([`LEVENBERG_FROM`]),
-    /// where a start at n = 1000 takes 10–25 s: there the starts run in waves of as many
+    /// Every start runs below [`LEVENBERG_FROM`] robots (on the eigenvalue path; at every
+    /// size on the moment path the starts run in waves), where a start takes milliseconds.
+    /// From there on, where a start at n = 1000 takes 10–25 s, the starts run in waves of as many
     /// as the rayon pool has threads (one at a time from
     /// [`crate::model::spectrum::PARALLEL_FROM`] robots, where a start's linear algebra
     /// takes the threads), and the run stops after the first wave that brings the
@@ -1185,7 +1186,11 @@ impl<'a> Designer<'a> {
         // 15.6 s, each at half the peak memory. Below, a start is sequential and the
         // starts of a wave share the pool.
         let one_at_a_time = self.settings.parallelism.threads(self.target.n) > 1;
-        let wave = if !self.uses_levenberg() {
+        // From `LEVENBERG_FROM` robots the L-BFGS starts of a constrained target stop early
+        // too: a 70-robot target with a tight spacing ran all 16 (4 solved) in 29.8 s, and
+        // an 80-robot one 16 of 16 in 18.6 s, for one formation.
+        let early = self.uses_levenberg() || self.target.n >= LEVENBERG_FROM;
+        let wave = if !early {
             total
         } else if one_at_a_time {
             1
