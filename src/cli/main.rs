@@ -190,8 +190,9 @@ struct Output {
     #[arg(long, global = true)]
     json: bool,
     /// Threads for parallel starts, seeds and large matrix decompositions (default: one
-    /// per core). Results do not depend on it, except how many design starts run before
-    /// an early stop on large targets.
+    /// per core). Below 600 robots results do not depend on it, except how many design
+    /// starts run before an early stop; from 600 robots a decomposition runs on LAPACK on
+    /// several threads and on faer on one, so the last digits differ.
     #[arg(long, global = true, value_name = "N", value_parser = count)]
     threads: Option<usize>,
 }
