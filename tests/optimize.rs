@@ -561,6 +561,26 @@ fn two_hundred_robots_are_designed_and_the_run_stops_after_a_success() {
     assert!(r.successes >= 1);
 }
 
+#[test]
+fn from_three_hundred_robots_the_starts_run_one_at_a_time() {
+    // From `DESIGN_PARALLEL_FROM` robots an eigenvalue start's linear algebra takes every
+    // thread and the starts run one at a time, so a first success ends the run after one
+    // start; a wave of two ran two (0.92 s against 0.58 s for 300 robots on 2 cores).
+    let n = spectral_design::design::optimizer::DESIGN_PARALLEL_FROM;
+    let t = large_target(n, 2, Metric::L2, 1.0, 7);
+    let r = design(&t, 16, 1);
+    assert!(r.max_error <= 1e-8, "error {:e}", r.max_error);
+    assert!(r.stopped_early);
+    if rayon::current_num_threads() > 1 {
+        assert_eq!(r.starts, 1, "{} starts ran", r.starts);
+    }
+    // One robot fewer: the waves of as many starts as threads.
+    let t = large_target(n - 1, 2, Metric::L2, 1.0, 7);
+    let r = design(&t, 16, 1);
+    assert!(r.max_error <= 1e-8, "error {:e}", r.max_error);
+    assert!(r.starts.is_multiple_of(rayon::current_num_threads()) || r.starts == 16);
+}
+
 /// `n` robots uniform in a `(n/10)^{1/d}` cube (about the paper's density), drawn with
 /// ChaCha8 from `seed`, and the model (c = 1) of `metric` and `matrix`.
 fn density_formation(

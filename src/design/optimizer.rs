@@ -51,6 +51,16 @@ pub const LEVENBERG_FROM: usize = 32;
 /// with constraints").
 pub const CONSTRAINED_LEVENBERG_FROM: usize = NEAR_PAIRS_FROM;
 
+/// From this many robots on, an eigenvalue target's Levenberg–Marquardt start runs its
+/// decompositions and products on every thread (LAPACK's on the calling thread), and the
+/// starts run one at a time ([`Designer::run`]). Below [`crate::model::spectrum::PARALLEL_FROM`],
+/// where a single evaluation of the flows stays sequential, because a start ends at its
+/// first success and two starts side by side share the cores anyway: `optimize --json`,
+/// 2 cores, waves of two against one start at a time on both threads, 300 robots 0.92
+/// against 0.58 s (1.64 against 0.97 s with a spacing and a workspace), 400 robots 3.56
+/// against 1.54 s (1.64 against 0.95 s constrained), 500 robots 8.07 against 4.80 s.
+pub const DESIGN_PARALLEL_FROM: usize = 300;
+
 /// The moment that measures the weights alone, as `(k, p)` with
 /// `m_k = (2/n) Σ_{i<j} a_ij^p` for every formation: `m_2` of `A` (`p = 2`), or the trace
 /// `m_1` of `L` (`p = 1`; the Laplacian's `m_2` mixes degrees and weights). The start boxes
@@ -915,6 +925,15 @@ impl<'a> Designer<'a> {
         })
     }
 
+    /// The parallelism of one eigenvalue start's linear algebra: the setting, with
+    /// [`Parallelism::Auto`] from [`DESIGN_PARALLEL_FROM`] robots.
+    fn linear_algebra(&self) -> Parallelism {
+        match self.settings.parallelism {
+            Parallelism::Auto => Parallelism::AutoFrom(DESIGN_PARALLEL_FROM),
+            other => other,
+        }
+    }
+
     /// Whether the starts run Levenberg–Marquardt. Targets with a known spectrum do from
     /// [`LEVENBERG_FROM`] robots on, and with a spacing or a workspace from
     /// [`CONSTRAINED_LEVENBERG_FROM`]; truncated-moment targets searched by their moments
@@ -964,13 +983,7 @@ impl<'a> Designer<'a> {
                 model: self.target.model,
                 target,
             }
-            .solve(
-                x0.clone(),
-                tolerance,
-                200,
-                self.settings.parallelism,
-                &feasible,
-            ),
+            .solve(x0.clone(), tolerance, 200, self.linear_algebra(), &feasible),
             // The residuals come from the matrix powers; the error reported is the
             // target's own measure, from the eigenvalues, as for every other start.
             None => levenberg::MomentResiduals {
@@ -1137,9 +1150,8 @@ impl<'a> Designer<'a> {
     /// Every start runs below [`LEVENBERG_FROM`] robots (on the eigenvalue path; at every
     /// size on the moment path the starts run in waves), where a start takes milliseconds.
     /// From there on, where a start at n = 1000 takes 10–25 s, the starts run in waves of as many
-    /// as the rayon pool has threads (one at a time from
-    /// [`crate::model::spectrum::PARALLEL_FROM`] robots, where a start's linear algebra
-    /// takes the threads), and the run stops after the first wave that brings the
+    /// as the rayon pool has threads (one at a time from [`DESIGN_PARALLEL_FROM`] robots on
+    /// eigenvalue targets, where a start's linear algebra takes the threads), and the run stops after the first wave that brings the
     /// successes to the number of solutions to keep. When no start has succeeded, a
     /// formation target that meets its own constraints gets its own formation, the check's
     /// certificate ([`DesignReport::certificate`]). Otherwise, on a line, rounds of as many
@@ -1176,8 +1188,8 @@ impl<'a> Designer<'a> {
             r
         };
         let total = self.settings.starts;
-        // Where one start's linear algebra runs on several threads (from `PARALLEL_FROM`
-        // robots), the starts run one at a time on the calling thread, which decomposes
+        // Where one start's linear algebra runs on several threads (from
+        // `DESIGN_PARALLEL_FROM` robots), the starts run one at a time on the calling thread, which decomposes
         // with LAPACK on all of them (`EigenWorkspace`: not from inside a rayon task):
         // the first success, which nearly every large run stops at, comes sooner than
         // from a wave of starts that share the cores. Measured (`optimize --json`, 2
@@ -1185,7 +1197,10 @@ impl<'a> Designer<'a> {
         // against 17.9 and 49.6 s, 600 robots with spacing and workspace 11.6 s against
         // 15.6 s, each at half the peak memory. Below, a start is sequential and the
         // starts of a wave share the pool.
-        let one_at_a_time = self.settings.parallelism.threads(self.target.n) > 1;
+        // The moment path's powers are sequential: its starts keep the waves.
+        let one_at_a_time = self.uses_levenberg()
+            && self.spectrum.eigenvalues.is_some()
+            && self.linear_algebra().threads(self.target.n) > 1;
         // From `LEVENBERG_FROM` robots the L-BFGS starts of a constrained target stop early
         // too: a 70-robot target with a tight spacing ran all 16 (4 solved) in 29.8 s, and
         // an 80-robot one 16 of 16 in 18.6 s, for one formation.

@@ -117,6 +117,7 @@ pub const PARALLEL_FROM: usize = 600;
 /// assert_eq!(Parallelism::threads_up_to(2).unwrap().threads(10), 1);
 /// assert_eq!(Parallelism::threads_up_to(2).unwrap().threads(5000), 2);
 /// assert!(Parallelism::threads_up_to(0).is_err());
+/// assert_eq!(Parallelism::AutoFrom(300).threads(299), 1);
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Parallelism {
@@ -128,6 +129,10 @@ pub enum Parallelism {
     Sequential,
     /// Up to this many threads, from [`PARALLEL_FROM`] on.
     Threads(std::num::NonZeroUsize),
+    /// As [`Parallelism::Auto`], from this many robots on instead of [`PARALLEL_FROM`]:
+    /// the designer's, whose starts run one at a time where a start gets several threads
+    /// (`design::optimizer::DESIGN_PARALLEL_FROM`).
+    AutoFrom(usize),
 }
 
 impl Parallelism {
@@ -143,6 +148,8 @@ impl Parallelism {
     pub fn threads(self, n: usize) -> usize {
         match self {
             Parallelism::Sequential => 1,
+            Parallelism::AutoFrom(from) if n < from => 1,
+            Parallelism::AutoFrom(_) => rayon::current_num_threads(),
             _ if n < PARALLEL_FROM => 1,
             Parallelism::Auto => rayon::current_num_threads(),
             Parallelism::Threads(k) => k.get().min(rayon::current_num_threads().max(1)),
