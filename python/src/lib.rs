@@ -365,11 +365,8 @@ fn flow<'py>(
     let mut controller = Controller::new(t, &spectrum, settings).map_err(|e| g.bad(&e))?;
     if let Some(r) = safety_radius {
         // As `flow --safety-radius`: the filter keeps the target's workspace too.
-        let filter =
-            SafetyFilter::new(r, t.model.dim).and_then(|f| match &t.constraints.workspace {
-                Some(w) => f.with_workspace(w.clone()),
-                None => Ok(f),
-            });
+        let filter = SafetyFilter::new(r, t.model.dim)
+            .and_then(|f| f.within(t.constraints.workspace.as_ref()));
         controller = controller
             .with_safety(filter.map_err(|e| g.bad(&e))?)
             .map_err(|e| g.bad(&e))?;

@@ -116,10 +116,7 @@ impl FilterArgs {
         dim: usize,
         workspace: Option<&spectral_design::Workspace>,
     ) -> Result<SafetyFilter> {
-        let f = SafetyFilter::new(radius, dim).and_then(|f| match workspace {
-            Some(w) => f.with_workspace(w.clone()),
-            None => Ok(f),
-        });
+        let f = SafetyFilter::new(radius, dim).and_then(|f| f.within(workspace));
         self.apply(path, f.map_err(|e| bad(path, e))?)
     }
 

@@ -43,7 +43,12 @@ pub const WORKSPACE_TOLERANCE: f64 = crate::design::optimizer::FEASIBILITY_TOLER
 /// further is rejected. Reports judge every path, filtered or not, by this limit, so that
 /// what the motion accepted is not reported as leaving the box.
 pub fn workspace_limit(w: &Workspace) -> f64 {
-    2.0 * WORKSPACE_TOLERANCE * (1.0 + w.scale())
+    2.0 * grown_by(w)
+}
+
+/// How far the filter grows the workspace it keeps: [`WORKSPACE_TOLERANCE`] at its scale.
+fn grown_by(w: &Workspace) -> f64 {
+    WORKSPACE_TOLERANCE * (1.0 + w.scale())
 }
 
 /// Why the filter gave no velocity.
@@ -173,6 +178,16 @@ impl SafetyFilter {
         }
         self.workspace = Some(workspace);
         Ok(self)
+    }
+
+    /// [`SafetyFilter::with_workspace`] when there is a workspace, the filter unchanged
+    /// otherwise: `flow --safety-radius` and the Python `flow(safety_radius=)` keep the
+    /// target's box, if it has one.
+    pub fn within(self, workspace: Option<&Workspace>) -> Result<SafetyFilter, SafetyError> {
+        match workspace {
+            Some(w) => self.with_workspace(w.clone()),
+            None => Ok(self),
+        }
     }
 
     /// The barrier gain `γ > 0`.
@@ -456,7 +471,7 @@ impl SafetyFilter {
         if let Some(w) = &self.workspace {
             // The box is grown by the tolerance to which designs meet it, so that a goal
             // the designer placed on a face, up to its rounding, can be reached.
-            let grown = WORKSPACE_TOLERANCE * (1.0 + w.scale());
+            let grown = grown_by(w);
             let (lo, hi) = (
                 w.min.iter().map(|v| v - grown).collect::<Vec<f64>>(),
                 w.max.iter().map(|v| v + grown).collect::<Vec<f64>>(),

@@ -53,12 +53,12 @@ pub const CONSTRAINED_LEVENBERG_FROM: usize = NEAR_PAIRS_FROM;
 
 /// From this many robots on, an eigenvalue target's Levenberg–Marquardt start runs its
 /// decompositions and products on every thread (LAPACK's on the calling thread), and the
-/// starts run one at a time ([`Designer::run`]). Below [`crate::model::spectrum::PARALLEL_FROM`],
-/// where a single evaluation of the flows stays sequential, because a start ends at its
-/// first success and two starts side by side share the cores anyway: `optimize --json`,
-/// 2 cores, waves of two against one start at a time on both threads, 300 robots 0.92
-/// against 0.58 s (1.64 against 0.97 s with a spacing and a workspace), 400 robots 3.56
-/// against 1.54 s (1.64 against 0.95 s constrained), 500 robots 8.07 against 4.80 s.
+/// starts run one at a time ([`Designer::run`]). This is below the flows'
+/// [`crate::model::spectrum::PARALLEL_FROM`]: a design ends at its first success, and two
+/// starts side by side share the cores anyway. `optimize --json`, 2 cores, waves of two
+/// against one start at a time on both threads: 300 robots 0.92 against 0.58 s (1.64
+/// against 0.97 s with a spacing and a workspace), 400 robots 3.56 against 1.54 s (1.64
+/// against 0.95 s constrained), 500 robots 8.07 against 4.80 s.
 pub const DESIGN_PARALLEL_FROM: usize = 300;
 
 /// The moment that measures the weights alone, as `(k, p)` with
@@ -1147,12 +1147,13 @@ impl<'a> Designer<'a> {
 
     /// Run the starts (in parallel) and collect the report.
     ///
-    /// Every start runs below [`LEVENBERG_FROM`] robots (on the eigenvalue path; at every
-    /// size on the moment path the starts run in waves), where a start takes milliseconds.
-    /// From there on, where a start at n = 1000 takes 10–25 s, the starts run in waves of as many
-    /// as the rayon pool has threads (one at a time from [`DESIGN_PARALLEL_FROM`] robots on
-    /// eigenvalue targets, where a start's linear algebra takes the threads), and the run stops after the first wave that brings the
-    /// successes to the number of solutions to keep. When no start has succeeded, a
+    /// Every start runs below [`LEVENBERG_FROM`] robots on the eigenvalue path, where a
+    /// start takes milliseconds. From there on (and at every size on the moment path),
+    /// where a start at n = 1000 takes 10–25 s, the starts run in waves of as many as the
+    /// rayon pool has threads (one at a time from [`DESIGN_PARALLEL_FROM`] robots on
+    /// eigenvalue targets, where a start's linear algebra takes the threads), and the run
+    /// stops after the first wave that brings the successes to the number of solutions to
+    /// keep. When no start has succeeded, a
     /// formation target that meets its own constraints gets its own formation, the check's
     /// certificate ([`DesignReport::certificate`]). Otherwise, on a line, rounds of as many
     /// starts again follow while none has succeeded ([`LINE_ROUNDS`]), unless the check
@@ -1188,16 +1189,14 @@ impl<'a> Designer<'a> {
             r
         };
         let total = self.settings.starts;
-        // Where one start's linear algebra runs on several threads (from
-        // `DESIGN_PARALLEL_FROM` robots), the starts run one at a time on the calling thread, which decomposes
-        // with LAPACK on all of them (`EigenWorkspace`: not from inside a rayon task):
-        // the first success, which nearly every large run stops at, comes sooner than
-        // from a wave of starts that share the cores. Measured (`optimize --json`, 2
-        // cores): rgg1000 37.6 s against 68.8 s, 600 and 800 robots 8.5 and 28.0 s
-        // against 17.9 and 49.6 s, 600 robots with spacing and workspace 11.6 s against
-        // 15.6 s, each at half the peak memory. Below, a start is sequential and the
-        // starts of a wave share the pool.
-        // The moment path's powers are sequential: its starts keep the waves.
+        // Where one start's linear algebra runs on several threads (eigenvalue targets
+        // from `DESIGN_PARALLEL_FROM` robots), the starts run one at a time on the calling
+        // thread, which decomposes with LAPACK on all of them (`EigenWorkspace`: not from
+        // inside a rayon task): the first success, which nearly every large run stops at,
+        // comes sooner than from a wave of starts that share the cores. Measured
+        // (`optimize --json`, 2 cores): rgg1000 37.6 s against 68.8 s, 600 and 800 robots
+        // 8.5 and 28.0 s against 17.9 and 49.6 s, each at half the peak memory. The moment
+        // path's powers are sequential: its starts keep the waves.
         let one_at_a_time = self.uses_levenberg()
             && self.spectrum.eigenvalues.is_some()
             && self.linear_algebra().threads(self.target.n) > 1;
