@@ -859,7 +859,22 @@ pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
     let mut best: Option<(Vec<f64>, f64)> = None;
     for spread in [1.0, 0.5, 0.1, 2.0, 0.0] {
         let start: Vec<f64> = roots.iter().map(|z| z.0 + spread * z.1).collect();
-        let (l, worst) = levenberg_marquardt(m, w, start);
+        // The power sums of values in [0, 10] weigh the largest ones ever more with k, a
+        // Vandermonde matrix far worse conditioned than on [−1, 1]; a cluster near the top
+        // then settles as merged pairs short of the tolerance (a 12-robot Laplacian with
+        // six eigenvalues in [9.5, 10.03] did). The same equations centred and scaled to
+        // the start's range are solved first, and their solution is the start of the fit
+        // the caller's weights define, which alone decides the result.
+        let (lo, hi) = start
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v), hi.max(v))
+            });
+        let centre = (lo + hi) / 2.0;
+        let half = ((hi - lo) / 2.0).max(1e-3 * (1.0 + centre.abs()));
+        let q = shifted_moments(m, centre, half);
+        let (scaled, _) = levenberg_marquardt(&q, &vec![1.0; n], start, (centre, half));
+        let (l, worst) = levenberg_marquardt(m, w, scaled, (0.0, 1.0));
         if best.as_ref().is_none_or(|b| worst < b.1) {
             best = Some((l, worst));
         }
@@ -870,8 +885,32 @@ pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
     best.expect("at least one start")
 }
 
-/// Levenberg–Marquardt on the power-sum equations `(m_k(λ) − m_k)/w_k = 0`.
-fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64) {
+/// The moments of `(λ − a)/b` from those of `λ` (with `m_0 = 1`) by the binomial
+/// theorem. Their rounding error grows like `ε((|a| + b)/b)^k`: they seed a fit, never
+/// decide one.
+fn shifted_moments(m: &[f64], a: f64, b: f64) -> Vec<f64> {
+    (1..=m.len())
+        .map(|k| {
+            let mut binomial = 1.0;
+            let mut sum = 0.0;
+            for j in 0..=k {
+                let mj = if j == 0 { 1.0 } else { m[j - 1] };
+                sum += binomial * (-a).powi((k - j) as i32) * mj;
+                binomial *= (k - j) as f64 / (j + 1) as f64;
+            }
+            sum / b.powi(k as i32)
+        })
+        .collect()
+}
+
+/// Levenberg–Marquardt on the power-sum equations `(m_k((λ − a)/b) − m_k)/w_k = 0` in
+/// the values `λ`, where `(a, b)` is the `basis`.
+fn levenberg_marquardt(
+    m: &[f64],
+    w: &[f64],
+    mut l: Vec<f64>,
+    (a, b): (f64, f64),
+) -> (Vec<f64>, f64) {
     let n = m.len();
     l.sort_by(f64::total_cmp);
     for i in 1..n {
@@ -880,7 +919,8 @@ fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64)
         }
     }
     let residuals = |l: &[f64]| -> DVector<f64> {
-        let got = moments(l, n);
+        let y: Vec<f64> = l.iter().map(|v| (v - a) / b).collect();
+        let got = moments(&y, n);
         DVector::from_iterator(n, (0..n).map(|k| (got[k] - m[k]) / w[k]))
     };
     let mut r = residuals(&l);
@@ -888,10 +928,11 @@ fn levenberg_marquardt(m: &[f64], w: &[f64], mut l: Vec<f64>) -> (Vec<f64>, f64)
     for _ in 0..2000 {
         let mut jac = DMatrix::zeros(n, n);
         for (i, &li) in l.iter().enumerate() {
-            let mut p = 1.0;
+            let y = (li - a) / b;
+            let mut p = 1.0 / b;
             for k in 0..n {
                 jac[(k, i)] = (k + 1) as f64 * p / n as f64 / w[k];
-                p *= li;
+                p *= y;
             }
         }
         // Normal equations would square the Jacobian's condition number (a Vandermonde
@@ -1020,6 +1061,38 @@ mod tests {
         let back = moments_to_eigenvalues(&moments(&l, 5)).unwrap();
         for (a, b) in back.iter().zip(&l) {
             assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn a_cluster_at_the_top_of_a_wide_spectrum_is_found_real() {
+        // The Laplacian spectrum of 12 robots on a line (c = 0.3, range 1.75) that
+        // tests/properties.rs found: six eigenvalues in [9.5, 10.03] above a 0. Their
+        // power sums are not real-rooted once rounded, and a fit on the raw power sums
+        // stopped at merged pairs 5.2 times the tolerance away. The cluster's members are
+        // not identifiable from 12 rounded moments; a real spectrum within the backward
+        // error is what must be found.
+        let l = [
+            0.0,
+            5.715095006926373,
+            6.987678424326855,
+            7.638172417951407,
+            8.536359783956916,
+            9.165053804157923,
+            9.513533361029742,
+            9.6042073213327,
+            9.86395457094216,
+            9.93490004408086,
+            10.001202713983135,
+            10.030960285691638,
+        ];
+        let m = moments(&l, 12);
+        let back = moments_to_eigenvalues(&m).unwrap();
+        assert!(moment_residual(&back, &m) <= 1e-9);
+        assert!(back.windows(2).all(|p| p[0] <= p[1]));
+        // Away from the cluster the values are well determined.
+        for (a, b) in back.iter().zip(&l).take(5) {
+            assert!((a - b).abs() < 1e-2, "{a} vs {b}");
         }
     }
 }
