@@ -487,3 +487,63 @@ fn the_command_line_reports_overflowing_moments_plainly() {
     let design = run(&["optimize", &path, "--cost", "moments"]);
     assert_bad_input(&design, &path, "exceed the double range");
 }
+
+/// The 40 full moments of a formation at the paper's density (uniform in a 2 × 2 square,
+/// c = 1, ℓ2, NumPy's `default_rng(0)`, moments of NumPy's eigenvalues). The companion
+/// matrix's roots reach 4.4·10⁴ in imaginary part, and the fit of a real spectrum on the
+/// raw power sums stopped at 1.2 times the numerical tolerance: the formation's own
+/// moments were called unrealizable. Fitted first on centred and scaled moments, and
+/// accepted within the numerical tolerance, they pass.
+#[test]
+fn forty_full_moments_of_a_formation_are_not_unrealizable() {
+    let m = [
+        8.881784197001253e-17,
+        7.218149235169673,
+        94.67345032469214,
+        1436.6785097227075,
+        22052.154168454093,
+        340083.9498162499,
+        5251159.784832661,
+        81111078.37873751,
+        1252998120.8019025,
+        19356818961.555042,
+        299034634985.57294,
+        4619661585605.197,
+        71367285485945.3,
+        1102524621824450.6,
+        1.7032462688088176e+16,
+        2.63127721178639e+17,
+        4.064955218207327e+18,
+        6.279787200886219e+19,
+        9.701392805865015e+20,
+        1.4987294852249706e+22,
+        2.3153274121978544e+23,
+        3.576856983598728e+24,
+        5.525743708544954e+25,
+        8.536501088126427e+26,
+        1.3187700094545297e+28,
+        2.0373151949291236e+29,
+        3.147366996316535e+30,
+        4.86224175530546e+31,
+        7.511483381094191e+32,
+        1.1604191116759814e+34,
+        1.792685208000447e+35,
+        2.769447885378295e+36,
+        4.278409592268136e+37,
+        6.609544355701657e+38,
+        1.0210821485847523e+40,
+        1.5774290904925364e+41,
+        2.4369072938753636e+42,
+        3.764680894206601e+43,
+        5.815905377617162e+44,
+        8.984760279004928e+45,
+    ];
+    let json = format!(r#"{{"dim": 2, "c": 1, "metric": "l2", "n": 40, "moments": {m:?}}}"#);
+    let report = check(&Target::from_json(&json).unwrap());
+    assert_ne!(report.verdict, Verdict::Unrealizable, "{:?}", report.checks);
+    assert!(
+        report.checks.iter().all(|c| c.passed),
+        "{:?}",
+        report.checks
+    );
+}

@@ -125,12 +125,22 @@ impl TargetSpectrum {
                         out.recovered(l);
                     }
                     Err(e) => {
+                        // The tolerance holds the numerical 1e-9 for exact moments too,
+                        // as strict as the inverse map's own test (its scale, 1 + (1/n)Σ|λ|^k,
+                        // is at least 1 + |m_k|): a fit within it is a real spectrum that the
+                        // map's polish, weighted by the complex roots, did not reach (100
+                        // full moments of a formation did not).
                         let (l, worst) = nearest_real_spectrum(m, &tol);
-                        if precision.delta > 0.0 && worst <= 1.0 {
+                        if worst <= 1.0 {
+                            let within = if precision.delta > 0.0 {
+                                "its rounding"
+                            } else {
+                                "the numerical tolerance"
+                            };
                             out.note = Some(format!(
-                                "the rounded moments have no exactly real spectrum ({e}); the \
-                                 nearest real spectrum matches every moment within its \
-                                 rounding (worst {worst:.2} of the tolerance) and is used"
+                                "the moments have no exactly real spectrum ({e}); the nearest \
+                                 real spectrum matches every moment within {within} (worst \
+                                 {worst:.2} of the tolerance) and is used"
                             ));
                             out.recovered(l);
                         } else {

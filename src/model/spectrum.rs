@@ -755,7 +755,8 @@ pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
         let scale: Vec<f64> = (1..=n as i32)
             .map(|k| 1.0 + roots.iter().map(|z| z.0.hypot(z.1).powi(k)).sum::<f64>() / n as f64)
             .collect();
-        let (polished, _) = nearest_real_spectrum(m, &scale);
+        // The starts end at the first fit this test accepts.
+        let (polished, _) = fit_real_spectrum(m, &scale, |l, _| moment_residual(l, m) <= 1e-9);
         let polished_residual = moment_residual(&polished, m);
         if polished_residual < residual {
             values = polished;
@@ -840,6 +841,12 @@ pub(crate) fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
 /// assert!((l[0] + 1.0).abs() < 1e-6 && (l[1] - 1.0).abs() < 1e-6);
 /// ```
 pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
+    fit_real_spectrum(m, w, |_, worst| worst < 1e-12)
+}
+
+/// [`nearest_real_spectrum`], ending at the first start whose fit `(values, worst)` is
+/// `done`.
+fn fit_real_spectrum(m: &[f64], w: &[f64], done: impl Fn(&[f64], f64) -> bool) -> (Vec<f64>, f64) {
     let n = m.len();
     // Without the roots, start from values spread like a spectrum with this m_2.
     let roots = characteristic_roots(m).unwrap_or_else(|_| {
@@ -875,10 +882,12 @@ pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
         let q = shifted_moments(m, centre, half);
         let (scaled, _) = levenberg_marquardt(&q, &vec![1.0; n], start, (centre, half));
         let (l, worst) = levenberg_marquardt(m, w, scaled, (0.0, 1.0));
-        if best.as_ref().is_none_or(|b| worst < b.1) {
+        let finished = done(&l, worst);
+        // A NaN (overflowing powers) is the worst result, never kept over a number.
+        if best.as_ref().is_none_or(|b| b.1.is_nan() || worst < b.1) {
             best = Some((l, worst));
         }
-        if worst < 1e-12 {
+        if finished {
             break;
         }
     }
@@ -903,8 +912,16 @@ fn shifted_moments(m: &[f64], a: f64, b: f64) -> Vec<f64> {
         .collect()
 }
 
+/// Levenberg–Marquardt ends when `STALL.0` iterations have lowered the residual's norm by
+/// less than 1% (`STALL.1`): at the rounding floor of clustered spectra every step still
+/// gains a little, and 60 full moments took all 2 000 iterations from each start to move
+/// the last digit. 50 iterations and 10% ended fits that would have met the moments of
+/// formations of 40 and 70 robots, which were then reported as not real.
+const STALL: (usize, f64) = (100, 0.99);
+
 /// Levenberg–Marquardt on the power-sum equations `(m_k((λ − a)/b) − m_k)/w_k = 0` in
-/// the values `λ`, where `(a, b)` is the `basis`.
+/// the values `λ`, where `(a, b)` is the `basis`, until every residual is below `1e-13`,
+/// no step lowers the residual, or the residual stalls ([`STALL`]).
 fn levenberg_marquardt(
     m: &[f64],
     w: &[f64],
@@ -924,8 +941,15 @@ fn levenberg_marquardt(
         DVector::from_iterator(n, (0..n).map(|k| (got[k] - m[k]) / w[k]))
     };
     let mut r = residuals(&l);
+    // Values whose powers overflow (roots of 10⁶ for 100 moments) give NaN residuals, which
+    // no trial step can be compared with.
+    if r.iter().any(|v| v.is_nan()) {
+        l.sort_by(f64::total_cmp);
+        return (l, f64::NAN);
+    }
     let mut mu = 1e-6;
-    for _ in 0..2000 {
+    let mut checkpoint = r.norm();
+    for iteration in 1..=2000 {
         let mut jac = DMatrix::zeros(n, n);
         for (i, &li) in l.iter().enumerate() {
             let y = (li - a) / b;
@@ -970,6 +994,12 @@ fn levenberg_marquardt(
         }
         if !improved || r.amax() < 1e-13 {
             break;
+        }
+        if iteration % STALL.0 == 0 {
+            if r.norm() > STALL.1 * checkpoint {
+                break;
+            }
+            checkpoint = r.norm();
         }
     }
     l.sort_by(f64::total_cmp);
