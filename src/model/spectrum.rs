@@ -756,7 +756,8 @@ pub fn moments_to_eigenvalues(m: &[f64]) -> Result<Vec<f64>, SpectrumError> {
             .map(|k| 1.0 + roots.iter().map(|z| z.0.hypot(z.1).powi(k)).sum::<f64>() / n as f64)
             .collect();
         // The starts end at the first fit this test accepts.
-        let (polished, _) = fit_real_spectrum(m, &scale, |l, _| moment_residual(l, m) <= 1e-9);
+        let (polished, _) =
+            fit_real_spectrum(m, &scale, &roots, |l, _| moment_residual(l, m) <= 1e-9);
         let polished_residual = moment_residual(&polished, m);
         if polished_residual < residual {
             values = polished;
@@ -841,12 +842,6 @@ pub(crate) fn moment_residual(values: &[f64], m: &[f64]) -> f64 {
 /// assert!((l[0] + 1.0).abs() < 1e-6 && (l[1] - 1.0).abs() < 1e-6);
 /// ```
 pub fn nearest_real_spectrum(m: &[f64], w: &[f64]) -> (Vec<f64>, f64) {
-    fit_real_spectrum(m, w, |_, worst| worst < 1e-12)
-}
-
-/// [`nearest_real_spectrum`], ending at the first start whose fit `(values, worst)` is
-/// `done`.
-fn fit_real_spectrum(m: &[f64], w: &[f64], done: impl Fn(&[f64], f64) -> bool) -> (Vec<f64>, f64) {
     let n = m.len();
     // Without the roots, start from values spread like a spectrum with this m_2.
     let roots = characteristic_roots(m).unwrap_or_else(|_| {
@@ -860,6 +855,19 @@ fn fit_real_spectrum(m: &[f64], w: &[f64], done: impl Fn(&[f64], f64) -> bool) -
             })
             .collect()
     });
+    fit_real_spectrum(m, w, &roots, |_, worst| worst < 1e-12)
+}
+
+/// [`nearest_real_spectrum`] from the characteristic `roots` (the caller's, so that they
+/// are not computed twice), ending at the first start whose fit `(values, worst)` is
+/// `done`.
+fn fit_real_spectrum(
+    m: &[f64],
+    w: &[f64],
+    roots: &[(f64, f64)],
+    done: impl Fn(&[f64], f64) -> bool,
+) -> (Vec<f64>, f64) {
+    let n = m.len();
     // A conjugate pair a ± bi starts as two real values a ± t·b: equal starting values
     // would move together forever, the Jacobian having two identical columns. The valley
     // is flat for clustered spectra, so a few spreads are tried and the best kept.
