@@ -2,7 +2,7 @@
 //! one random start (the SDP search alone) and the default design (the lattice start and
 //! 4 random starts, with the L-BFGS comparison).
 //!
-//! `CONNECTIVITY_TABLES=1 cargo bench --bench connectivity` prints the tables of
+//! `CONNECTIVITY_TABLES=1 cargo bench -p benches --bench connectivity` prints the tables of
 //! docs/connectivity.md instead: the methods on 7 and 19 robots, and how the SDP's time
 //! grows with n.
 

@@ -1,7 +1,7 @@
 //! The decentralized controller at scale: one control step (positions, `s − 1` rounds of
 //! walk rows, `K` consensus rounds, the local gradient) for n = 50, 200 and 1000 robots at
 //! a fixed density, with the messages, bytes, neighbourhood and compute per robot
-//! (`cargo bench --bench decentralized`; docs/decentralized.md has the numbers).
+//! (`cargo bench -p benches --bench decentralized`; docs/decentralized.md has the numbers).
 //!
 //! Robots are uniform in a √(n/10) square (the paper's density, as `benches/scale.rs`),
 //! c = 1, ℓ2, range R = 1, s = 4, K = 20. The target is another formation of the same

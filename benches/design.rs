@@ -8,7 +8,7 @@ use spectral_design::design::{TargetSpectrum, check};
 
 fn bench(c: &mut Criterion) {
     let hex =
-        Target::load(concat!(env!("CARGO_MANIFEST_DIR"), "/targets/hex.json").as_ref()).unwrap();
+        Target::load(concat!(env!("CARGO_MANIFEST_DIR"), "/../targets/hex.json").as_ref()).unwrap();
     let ts = TargetSpectrum::of(&hex).unwrap();
     let designer = Designer::new(&hex, &ts, DesignSettings::default()).unwrap();
     let mut k = 0;

@@ -1,5 +1,5 @@
 //! The paper's flow through the safety filter at scale: BDF against projected Euler in the
-//! same run (`cargo bench --bench filtered_flow`; docs/safety.md, "Steps that hold a
+//! same run (`cargo bench -p benches --bench filtered_flow`; docs/safety.md, "Steps that hold a
 //! velocity", has the numbers).
 //!
 //! For each n (`FILTERED_BENCH_SIZES`, default `30,50`; 200 takes minutes): the target of

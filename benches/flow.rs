@@ -1,5 +1,5 @@
 //! The paper's gradient flow, integrated as the stiff system it is, against a SciPy
-//! reference of the same law run in the same process tree (`cargo bench --bench flow`).
+//! reference of the same law run in the same process tree (`cargo bench -p benches --bench flow`).
 //!
 //! For each case the bench builds the start once (a random start, contracted into the
 //! barrier's set `F` when it is outside, so that both sides run from the same point), then
@@ -33,7 +33,8 @@ struct Case {
 }
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
+    // The workspace root: benches/ is a package of its own.
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// `n` robots uniform in a √(n/10) square (about the paper's density), c = 1, ℓ2, as a

@@ -7,7 +7,7 @@ use spectral_design::Target;
 use spectral_design::pipeline::{PipelineSettings, run};
 
 fn bench(c: &mut Criterion) {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("targets/hex.json");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../targets/hex.json");
     let target = Target::load(&path).unwrap();
     let settings = PipelineSettings::for_target(&target);
     let mut group = c.benchmark_group("pipeline");

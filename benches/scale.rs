@@ -1,6 +1,6 @@
 //! Scale: the design, the flow, one gradient and one safety QP for n = 50 … 1000 robots,
 //! beside the SciPy reference of the same work run in the same process tree
-//! (`cargo bench --bench scale`; docs/performance.md, "Scale", has the numbers).
+//! (`cargo bench -p benches --bench scale`; docs/performance.md, "Scale", has the numbers).
 //!
 //! For each n:
 //! - **target**: n robots uniform in a √(n/10) square (about the paper's density), c = 1,
@@ -41,7 +41,8 @@ use spectral_design::design::{DesignSettings, Designer, TargetSpectrum, check};
 const FLOW_STEPS: usize = 5_000;
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
+    // The workspace root: benches/ is a package of its own.
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// The QP case: `n` robots on a jittered grid ([`crowd::crowd`]), as close to square as

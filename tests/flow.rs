@@ -164,7 +164,7 @@ fn the_trajectory_is_bounded_by_the_sample_count() {
         let settings = FlowSettings::default()
             .with_moments(7)
             .unwrap()
-            .with_horizon(300.0)
+            .with_horizon(3.0)
             .unwrap()
             .with_samples(samples)
             .unwrap()
@@ -173,8 +173,9 @@ fn the_trajectory_is_bounded_by_the_sample_count() {
             .unwrap()
             .flow(&random_start(7, 2, 1))
             .unwrap();
-        // Dopri5 takes hundreds of thousands of steps here; the trajectory keeps the
-        // start, at most `samples` samples, and the end.
+        // Dopri5 takes tens of thousands of steps by t = 3 here (18 000 by t = 2; the
+        // horizon was 300 and 147 000 steps, 8 s a run, for the same check); the
+        // trajectory keeps the start, at most `samples` samples, and the end.
         assert!(flow.report.motion.steps > 10_000);
         assert!(
             flow.times.len() <= samples + 2,
@@ -353,16 +354,21 @@ fn a_flow_that_hits_a_limit_says_so_in_plain_words() {
 
 #[test]
 fn accepted_states_stay_in_the_barriers_set() {
-    // Every recorded state of the barrier flow lies in F, for both metrics, several
-    // seeds and both integrators (the implicit one's Newton iterates do step outside F,
-    // where the velocity is NaN: those steps are retried shorter, never accepted).
+    // Every recorded state of the barrier flow lies in F, for several seeds and both
+    // integrators (the implicit one's Newton iterates do step outside F, where the
+    // velocity is NaN: those steps are retried shorter, never accepted).
+    //
+    // Dopri5 runs to t = 10, not 100: on these seeds both paths come closest to the wall
+    // (margin min_k (m_k − m*_k) of 5.0–6.2e-5) before t = 0.08 and stay within 6.0–8.6e-5
+    // of it after t = 10, so the last 90 time units add no closer approach, only Dopri5's
+    // stability-bound steps (seed 2: 159k steps to t = 10, 505k and 29 s to t = 100).
     let (t, ts) = hex();
-    for integrator in [Integrator::Bdf, Integrator::Dopri5] {
+    for (integrator, horizon) in [(Integrator::Bdf, 100.0), (Integrator::Dopri5, 10.0)] {
         for seed in 1..=3 {
             let settings = FlowSettings::default()
                 .with_moments(7)
                 .unwrap()
-                .with_horizon(100.0)
+                .with_horizon(horizon)
                 .unwrap()
                 .with_integrator(integrator);
             let c = Controller::new(&t, &ts, settings).unwrap();

@@ -236,19 +236,39 @@ fn small(text: &str) -> bool {
 
 /// Runs the binary with a time limit and a 4 GB address-space limit; returns the exit
 /// code (None if killed by a signal) and stderr.
+///
+/// The limit is set between fork and exec, and the wait ends when the child does
+/// (`wait-timeout`). A shell that ran `ulimit -v` first and a 2 ms polling loop took a
+/// quarter of this suite's time, whose cases mostly end within 10 ms: 95 s before, 70 s
+/// after, on the same host in the same minutes.
 fn run_bounded(args: &[String]) -> (Option<i32>, String, Duration) {
+    use std::os::unix::process::CommandExt;
+    use wait_timeout::ChildExt;
     let clock = Instant::now();
-    let mut child = std::process::Command::new("sh")
-        .arg("-c")
-        .arg("ulimit -v 4000000; exec \"$0\" \"$@\"")
-        .arg(env!("CARGO_BIN_EXE_spectral-design"))
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_spectral-design"));
+    command
         .args(args)
         .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("binary runs");
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
+        .stderr(Stdio::piped());
+    // SAFETY: only setrlimit, async-signal-safe, runs in the child before exec.
+    unsafe {
+        command.pre_exec(|| {
+            // `ulimit -v 4000000`: 4 000 000 KiB, soft and hard.
+            let limit = libc::rlimit {
+                rlim_cur: 4_000_000 * 1024,
+                rlim_max: 4_000_000 * 1024,
+            };
+            if libc::setrlimit(libc::RLIMIT_AS, &limit) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+    let mut child = command.spawn().expect("binary runs");
+    // Stderr is a line or two; the pipe's buffer holds it until the child has ended.
+    match child.wait_timeout(LIMIT).unwrap() {
+        Some(status) => {
             let mut err = String::new();
             child
                 .stderr
@@ -256,14 +276,13 @@ fn run_bounded(args: &[String]) -> (Option<i32>, String, Duration) {
                 .unwrap()
                 .read_to_string(&mut err)
                 .unwrap();
-            return (status.code(), err, clock.elapsed());
+            (status.code(), err, clock.elapsed())
         }
-        if clock.elapsed() > LIMIT {
+        None => {
             child.kill().unwrap();
             let _ = child.wait();
             panic!("{args:?} ran longer than {LIMIT:?}");
         }
-        std::thread::sleep(Duration::from_millis(2));
     }
 }
 
