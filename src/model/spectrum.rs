@@ -301,17 +301,42 @@ impl EigenWorkspace {
         if self.n >= FAER_FROM {
             return self.faer(a, out);
         }
+        // nalgebra's implicit QR returns NaN and −∞ for some finite matrices whose graph
+        // is a few disjoint edges: 12 robots of which three pairs are within a range of
+        // 0.105 gave [NaN, −∞, −0.600, …, 0.600, NaN], where the spectrum is ±(the three
+        // weights) and six zeros (tests/properties.rs found it). faer decomposes those.
+        let finite_input = a.iter().all(|v| v.is_finite());
         if self.with_vectors {
             let eig = a.clone().symmetric_eigen();
-            *out = Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
-            return;
+            if !finite_input || eig.eigenvalues.iter().all(|v| v.is_finite()) {
+                *out = Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
+                return;
+            }
+            return self.faer_instead(a, out);
         }
         let mut v: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
+        if finite_input && !v.iter().all(|v| v.is_finite()) {
+            return self.faer_instead(a, out);
+        }
         v.sort_by(f64::total_cmp);
         *out = Spectrum {
             values: DVector::from_vec(v),
             vectors: DMatrix::zeros(0, 0),
         };
+    }
+
+    /// [`EigenWorkspace::faer`] below [`FAER_FROM`], where the workspace holds no scratch
+    /// for it: sized here, on this rare path only.
+    fn faer_instead(&mut self, a: &DMatrix<f64>, out: &mut Spectrum) {
+        use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd_scratch};
+        let compute = if self.with_vectors {
+            ComputeEigenvectors::Yes
+        } else {
+            ComputeEigenvectors::No
+        };
+        let need = self_adjoint_evd_scratch::<f64>(self.n, compute, self.par, evd_params());
+        self.mem = faer::dyn_stack::MemBuffer::new(need);
+        self.faer(a, out);
     }
 
     /// LAPACK's divide and conquer on a copy of `a` (eigenvalues ascending) into `out`, on
@@ -1099,6 +1124,36 @@ mod tests {
         let back = moments_to_eigenvalues(&moments(&l, 5)).unwrap();
         for (a, b) in back.iter().zip(&l) {
             assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn three_disjoint_edges_have_a_finite_spectrum() {
+        // The adjacency matrix tests/properties.rs found (12 robots, range 0.105): three
+        // pairs with weights 0.600, 0.0922 and 0.0239, the rest 0. nalgebra's QR gave
+        // NaN and −∞ for it.
+        let mut a = DMatrix::zeros(12, 12);
+        for (i, j, w) in [
+            (0, 9, 0.6001855658634759),
+            (1, 10, 0.09220991155394269),
+            (4, 8, 0.023881580172600725),
+        ] {
+            a[(i, j)] = w;
+            a[(j, i)] = w;
+        }
+        let mut want = vec![0.0; 6];
+        for w in [
+            0.6001855658634759,
+            0.09220991155394269,
+            0.023881580172600725,
+        ] {
+            want.extend([w, -w]);
+        }
+        want.sort_by(f64::total_cmp);
+        for values in [eigenvalues(&a), Spectrum::of(&a).values.as_slice().to_vec()] {
+            for (got, w) in values.iter().zip(&want) {
+                assert!((got - w).abs() < 1e-14, "{values:?}");
+            }
         }
     }
 
