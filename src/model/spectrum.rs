@@ -207,20 +207,13 @@ impl EigenWorkspace {
     }
 
     fn with_vectors(n: usize, parallelism: Parallelism, with_vectors: bool) -> Self {
-        use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd_scratch};
         let par = Self::par_for(n, parallelism, with_vectors);
-        let compute = if with_vectors {
-            ComputeEigenvectors::Yes
-        } else {
-            ComputeEigenvectors::No
-        };
         // Below FAER_FROM nalgebra decomposes and faer's scratch is never used.
-        let need = if n >= FAER_FROM {
-            self_adjoint_evd_scratch::<f64>(n, compute, par, evd_params())
+        let mem = if n >= FAER_FROM {
+            Self::faer_scratch(n, par, with_vectors)
         } else {
-            faer::dyn_stack::StackReq::EMPTY
+            faer::dyn_stack::MemBuffer::new(faer::dyn_stack::StackReq::EMPTY)
         };
-        let mem = faer::dyn_stack::MemBuffer::new(need);
         EigenWorkspace {
             n,
             par,
@@ -328,15 +321,20 @@ impl EigenWorkspace {
     /// [`EigenWorkspace::faer`] below [`FAER_FROM`], where the workspace holds no scratch
     /// for it: sized here, on this rare path only.
     fn faer_instead(&mut self, a: &DMatrix<f64>, out: &mut Spectrum) {
+        self.mem = Self::faer_scratch(self.n, self.par, self.with_vectors);
+        self.faer(a, out);
+    }
+
+    /// The scratch faer's `n × n` decomposition needs on `par`.
+    fn faer_scratch(n: usize, par: faer::Par, with_vectors: bool) -> faer::dyn_stack::MemBuffer {
         use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd_scratch};
-        let compute = if self.with_vectors {
+        let compute = if with_vectors {
             ComputeEigenvectors::Yes
         } else {
             ComputeEigenvectors::No
         };
-        let need = self_adjoint_evd_scratch::<f64>(self.n, compute, self.par, evd_params());
-        self.mem = faer::dyn_stack::MemBuffer::new(need);
-        self.faer(a, out);
+        let need = self_adjoint_evd_scratch::<f64>(n, compute, par, evd_params());
+        faer::dyn_stack::MemBuffer::new(need)
     }
 
     /// LAPACK's divide and conquer on a copy of `a` (eigenvalues ascending) into `out`, on
