@@ -286,7 +286,7 @@ impl EigenWorkspace {
         }
         if self.with_vectors
             && self.n >= FAER_FROM
-            && let Some(threads) = openblas_threads(self.par)
+            && let Some(threads) = lapack_threads(self.par)
             && self.lapack(a, threads, out)
         {
             return;
@@ -337,13 +337,14 @@ impl EigenWorkspace {
         faer::dyn_stack::MemBuffer::new(need)
     }
 
-    /// LAPACK's divide and conquer on a copy of `a` (eigenvalues ascending) into `out`, on
-    /// as many OpenBLAS threads as faer would have used; if LAPACK reports a failure
-    /// (`false`), faer decomposes instead. The steps are `dsyevd`'s (`dsytrd`, `dstedc`,
-    /// then `Q` applied to the tridiagonal eigenvectors) except the last: `dsyevd` applies
-    /// `Q` through `dormtr` in blocks of 32 reflectors, and blocks of [`BACK_BLOCK`] make
-    /// the decomposition about 5% faster at n = 1000 (docs/performance.md).
-    fn lapack(&mut self, a: &DMatrix<f64>, threads: std::ffi::c_int, out: &mut Spectrum) -> bool {
+    /// LAPACK's divide and conquer on a copy of `a` (eigenvalues ascending) into `out`,
+    /// its last step on up to `threads` of rayon's threads ([`lapack_threads`]); if LAPACK
+    /// reports a failure (`false`), faer decomposes instead. The steps are `dsyevd`'s
+    /// (`dsytrd`, `dstedc`, then `Q` applied to the tridiagonal eigenvectors) except the
+    /// last: `dsyevd` applies `Q` through `dormtr` in blocks of 32 reflectors on
+    /// OpenBLAS's threads, here it is applied in blocks of [`BACK_BLOCK`] reflectors to
+    /// blocks of [`COLUMN_BLOCK`] eigenvectors, each block a task.
+    fn lapack(&mut self, a: &DMatrix<f64>, threads: usize, out: &mut Spectrum) -> bool {
         let n = self.n;
         if n < 2 {
             return false;
@@ -355,8 +356,8 @@ impl EigenWorkspace {
                 None => return false,
             },
         };
-        set_openblas_threads(threads);
-        scratch.decompose(a, out).is_some()
+        set_openblas_threads(1);
+        scratch.decompose(a, out, threads).is_some()
     }
 
     /// faer reads nalgebra's column-major buffer in place (only the lower triangle) and
@@ -383,6 +384,28 @@ impl EigenWorkspace {
             let eig = a.clone().symmetric_eigen();
             *out = Spectrum::sorted(eig.eigenvalues, eig.eigenvectors);
         }
+    }
+}
+
+/// Columns per task where rayon's threads share a product of `n × n` matrices: the
+/// eigenvectors' back-transformation ([`LapackScratch::decompose`]) and `V diag(h) Vᵀ`
+/// ([`weighted_outer_into`]). Fixed, so that the work is split the same way on any
+/// number of threads and the results do not depend on it.
+const COLUMN_BLOCK: usize = 64;
+
+/// Runs `f` on every item, as rayon tasks on up to `threads` threads: one task per item
+/// when the pool has no more threads than that (an idle thread takes the next item, so
+/// a thread that another process keeps waiting holds back only the item it started),
+/// else `threads` tasks of consecutive items.
+fn for_each_task<T: Send>(items: &mut [T], threads: usize, f: impl Fn(&mut T) + Sync) {
+    use rayon::prelude::*;
+    if threads >= rayon::current_num_threads() {
+        items.par_iter_mut().for_each(&f);
+    } else {
+        let per_task = items.len().div_ceil(threads.max(1)).max(1);
+        items
+            .par_chunks_mut(per_task)
+            .for_each(|chunk| chunk.iter_mut().for_each(&f));
     }
 }
 
@@ -418,8 +441,9 @@ struct LapackScratch {
     reduction_work: Vec<f64>,
     tridiagonal_work: Vec<f64>,
     tridiagonal_iwork: Vec<i32>,
-    /// One block's triangular factor and `dlarfb`'s work.
-    factor: Vec<f64>,
+    /// Every block's triangular factor (`BACK_BLOCK²` each), and `dlarfb`'s work for
+    /// every block of eigenvectors (`COLUMN_BLOCK × BACK_BLOCK` each).
+    factors: Vec<f64>,
     block_work: Vec<f64>,
 }
 
@@ -437,8 +461,8 @@ impl LapackScratch {
             reduction_work: Vec::new(),
             tridiagonal_work: Vec::new(),
             tridiagonal_iwork: Vec::new(),
-            factor: vec![0.0; BACK_BLOCK * BACK_BLOCK],
-            block_work: vec![0.0; n * BACK_BLOCK],
+            factors: vec![0.0; (n - 1).div_ceil(BACK_BLOCK) * BACK_BLOCK * BACK_BLOCK],
+            block_work: vec![0.0; n.div_ceil(COLUMN_BLOCK) * COLUMN_BLOCK * BACK_BLOCK],
         };
         let (mut work, mut iwork, mut info) = ([0.0f64], [0i32], 0);
         let mut z = [0.0f64];
@@ -481,8 +505,10 @@ impl LapackScratch {
 
     /// `A = Q T Qᵀ` (`dsytrd`), `T = Z Λ Zᵀ` (`dstedc`), then `V = Q Z`, with `Q` applied
     /// from its last block of reflectors to its first (`Q = H_1 ⋯ H_{n−1}`), each block
-    /// as `I − W F Wᵀ` (`dlarft`, `dlarfb`) on the rows it touches.
-    fn decompose(&mut self, a: &DMatrix<f64>, out: &mut Spectrum) -> Option<()> {
+    /// as `I − W F Wᵀ` (`dlarft`, `dlarfb`) on the rows it touches. OpenBLAS runs on one
+    /// thread; the factors `F`, and then the blocks of [`COLUMN_BLOCK`] columns of `Z`,
+    /// are tasks on up to `threads` of rayon's threads.
+    fn decompose(&mut self, a: &DMatrix<f64>, out: &mut Spectrum, threads: usize) -> Option<()> {
         let n = self.n;
         // In range: checked by `new`.
         let ni = n as i32;
@@ -530,47 +556,71 @@ impl LapackScratch {
         }
         lapack_ok("dstedc", info)?;
         // Reflector i (0-based) lives in column i of `reduced` below row i + 1 (its unit
-        // entry, at row i + 1, is implied) and touches rows i + 1.. of the vectors.
+        // entry, at row i + 1, is implied) and touches rows i + 1.. of the vectors. The
+        // columns of Z are independent of one another, so each block of them takes every
+        // block of reflectors in turn, and the split is the same on any number of threads.
         let reflectors = n - 1;
         let nb = BACK_BLOCK as i32;
-        for first in (0..reflectors).step_by(BACK_BLOCK).rev() {
-            let count = BACK_BLOCK.min(reflectors - first) as i32;
-            let rows = (n - 1 - first) as i32;
-            let w = &self.reduced.as_slice()[(first + 1) + first * n..];
-            // SAFETY: `w` starts at the block's first unit entry, `rows` × `count` within
-            // `reduced` (leading dimension n); `factor` is nb × nb, `block_work` n × nb,
-            // and the vectors' rows first + 1.. are `rows` × n with leading dimension n.
+        let reduced = self.reduced.as_slice();
+        let tau = &self.tau;
+        let mut factors: Vec<(usize, &mut [f64])> = (0..reflectors)
+            .step_by(BACK_BLOCK)
+            .zip(self.factors.chunks_mut(BACK_BLOCK * BACK_BLOCK))
+            .collect();
+        for_each_task(&mut factors, threads, |(first, factor)| {
+            let count = BACK_BLOCK.min(reflectors - *first) as i32;
+            let rows = (n - 1 - *first) as i32;
+            // SAFETY: the block's reflectors start at its first unit entry and are
+            // `rows` × `count` within `reduced` (leading dimension n); `factor` is nb × nb.
             unsafe {
                 lapack::dlarft(
                     b'F',
                     b'C',
                     rows,
                     count,
-                    w,
+                    &reduced[(*first + 1) + *first * n..],
                     ni,
-                    &self.tau[first..],
-                    &mut self.factor,
+                    &tau[*first..],
+                    factor,
                     nb,
-                );
-                lapack::dlarfb(
-                    b'L',
-                    b'N',
-                    b'F',
-                    b'C',
-                    rows,
-                    ni,
-                    count,
-                    w,
-                    ni,
-                    &self.factor,
-                    nb,
-                    &mut z.as_mut_slice()[first + 1..],
-                    ni,
-                    &mut self.block_work,
-                    ni,
                 );
             }
-        }
+        });
+        let factors: Vec<(usize, &[f64])> = factors.into_iter().map(|(f, m)| (f, &*m)).collect();
+        let mut columns: Vec<(&mut [f64], &mut [f64])> = z
+            .as_mut_slice()
+            .chunks_mut(COLUMN_BLOCK * n)
+            .zip(self.block_work.chunks_mut(COLUMN_BLOCK * BACK_BLOCK))
+            .collect();
+        for_each_task(&mut columns, threads, |(z, work)| {
+            let width = (z.len() / n) as i32;
+            for &(first, factor) in factors.iter().rev() {
+                let count = BACK_BLOCK.min(reflectors - first) as i32;
+                let rows = (n - 1 - first) as i32;
+                // SAFETY: the reflectors and factor as above; rows first + 1.. of this
+                // block of Z are `rows` × `width` with leading dimension n, and `work`
+                // holds `width` × nb.
+                unsafe {
+                    lapack::dlarfb(
+                        b'L',
+                        b'N',
+                        b'F',
+                        b'C',
+                        rows,
+                        width,
+                        count,
+                        &reduced[(first + 1) + first * n..],
+                        ni,
+                        factor,
+                        nb,
+                        &mut z[first + 1..],
+                        ni,
+                        work,
+                        width,
+                    );
+                }
+            }
+        });
         out.values.as_mut_slice().copy_from_slice(&self.diagonal);
         self.diagonal.iter().all(|l| l.is_finite()).then_some(())
     }
@@ -582,29 +632,35 @@ unsafe extern "C" {
     safe fn openblas_set_num_threads(threads: std::ffi::c_int);
 }
 
-/// Sets the OpenBLAS thread count for the calls that follow. Every caller sets its own
-/// before its calls: the large decompositions here want every thread, Clarabel's small
-/// PSD cones one.
+/// Sets the OpenBLAS thread count for the calls that follow (process-wide). Every caller
+/// sets it before its calls, and all set one: the large decompositions here share their
+/// work out as rayon tasks instead ([`lapack_threads`]), and Clarabel's small PSD cones
+/// are too small for threads (unless `OPENBLAS_NUM_THREADS` says otherwise there).
 pub(crate) fn set_openblas_threads(threads: std::ffi::c_int) {
     openblas_set_num_threads(threads);
 }
 
-/// The OpenBLAS threads for work that faer would run on `par`, or `None` when faer
-/// should run it: the system OpenBLAS (linked already for Clarabel's PSD cone) takes an
+/// The threads for work that faer would run on `par`, or `None` when faer should run
+/// it: LAPACK from the system OpenBLAS (linked already for Clarabel's PSD cone) takes an
 /// eigendecomposition with eigenvectors, and the product `V diag(h) Vᵀ` after it, when
-/// they may use more than one thread and the call is not made from inside a rayon task.
+/// they may use more than one thread and the call is not made from inside a rayon task
+/// (there it is one of several running side by side, the designer's parallel starts,
+/// which fill the threads already).
 ///
-/// Why: OpenBLAS's blocked reduction to tridiagonal form is what faer lacks. At n = 1000
-/// on two threads `dsyevd` takes 103–127 ms against faer's 136–170 ms (docs/performance.md),
-/// while on one thread the two are even (166–168 ms). The product goes with it because
-/// OpenBLAS's threads spin for a while after a call, and a faer product on rayon's
-/// threads right after it ran 50% slower against them. OpenBLAS's threads would compete
-/// with rayon's in the same way when the call is one of several running side by side
-/// (the designer's parallel starts); there faer, which shares rayon's pool, stays.
-fn openblas_threads(par: faer::Par) -> Option<std::ffi::c_int> {
+/// Why LAPACK: its blocked reduction to tridiagonal form is what faer lacks (at n = 1000,
+/// one thread each, 54 ms against faer's 72; docs/performance.md). Why OpenBLAS on one
+/// thread, with the threads given to rayon's tasks instead: OpenBLAS's threads wait for
+/// one another by spinning on `sched_yield`, and `dsytrd` makes a parallel region of
+/// every column. On a machine where other processes keep the cores busy each region then
+/// waits for a time slice: the reduction at n = 1000 took a median of 5.6 s on two
+/// OpenBLAS threads against 0.32 s on one, with two other busy processes on the two
+/// cores. The work that does gain from the threads is split into fixed blocks of
+/// columns ([`COLUMN_BLOCK`]), each a rayon task of single-threaded BLAS, so the results
+/// do not depend on the thread count.
+fn lapack_threads(par: faer::Par) -> Option<usize> {
     match par {
         faer::Par::Rayon(k) if rayon::current_thread_index().is_none() && !faer_only() => {
-            std::ffi::c_int::try_from(k.get()).ok()
+            Some(k.get())
         }
         _ => None,
     }
@@ -1208,10 +1264,11 @@ pub(crate) fn product_transposed(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<
 }
 
 /// `V diag(h) Vᵀ` for orthonormal columns `V` (the chain rule of a spectral function,
-/// `∂F/∂M = V diag(∂F/∂λ) Vᵀ`). Where OpenBLAS decomposes ([`openblas_threads`]) it is
-/// two rank-k updates, `W₊W₊ᵀ − W₋W₋ᵀ` with `W± = V_± √|h_±|` the columns of positive
-/// and negative `h`, each computing one triangle (`dsyrk`): half the work of a full
-/// product; elsewhere faer's triangular product.
+/// `∂F/∂M = V diag(∂F/∂λ) Vᵀ`). Where LAPACK decomposes ([`lapack_threads`]) it is
+/// `W₊W₊ᵀ − W₋W₋ᵀ` with `W± = V_± √|h_±|` the columns of positive and negative `h`,
+/// its lower triangle only (half the work of a full product) in blocks of
+/// [`COLUMN_BLOCK`] columns, each block two `dgemm` calls and a rayon task; elsewhere
+/// faer's triangular product.
 pub(crate) fn weighted_outer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
     let mut out = DMatrix::zeros(0, 0);
     weighted_outer_into(v, h, &mut DMatrix::zeros(0, 0), &mut out);
@@ -1228,7 +1285,7 @@ pub(crate) fn weighted_outer_into(
 ) {
     let n = v.nrows();
     if n >= FAER_FROM
-        && let Some(threads) = openblas_threads(Parallelism::Auto.par(n))
+        && let Some(threads) = lapack_threads(Parallelism::Auto.par(n))
         && weighted_outer_blas(v, h, threads, columns, out).is_some()
     {
         return;
@@ -1236,12 +1293,13 @@ pub(crate) fn weighted_outer_into(
     *out = weighted_outer_faer(v, h);
 }
 
-/// [`weighted_outer_into`] through OpenBLAS's `dsyrk` on `threads` threads; `None` for
-/// sizes beyond LAPACK's 32-bit indices.
+/// [`weighted_outer_into`] through OpenBLAS's `dgemm` on one thread, the blocks of
+/// columns on up to `threads` of rayon's threads; `None` for sizes beyond LAPACK's
+/// 32-bit indices.
 fn weighted_outer_blas(
     v: &DMatrix<f64>,
     h: &[f64],
-    threads: std::ffi::c_int,
+    threads: usize,
     columns: &mut DMatrix<f64>,
     out: &mut DMatrix<f64>,
 ) -> Option<()> {
@@ -1252,7 +1310,7 @@ fn weighted_outer_blas(
             *m = DMatrix::zeros(n, n);
         }
     }
-    set_openblas_threads(threads);
+    set_openblas_threads(1);
     // One buffer for both: the columns of positive h first, then those of negative h.
     let positive = h.iter().filter(|&&hj| hj > 0.0).count();
     let (mut next_positive, mut next_negative) = (0, positive);
@@ -1267,35 +1325,52 @@ fn weighted_outer_blas(
             .axpy(hj.abs().sqrt(), &v.column(j), 0.0);
         *dst += 1;
     }
-    if positive == 0 {
-        // The first update below would have set the triangle; nothing to add then.
-        out.fill(0.0);
-    }
-    for (sign, beta, range) in [
-        (1.0, 0.0, 0..positive),
-        (-1.0, 1.0, positive..next_negative),
-    ] {
-        if range.is_empty() {
-            continue;
+    let terms: Vec<(f64, std::ops::Range<usize>)> =
+        [(1.0, 0..positive), (-1.0, positive..next_negative)]
+            .into_iter()
+            .filter(|(_, range)| !range.is_empty())
+            .collect();
+    let w = columns.as_slice();
+    let mut blocks: Vec<(usize, &mut [f64])> = out
+        .as_mut_slice()
+        .chunks_mut(COLUMN_BLOCK * n)
+        .enumerate()
+        .map(|(b, block)| (b * COLUMN_BLOCK, block))
+        .collect();
+    // Block b holds columns j0.. of `out`; its rows j0.. (the lower triangle and the
+    // diagonal block's upper half, which the mirror below overwrites) are
+    // Σ ± W±[j0.., :] W±[j0..j1, :]ᵀ.
+    for_each_task(&mut blocks, threads, |(j0, block)| {
+        let j0 = *j0;
+        let width = (block.len() / n) as i32;
+        let rows = (n - j0) as i32;
+        if terms.is_empty() {
+            block.fill(0.0);
         }
-        let k = i32::try_from(range.len()).ok()?;
-        // SAFETY: column-major buffers of the sizes given (from column `range.start`,
-        // `columns` holds n × k; `out` is n × n).
-        unsafe {
-            blas::dsyrk(
-                b'L',
-                b'N',
-                ni,
-                k,
-                sign,
-                &columns.as_slice()[range.start * n..],
-                ni,
-                beta,
-                out.as_mut_slice(),
-                ni,
-            );
+        for (t, (sign, range)) in terms.iter().enumerate() {
+            let k = range.len() as i32;
+            let w = &w[range.start * n..];
+            // SAFETY: `w` holds k columns of length n (leading dimension n), read from
+            // row j0 on; rows j0.. of this block's `width` columns are within `block`.
+            unsafe {
+                blas::dgemm(
+                    b'N',
+                    b'T',
+                    rows,
+                    width,
+                    k,
+                    *sign,
+                    &w[j0..],
+                    ni,
+                    &w[j0..],
+                    ni,
+                    if t == 0 { 0.0 } else { 1.0 },
+                    &mut block[j0..],
+                    ni,
+                );
+            }
         }
-    }
+    });
     mirror_lower(out);
     Some(())
 }
@@ -1490,20 +1565,56 @@ mod faer_tests {
             let mut stale = blas.clone();
             stale.vectors.fill(f64::NAN);
             decompose_and_check(&b, &mut stale);
-            // Through the same eigenvectors: the two routes' vectors may differ in sign.
+            // Through the same eigenvectors (the two routes' vectors may differ in sign),
+            // with weights of both signs, of one sign, and none.
             let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin()).collect();
-            let same = weighted_outer_faer(&blas.vectors, &h);
             let mut fast = DMatrix::zeros(0, 0);
-            weighted_outer_blas(
-                &blas.vectors,
-                &h,
-                threads,
-                &mut DMatrix::zeros(0, 0),
-                &mut fast,
-            )
-            .expect("small sizes");
-            assert!((&fast - &same).amax() < 1e-12);
-            assert!((&fast - fast.transpose()).amax() == 0.0);
+            for h in [h.clone(), h.iter().map(|x| x.abs()).collect(), vec![0.0; n]] {
+                let same = weighted_outer_faer(&blas.vectors, &h);
+                weighted_outer_blas(
+                    &blas.vectors,
+                    &h,
+                    threads,
+                    &mut DMatrix::zeros(0, 0),
+                    &mut fast,
+                )
+                .expect("small sizes");
+                assert!((&fast - &same).amax() < 1e-12);
+                assert!((&fast - fast.transpose()).amax() == 0.0);
+            }
+        }
+    }
+
+    /// The LAPACK route's results are the same bits on one, two and three threads: its
+    /// parallel work is split into the same blocks on any number (OpenBLAS's own threads
+    /// gave other bits on one thread than on two).
+    #[test]
+    fn the_lapack_route_does_not_depend_on_the_threads() {
+        let n = 5 * COLUMN_BLOCK - 9;
+        let a = test_matrix(n, 0.05, 7, 0.02);
+        let h: Vec<f64> = (0..n).map(|i| (i as f64 * 0.3).cos()).collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            // Outside the pool's threads, as the route requires, but with its tasks on them.
+            pool.install(|| {
+                let mut ws = EigenWorkspace::new(n, Parallelism::Sequential);
+                let mut s = Spectrum::empty();
+                assert!(ws.lapack(&a, threads, &mut s));
+                let mut g = DMatrix::zeros(0, 0);
+                weighted_outer_blas(&s.vectors, &h, threads, &mut DMatrix::zeros(0, 0), &mut g)
+                    .expect("small sizes");
+                (s, g)
+            })
+        };
+        let (s1, g1) = run(1);
+        for threads in [2, 3] {
+            let (s, g) = run(threads);
+            assert_eq!(s.values, s1.values, "{threads} threads");
+            assert_eq!(s.vectors, s1.vectors, "{threads} threads");
+            assert_eq!(g, g1, "{threads} threads");
         }
     }
 }

@@ -247,8 +247,8 @@ fn triangle_index(i: usize, j: usize) -> usize {
 /// matrices are at most 63 × 63, too small for threads to pay, and the starts already
 /// run in parallel: on the 2 shared cores the default 19-robot design took 2.0–2.4 s with
 /// one OpenBLAS thread and 3.6 s with two (docs/connectivity.md). The setting is
-/// process-wide and the large eigendecompositions set their own
-/// ([`crate::model::spectrum`]), so it is made before every solve.
+/// process-wide and the large eigendecompositions set it too (to one, always:
+/// [`crate::model::spectrum`]), so it is made before every solve.
 fn single_threaded_blas() {
     if std::env::var_os("OPENBLAS_NUM_THREADS").is_none() {
         crate::model::spectrum::set_openblas_threads(1);
