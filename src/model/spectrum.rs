@@ -356,7 +356,7 @@ impl EigenWorkspace {
                 None => return false,
             },
         };
-        set_openblas_threads(1);
+        single_openblas_thread();
         scratch.decompose(a, out, threads).is_some()
     }
 
@@ -562,44 +562,48 @@ impl LapackScratch {
         let reflectors = n - 1;
         let nb = BACK_BLOCK as i32;
         let reduced = self.reduced.as_slice();
-        let tau = &self.tau;
-        let mut factors: Vec<(usize, &mut [f64])> = (0..reflectors)
-            .step_by(BACK_BLOCK)
+        // The block of reflectors from `first`: its `rows × count` part of `reduced`
+        // (leading dimension n), from its first unit entry on.
+        let block = |first: usize| {
+            let count = BACK_BLOCK.min(reflectors - first) as i32;
+            let rows = (n - 1 - first) as i32;
+            (&reduced[(first + 1) + first * n..], rows, count)
+        };
+        let firsts = || (0..reflectors).step_by(BACK_BLOCK);
+        let mut factors: Vec<(usize, &mut [f64])> = firsts()
             .zip(self.factors.chunks_mut(BACK_BLOCK * BACK_BLOCK))
             .collect();
         for_each_task(&mut factors, threads, |(first, factor)| {
-            let count = BACK_BLOCK.min(reflectors - *first) as i32;
-            let rows = (n - 1 - *first) as i32;
-            // SAFETY: the block's reflectors start at its first unit entry and are
-            // `rows` × `count` within `reduced` (leading dimension n); `factor` is nb × nb.
+            let (w, rows, count) = block(*first);
+            // SAFETY: `w` is the block's `rows × count` reflectors; `factor` is nb × nb.
             unsafe {
                 lapack::dlarft(
                     b'F',
                     b'C',
                     rows,
                     count,
-                    &reduced[(*first + 1) + *first * n..],
+                    w,
                     ni,
-                    &tau[*first..],
+                    &self.tau[*first..],
                     factor,
                     nb,
                 );
             }
         });
-        let factors: Vec<(usize, &[f64])> = factors.into_iter().map(|(f, m)| (f, &*m)).collect();
         let mut columns: Vec<(&mut [f64], &mut [f64])> = z
             .as_mut_slice()
             .chunks_mut(COLUMN_BLOCK * n)
             .zip(self.block_work.chunks_mut(COLUMN_BLOCK * BACK_BLOCK))
             .collect();
+        let factors = &self.factors;
         for_each_task(&mut columns, threads, |(z, work)| {
             let width = (z.len() / n) as i32;
-            for &(first, factor) in factors.iter().rev() {
-                let count = BACK_BLOCK.min(reflectors - first) as i32;
-                let rows = (n - 1 - first) as i32;
-                // SAFETY: the reflectors and factor as above; rows first + 1.. of this
-                // block of Z are `rows` × `width` with leading dimension n, and `work`
-                // holds `width` × nb.
+            let blocks = firsts().zip(factors.chunks(BACK_BLOCK * BACK_BLOCK));
+            for (first, factor) in blocks.rev() {
+                let (w, rows, count) = block(first);
+                // SAFETY: `w` and `factor` as above; rows first + 1.. of this block of Z
+                // are `rows` × `width` with leading dimension n, and `work` holds
+                // `width` × nb.
                 unsafe {
                     lapack::dlarfb(
                         b'L',
@@ -609,7 +613,7 @@ impl LapackScratch {
                         rows,
                         width,
                         count,
-                        &reduced[(first + 1) + first * n..],
+                        w,
                         ni,
                         factor,
                         nb,
@@ -632,12 +636,12 @@ unsafe extern "C" {
     safe fn openblas_set_num_threads(threads: std::ffi::c_int);
 }
 
-/// Sets the OpenBLAS thread count for the calls that follow (process-wide). Every caller
-/// sets it before its calls, and all set one: the large decompositions here share their
-/// work out as rayon tasks instead ([`lapack_threads`]), and Clarabel's small PSD cones
-/// are too small for threads (unless `OPENBLAS_NUM_THREADS` says otherwise there).
-pub(crate) fn set_openblas_threads(threads: std::ffi::c_int) {
-    openblas_set_num_threads(threads);
+/// Puts OpenBLAS on one thread for the calls that follow (the setting is process-wide).
+/// Every caller makes it before its calls: the large decompositions here share their work
+/// out as rayon tasks instead ([`lapack_threads`]), and Clarabel's small PSD cones are
+/// too small for threads (unless `OPENBLAS_NUM_THREADS` says otherwise there).
+pub(crate) fn single_openblas_thread() {
+    openblas_set_num_threads(1);
 }
 
 /// The threads for work that faer would run on `par`, or `None` when faer should run
@@ -1310,7 +1314,7 @@ fn weighted_outer_blas(
             *m = DMatrix::zeros(n, n);
         }
     }
-    set_openblas_threads(1);
+    single_openblas_thread();
     // One buffer for both: the columns of positive h first, then those of negative h.
     let positive = h.iter().filter(|&&hj| hj > 0.0).count();
     let (mut next_positive, mut next_negative) = (0, positive);

@@ -251,7 +251,7 @@ fn triangle_index(i: usize, j: usize) -> usize {
 /// [`crate::model::spectrum`]), so it is made before every solve.
 fn single_threaded_blas() {
     if std::env::var_os("OPENBLAS_NUM_THREADS").is_none() {
-        crate::model::spectrum::set_openblas_threads(1);
+        crate::model::spectrum::single_openblas_thread();
     }
 }
 
