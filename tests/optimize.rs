@@ -289,13 +289,16 @@ fn a_proved_unrealizable_line_target_runs_one_round_of_starts() {
     assert_eq!(r.starts, 16);
 }
 
-/// 40 robots on a line (a sweep of random targets found it): no start of a round
-/// reaches the target's spectrum, and the rounds on a line ran for minutes. The target's
-/// own formation meets its spacing and workspace, so the check holds it as a
-/// certificate, and the design returns it, saying so.
+/// The Laplacian of 40 robots on a line, with their own closest gap (times 0.9) as the
+/// spacing and their span (plus 0.05) as the workspace: a start reaches the spectrum
+/// about one time in a hundred, even with the exchanges of gaps, and the rounds on a line
+/// run for a minute. The target's own formation meets its spacing and workspace, so the
+/// check holds it as a certificate, and the design returns it, saying so. (Until the
+/// exchanges of gaps, this test's target was 40 robots on a line with the adjacency
+/// matrix, which no start reached; now one of two does.)
 #[test]
 fn a_formation_target_whose_starts_all_fail_gets_its_own_formation() {
-    let t = Target::from_json(T006).unwrap();
+    let t = Target::from_json(T040).unwrap();
     let ts = TargetSpectrum::resolve(&t);
     let settings = DesignSettings::default().with_starts(2).unwrap();
     let r = Designer::new(&t, &ts, settings).unwrap().run(&check(&t));
@@ -321,8 +324,8 @@ fn a_formation_target_whose_starts_all_fail_gets_its_own_formation() {
     assert!(off <= 1e-12, "{off}");
     // The same through the command line, in its table and its JSON.
     let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("t006.json");
-    std::fs::write(&file, T006).unwrap();
+    let file = dir.path().join("t040.json");
+    std::fs::write(&file, T040).unwrap();
     let file = file.to_str().unwrap();
     let out = run(&["optimize", file, "--starts", "2"]);
     let table = String::from_utf8_lossy(&out.stdout);
@@ -343,7 +346,7 @@ fn a_formation_target_whose_starts_all_fail_gets_its_own_formation() {
     ]));
     assert!(hex["successes"].as_u64().unwrap() >= 1);
     assert!(hex.get("certificate").is_none());
-    const T006: &str = r#"{"name": "sweep 6", "dim": 1, "c": 2.499, "metric": "l2", "formation": [[1.8318883300305466], [0.9277087824361815], [0.681465255287019], [1.665916407976769], [2.877776634821987], [2.3223479436709606], [0.547563109626764], [1.1368539332351826], [2.5671346636102457], [2.924431723842025], [0.2091184568462949], [0.812740906596504], [3.0546161214298375], [1.9170441832492757], [0.10143642262321084], [2.351086844906292], [0.3596111851523722], [3.0721103555346616], [0.4776741588833475], [2.450612627212182], [0.45018187328612835], [1.2177247114695469], [0.08281969587957112], [2.9042853806345077], [2.4596767020627293], [1.179563192866942], [0.23550257448576636], [0.017855866791731696], [0.4350136719864318], [2.669018211735193], [0.4115390762206356], [1.127319868231244], [1.420094993495778], [0.9082016262750637], [0.13026704853838506], [1.3384584371091395], [0.2333655962783319], [1.2396365139765269], [0.10158789341950178], [0.8267793568285148]], "spacing": 0.00012117663703274939, "workspace": {"min": [-0.1821441332082683], "max": [3.272110355534662]}}"#;
+    const T040: &str = r#"{"name": "40 robots on a line, Laplacian", "dim": 1, "c": 1.0, "metric": "l2", "matrix": "laplacian", "formation": [[2.047286498801027], [3.801854785303741], [0.5766384508785349], [3.7945977885489754], [1.2473258080419418], [1.6933057958903026], [3.310810375281767], [1.636796545476645], [2.198374750692238], [0.11023645297227347], [3.0140524346992263], [2.152573252877113], [1.3189268659963687], [3.1537148137136173], [1.21277931716658], [1.813991557922606], [0.536166788988659], [1.612451945788517], [0.8138209627045985], [1.049253361767398], [3.0014586905202103], [1.1216350319441597], [1.9407638977265402], [3.9229487992049545], [3.846628774655147], [2.8991597630941346], [2.164907422189737], [1.1075648161814833], [0.6426080351005075], [3.8797016528645303], [2.064274342191515], [0.4634624498830813], [2.4939590221500016], [3.106732457369192], [2.452013204212162], [3.6691908191636107], [0.15837150665681143], [2.1143570530400866], [1.837343531541615], [0.2493983165995024]], "spacing": 0.006531297079289189, "workspace": {"min": [0.060236452972273466], "max": [3.9729487992049544]}}"#;
 }
 
 #[test]
@@ -649,21 +652,29 @@ fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
             "{what}: {} starts",
             r.starts
         );
-        // Re-checked from the formation itself: every pair, every face.
-        let designed = Formation::from_rows(&r.formation).unwrap();
-        assert!(
-            t.constraints.violation(&designed, metric) <= 1e-9,
-            "{what}: {:e}",
-            t.constraints.violation(&designed, metric)
-        );
-        let got = eigenvalues(&model.spectral_matrix(designed.coords()));
-        let worst = got
-            .iter()
-            .zip(&l)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
-        assert!(worst <= 1e-8, "{what}: re-checked error {worst:e}");
+        recheck(&t, &model, &l, &r, &what);
     }
+}
+
+/// A design re-checked from its formation itself: every pair, every face, and the
+/// spectrum `l` it was asked for.
+fn recheck(
+    t: &Target,
+    model: &spectral_design::NetworkModel,
+    l: &[f64],
+    r: &spectral_design::design::DesignReport,
+    what: &str,
+) {
+    let designed = Formation::from_rows(&r.formation).unwrap();
+    let violation = t.constraints.violation(&designed, model.metric);
+    assert!(violation <= 1e-9, "{what}: violation {violation:e}");
+    let got = eigenvalues(&model.spectral_matrix(designed.coords()));
+    let worst = got
+        .iter()
+        .zip(l)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst <= 1e-8, "{what}: re-checked error {worst:e}");
 }
 
 #[test]
@@ -843,5 +854,49 @@ fn six_moment_targets_are_designed_with_and_without_constraints() {
                 assert!(scaled <= 1e-8, "{what}: m_{} off by {scaled:e}", j + 1);
             }
         }
+    }
+}
+
+/// On a line the eigenvalue residuals are a square system (`n` eigenvalues, `n − 1`
+/// gaps) whose local minima are formations with their gaps in the wrong order, which no
+/// local step leaves: the designer then exchanges neighbouring gaps
+/// (docs/optimizer.md, "The order of the gaps", where 512 starts without the exchanges
+/// designed none of several such targets). One round of 16 starts here, with and without
+/// a spacing and a workspace (the formation's own closest pair times 0.9 and its bounding
+/// box grown by 0.05), both metrics; without the exchanges the first case ends at 2.2e-3.
+#[test]
+fn line_targets_of_forty_and_sixty_robots_are_designed_in_one_round() {
+    use spectral_design::NetworkMatrix;
+    for (k, (n, metric, constrained)) in [
+        (60, Metric::L2, false),
+        (60, Metric::L1, false),
+        (40, Metric::L2, true),
+        (60, Metric::L1, true),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (f, model) = density_formation(n, 1, metric, NetworkMatrix::Adjacency, 900 + k as u64);
+        let l = eigenvalues(&model.spectral_matrix(f.coords()));
+        let mut json = serde_json::json!({"dim": 1, "c": 1.0, "metric": metric.name(),
+            "eigenvalues": l});
+        if constrained {
+            let x = f.coords();
+            let lo = x.iter().copied().fold(f64::INFINITY, f64::min) - 0.05;
+            let hi = x.iter().copied().fold(f64::NEG_INFINITY, f64::max) + 0.05;
+            json["spacing"] = (0.9 * f.min_distance(metric).0).into();
+            json["workspace"] = serde_json::json!({"min": [lo], "max": [hi]});
+        }
+        let t = Target::from_json(&json.to_string()).unwrap();
+        let ts = TargetSpectrum::resolve(&t);
+        let settings = DesignSettings::default()
+            .with_line_rounds(1)
+            .unwrap()
+            .with_seed(1);
+        let r = Designer::new(&t, &ts, settings).unwrap().run(&check(&t));
+        let what = format!("n = {n}, {metric:?}, constrained: {constrained}");
+        assert!(r.max_error <= 1e-8, "{what}: error {:e}", r.max_error);
+        assert!(r.starts <= 16, "{what}: {} starts", r.starts);
+        recheck(&t, &model, &l, &r, &what);
     }
 }

@@ -36,6 +36,19 @@ use crate::model::{qp, spectrum};
 /// the `s` matrix powers, not an eigendecomposition with eigenvectors.
 const MOMENT_STEPS: usize = 1000;
 
+/// The step limit of a Levenberg–Marquardt start on eigenvalue residuals: converging runs
+/// take 12–60 steps ([`levenberg`]).
+const EIGEN_STEPS: usize = 200;
+
+/// The steps each trial order of the gaps gets in the search on a line
+/// ([`Designer::gap_search`]) before the most promising one is solved in full: with 3 or 5
+/// a 100-robot target took 18–65 s where 8 took 11 s, and 20 was slower again.
+const GAP_TRIAL_STEPS: usize = 8;
+
+/// The factor by which an exchange of gaps must lower a start's error to be kept
+/// ([`Designer::gap_search`]).
+const GAP_GAIN: f64 = 0.9;
+
 /// From this many robots on, targets with a known spectrum and no constraints are
 /// designed by Levenberg–Marquardt on the eigenvalue residuals (docs/optimizer.md). Measured
 /// on random formations (n robots uniform in a √(n/10) square, 3 targets per size, 16
@@ -789,9 +802,82 @@ impl<'a> Designer<'a> {
         r
     }
 
-    /// [`Designer::run_start`] in search units.
+    /// [`Designer::run_start`] in search units: a local search from a random start and,
+    /// on a line, the search over the order of the gaps ([`Designer::gap_search`]).
     fn search_start(&self, index: usize) -> StartResult {
         let clock = Instant::now();
+        let first = self.local_start(index, clock);
+        if first.success || self.target.model.dim != 1 || !first.error.is_finite() {
+            return first;
+        }
+        self.gap_search(first, clock)
+    }
+
+    /// On a line, a start that ended in a local minimum moves on by exchanging two
+    /// neighbouring gaps between the robots: every exchange (`n − 2` of them) is tried
+    /// with [`GAP_TRIAL_STEPS`] Levenberg–Marquardt steps, the one that ends with the
+    /// smallest error is solved in full, and it replaces the start's formation if it is
+    /// better; this repeats while it helps. On a line the residuals are a square system
+    /// (`n` eigenvalues, `n − 1` gaps) whose local minima are formations with their gaps
+    /// in the wrong order, which no local step leaves: robots cannot pass each other.
+    /// The exchange keeps the formation's span and every gap, so a spacing and a
+    /// workspace the formation met stay met. docs/optimizer.md, "The order of the gaps",
+    /// has the measurements.
+    fn gap_search(&self, first: StartResult, clock: Instant) -> StartResult {
+        let n = self.target.n;
+        let rank = |r: &StartResult| (r.violation > FEASIBILITY_TOLERANCE, r.error);
+        let mut best = first;
+        let mut evaluations = best.evaluations;
+        // Each kept exchange lowers the error by a tenth at least (GAP_GAIN); the cap only
+        // bounds the search when a start's error is large.
+        for _ in 0..n {
+            if n < 3 || best.success {
+                break;
+            }
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|&i, &j| best.x[i].total_cmp(&best.x[j]));
+            let positions: Vec<f64> = order.iter().map(|&i| best.x[i]).collect();
+            let trials: Vec<StartResult> = (0..n - 2)
+                .into_par_iter()
+                .map(|k| {
+                    // Gaps k and k + 1 change places: robot k + 1 moves to its mirror
+                    // image between robots k and k + 2.
+                    let mut x = best.x.clone();
+                    x[order[k + 1]] = positions[k] + positions[k + 2] - positions[k + 1];
+                    self.levenberg_from(x, GAP_TRIAL_STEPS, best.start, clock)
+                })
+                .collect();
+            evaluations += trials.iter().map(|t| t.evaluations).sum::<u64>();
+            let Some(trial) = trials
+                .into_iter()
+                .filter(|t| t.error.is_finite())
+                .min_by(|a, b| rank(a).partial_cmp(&rank(b)).expect("finite errors"))
+            else {
+                break;
+            };
+            let solved = self.levenberg_from(trial.x, self.levenberg_steps(), best.start, clock);
+            evaluations += solved.evaluations;
+            // An exchange must cut the error by a tenth: on a target no formation on the
+            // line realizes, exchanges go on finding gains of a percent (28 exchanges
+            // from 0.16 to 0.15 on 40 robots), and every start would pay for them.
+            if rank(&solved)
+                >= (
+                    best.violation > FEASIBILITY_TOLERANCE,
+                    GAP_GAIN * best.error,
+                )
+            {
+                break;
+            }
+            best = solved;
+        }
+        best.evaluations = evaluations;
+        best.time_s = clock.elapsed().as_secs_f64();
+        best
+    }
+
+    /// The local search of one start: L-BFGS or Levenberg–Marquardt (or both) from the
+    /// random start `index`.
+    fn local_start(&self, index: usize, clock: Instant) -> StartResult {
         if !self.uses_levenberg() {
             return self.lbfgs_start(index, clock);
         }
@@ -961,11 +1047,32 @@ impl<'a> Designer<'a> {
     /// trial point are projected onto them ([`project`]).
     fn levenberg_start(&self, index: usize, clock: Instant) -> StartResult {
         let cs = self.constraint_set();
-        let constrained = cs.count() > 0;
         let mut x0 = self.random_start(index);
-        if constrained {
+        if cs.count() > 0 {
             x0 = project(&cs, &x0).unwrap_or(x0);
         }
+        self.levenberg_from(x0, self.levenberg_steps(), index, clock)
+    }
+
+    /// The step limit of a Levenberg–Marquardt start on this target's residuals.
+    fn levenberg_steps(&self) -> usize {
+        match self.spectrum.eigenvalues {
+            Some(_) => EIGEN_STEPS,
+            None => MOMENT_STEPS,
+        }
+    }
+
+    /// Levenberg–Marquardt from `x0` for at most `steps` steps, as a start's result
+    /// ([`Designer::levenberg_start`]).
+    fn levenberg_from(
+        &self,
+        x0: Vec<f64>,
+        steps: usize,
+        index: usize,
+        clock: Instant,
+    ) -> StartResult {
+        let cs = self.constraint_set();
+        let constrained = cs.count() > 0;
         let feasible = |x: Vec<f64>| {
             if !constrained || cs.violation(&x) <= 0.0 {
                 return Some(x);
@@ -983,14 +1090,20 @@ impl<'a> Designer<'a> {
                 model: self.target.model,
                 target,
             }
-            .solve(x0.clone(), tolerance, 200, self.linear_algebra(), &feasible),
+            .solve(
+                x0.clone(),
+                tolerance,
+                steps,
+                self.linear_algebra(),
+                &feasible,
+            ),
             // The residuals come from the matrix powers; the error reported is the
             // target's own measure, from the eigenvalues, as for every other start.
             None => levenberg::MomentResiduals {
                 model: self.target.model,
                 target: &self.spectrum.moments[..self.matched],
             }
-            .solve(x0.clone(), tolerance, MOMENT_STEPS, &feasible)
+            .solve(x0.clone(), tolerance, steps, &feasible)
             .map(|o| levenberg::Outcome {
                 error: self.search_error(&o.x),
                 ..o
