@@ -491,6 +491,14 @@ pub struct StartResult {
     pub time_s: f64,
 }
 
+impl StartResult {
+    /// The order in which starts are preferred: feasible before infeasible, then the
+    /// smaller error.
+    fn rank(&self) -> (bool, f64) {
+        (self.violation > FEASIBILITY_TOLERANCE, self.error)
+    }
+}
+
 /// How far a design run has come, for a progress display
 /// ([`Designer::run_with_progress`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -807,7 +815,8 @@ impl<'a> Designer<'a> {
     fn search_start(&self, index: usize) -> StartResult {
         let clock = Instant::now();
         let first = self.local_start(index, clock);
-        if first.success || self.target.model.dim != 1 || !first.error.is_finite() {
+        let line = self.target.model.dim == 1 && self.target.n >= 3;
+        if first.success || !line || !first.error.is_finite() {
             return first;
         }
         self.gap_search(first, clock)
@@ -816,8 +825,8 @@ impl<'a> Designer<'a> {
     /// On a line, a start that ended in a local minimum moves on by exchanging two
     /// neighbouring gaps between the robots: every exchange (`n − 2` of them) is tried
     /// with [`GAP_TRIAL_STEPS`] Levenberg–Marquardt steps, the one that ends with the
-    /// smallest error is solved in full, and it replaces the start's formation if it is
-    /// better; this repeats while it helps. On a line the residuals are a square system
+    /// smallest error is solved in full, and it replaces the start's formation if it
+    /// lowers the error by a tenth at least ([`GAP_GAIN`]); this repeats while it helps. On a line the residuals are a square system
     /// (`n` eigenvalues, `n − 1` gaps) whose local minima are formations with their gaps
     /// in the wrong order, which no local step leaves: robots cannot pass each other.
     /// The exchange keeps the formation's span and every gap, so a spacing and a
@@ -825,13 +834,12 @@ impl<'a> Designer<'a> {
     /// has the measurements.
     fn gap_search(&self, first: StartResult, clock: Instant) -> StartResult {
         let n = self.target.n;
-        let rank = |r: &StartResult| (r.violation > FEASIBILITY_TOLERANCE, r.error);
         let mut best = first;
         let mut evaluations = best.evaluations;
         // Each kept exchange lowers the error by a tenth at least (GAP_GAIN); the cap only
         // bounds the search when a start's error is large.
         for _ in 0..n {
-            if n < 3 || best.success {
+            if best.success {
                 break;
             }
             let mut order: Vec<usize> = (0..n).collect();
@@ -851,7 +859,7 @@ impl<'a> Designer<'a> {
             let Some(trial) = trials
                 .into_iter()
                 .filter(|t| t.error.is_finite())
-                .min_by(|a, b| rank(a).partial_cmp(&rank(b)).expect("finite errors"))
+                .min_by(|a, b| a.rank().partial_cmp(&b.rank()).expect("finite errors"))
             else {
                 break;
             };
@@ -860,12 +868,8 @@ impl<'a> Designer<'a> {
             // An exchange must cut the error by a tenth: on a target no formation on the
             // line realizes, exchanges go on finding gains of a percent (28 exchanges
             // from 0.16 to 0.15 on 40 robots), and every start would pay for them.
-            if rank(&solved)
-                >= (
-                    best.violation > FEASIBILITY_TOLERANCE,
-                    GAP_GAIN * best.error,
-                )
-            {
+            let (infeasible, error) = best.rank();
+            if solved.rank() >= (infeasible, GAP_GAIN * error) {
                 break;
             }
             best = solved;
@@ -892,9 +896,8 @@ impl<'a> Designer<'a> {
         // that the other missed, and a start of it costs up to seconds (docs/optimizer.md,
         // "Moment targets"). The better of the two is kept.
         let second = self.lbfgs_start(index, clock);
-        let rank = |r: &StartResult| (r.violation > FEASIBILITY_TOLERANCE, r.error);
         let evaluations = first.evaluations + second.evaluations;
-        let mut kept = if rank(&second) < rank(&first) {
+        let mut kept = if second.rank() < first.rank() {
             second
         } else {
             first
