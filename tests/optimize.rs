@@ -372,6 +372,53 @@ fn a_fixed_seed_gives_identical_output() {
 }
 
 #[test]
+fn a_design_does_not_depend_on_the_thread_count() {
+    // The same seed gives the same formation on one, two and three threads:
+    // - 200 robots, where the starts run in waves as wide as the pool and stop after the
+    //   wave with a success (one thread ran start 0 alone, error 3.9e-12; two threads ran
+    //   starts 0 and 1 and took start 1's 2.8e-14);
+    // - `DESIGN_PARALLEL_FROM` robots, where a start's decompositions take every thread
+    //   (on one thread they had taken faer's route, and on two and three faer's
+    //   matrix–vector products had split their sums: three formations).
+    let dir = std::env::temp_dir().join(format!("sd-threads-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let n = spectral_design::design::optimizer::DESIGN_PARALLEL_FROM;
+    let t = large_target(n, 2, Metric::L2, 1.0, 3);
+    let eigenvalues = TargetSpectrum::resolve(&t).eigenvalues.unwrap();
+    let large = dir.join("large.json");
+    std::fs::write(
+        &large,
+        format!(r#"{{"dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": {eigenvalues:?}}}"#),
+    )
+    .unwrap();
+    for file in [
+        target("scale/rgg200.json"),
+        large.to_string_lossy().into_owned(),
+    ] {
+        let designs: Vec<serde_json::Value> = ["1", "2", "3"]
+            .iter()
+            .map(|threads| {
+                let v = json_ok(&run(&["optimize", "--json", "--threads", threads, &file]));
+                assert!(
+                    v["max_error"].as_f64().unwrap() <= 1e-8,
+                    "{file}: {}",
+                    v["max_error"]
+                );
+                v
+            })
+            .collect();
+        for (v, threads) in designs[1..].iter().zip(["2", "3"]) {
+            assert_eq!(
+                (&v["formation"], &v["max_error"]),
+                (&designs[0]["formation"], &designs[0]["max_error"]),
+                "{file}: {threads} threads against one"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn optimize_bad_input_exits_2() {
     let dir = tempfile::tempdir().unwrap();
     let crowded = dir.path().join("crowded.json");
@@ -568,15 +615,14 @@ fn two_hundred_robots_are_designed_and_the_run_stops_after_a_success() {
 fn from_three_hundred_robots_the_starts_run_one_at_a_time() {
     // From `DESIGN_PARALLEL_FROM` robots an eigenvalue start's linear algebra takes every
     // thread and the starts run one at a time, so a first success ends the run after one
-    // start; a wave of two ran two (0.92 s against 0.58 s for 300 robots on 2 cores).
+    // start, on any number of threads; a wave of two ran two (0.92 s against 0.58 s for
+    // 300 robots on 2 cores).
     let n = spectral_design::design::optimizer::DESIGN_PARALLEL_FROM;
     let t = large_target(n, 2, Metric::L2, 1.0, 7);
     let r = design(&t, 16, 1);
     assert!(r.max_error <= 1e-8, "error {:e}", r.max_error);
     assert!(r.stopped_early);
-    if rayon::current_num_threads() > 1 {
-        assert_eq!(r.starts, 1, "{} starts ran", r.starts);
-    }
+    assert_eq!(r.starts, 1, "{} starts ran", r.starts);
     // One robot fewer: the waves of as many starts as threads.
     let t = large_target(n - 1, 2, Metric::L2, 1.0, 7);
     let r = design(&t, 16, 1);

@@ -187,10 +187,9 @@ struct Output {
     #[arg(long, global = true)]
     json: bool,
     /// Threads for parallel starts, seeds and large matrix decompositions (default: one
-    /// per core). Below 300 robots results do not depend on it, except how many design
-    /// starts run before an early stop; from 300 robots in the design and 600 in the flows
-    /// a decomposition runs on LAPACK on several threads and on faer on one, so the last
-    /// digits differ.
+    /// per core). Results do not depend on it, to the last digit: only how many design
+    /// starts run before an early stop does, and the design is chosen among the starts up
+    /// to the one that ended the search.
     #[arg(long, global = true, value_name = "N", value_parser = count)]
     threads: Option<usize>,
 }

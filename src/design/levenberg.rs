@@ -163,12 +163,14 @@ impl Residuals for EigenvalueProblem<'_, '_> {
         // δ = Jᵀ y, coordinate (q, r) = −2c (N_r y)_q; the trial point is x − δ.
         let n = p.r.len();
         let (c, d) = (self.residuals.model.c, self.residuals.model.dim);
-        let par = self.parallelism.par(n);
         let mut trial = p.x.clone();
         let yv = MatRef::from_column_major_slice(y, y.len(), 1);
         for (r, nr) in self.blocks.iter().enumerate() {
             let mut ny = Mat::<f64>::zeros(n, 1);
-            matmul(ny.as_mut(), Accum::Replace, nr.as_ref(), yv, 1.0, par);
+            // Sequential: faer splits a matrix–vector product's sum over the threads, so
+            // its last bits, and the design, depended on the thread count; the product is
+            // O(n²) beside the step's O(n³) Gram matrix and Cholesky factor.
+            matmul(ny.as_mut(), Accum::Replace, nr.as_ref(), yv, 1.0, Par::Seq);
             for q in 0..n {
                 trial[q * d + r] += 2.0 * c * ny[(q, 0)];
             }
@@ -470,7 +472,9 @@ fn damped_solve(h: &Mat<f64>, mu: f64, r: &[f64], par: Par) -> Option<Vec<f64>> 
     )
     .ok()?;
     let mut y = Mat::from_fn(n, 1, |k, _| r[k]);
-    solve::solve_in_place(l.as_ref(), y.as_mut(), par, MemStack::new(&mut []));
+    // Sequential, as the product in `step`: a triangular solve of one vector on several
+    // threads gave other bits than on one (the factor itself does not).
+    solve::solve_in_place(l.as_ref(), y.as_mut(), Par::Seq, MemStack::new(&mut []));
     let y: Vec<f64> = (0..n).map(|k| y[(k, 0)]).collect();
     y.iter().all(|v| v.is_finite()).then_some(y)
 }

@@ -1312,10 +1312,12 @@ impl<'a> Designer<'a> {
         // comes sooner than from a wave of starts that share the cores. Measured
         // (`optimize --json`, 2 cores): rgg1000 37.6 s against 68.8 s, 600 and 800 robots
         // 8.5 and 28.0 s against 17.9 and 49.6 s, each at half the peak memory. The moment
-        // path's powers are sequential: its starts keep the waves.
+        // path's powers are sequential: its starts keep the waves. On one thread too, so
+        // that the decompositions take the same route, and give the same formation, as on
+        // several (`Parallelism::par`).
         let one_at_a_time = self.uses_levenberg()
             && self.spectrum.eigenvalues.is_some()
-            && self.linear_algebra().threads(self.target.n) > 1;
+            && self.linear_algebra().large(self.target.n);
         // From `LEVENBERG_FROM` robots the L-BFGS starts of a constrained target stop early
         // too: a 70-robot target with a tight spacing ran all 16 (4 solved) in 29.8 s, and
         // an 80-robot one 16 of 16 in 18.6 s, for one formation.
@@ -1366,7 +1368,17 @@ impl<'a> Designer<'a> {
             run_until(&mut runs, &mut next, total * self.settings.line_rounds, 1);
         }
         runs.sort_by_key(|r| r.start);
-        let mut order: Vec<usize> = (0..runs.len()).collect();
+        // The design is chosen among the starts that one start at a time would have run:
+        // a wave runs past the start that ends the search, and how far depends on the
+        // thread count. Without this the same seed gave other formations on other
+        // machines (rgg200: start 0 alone on one thread, 3.9e-12; starts 0 and 1 on two,
+        // and start 1's 2.8e-14 was chosen). Every run is still reported.
+        let decisive = if early {
+            decisive_starts(&runs, total, self.settings.keep)
+        } else {
+            runs.len()
+        };
+        let mut order: Vec<usize> = (0..decisive).collect();
         order.sort_by(|&a, &b| {
             let (ra, rb) = (&runs[a], &runs[b]);
             (ra.violation > FEASIBILITY_TOLERANCE)
@@ -1429,6 +1441,28 @@ impl<'a> Designer<'a> {
             time_s: clock.elapsed().as_secs_f64(),
         }
     }
+}
+
+/// How many of `runs` (sorted by start) a search that stops early would have run had it
+/// run one start at a time: up to the `keep`-th success among the first `total` starts,
+/// or, when none of those succeeded and the rounds on a line ran, up to the first success
+/// after them (the certificate among them); all of them when the search never stopped.
+/// Every start's result depends on its index alone, so this prefix, and the design chosen
+/// from it, does not depend on how many starts ran at once.
+fn decisive_starts(runs: &[StartResult], total: usize, keep: usize) -> usize {
+    let mut successes = 0;
+    for (k, r) in runs.iter().enumerate() {
+        successes += usize::from(r.success);
+        let stops = if r.start < total {
+            successes >= keep
+        } else {
+            successes >= 1
+        };
+        if stops {
+            return k + 1;
+        }
+    }
+    runs.len()
 }
 
 /// L-BFGS (memory 10) with a More–Thuente line search from `x0`. Returns the best point
@@ -1586,4 +1620,48 @@ pub(crate) fn congruent(a: &[f64], b: &[f64], dim: usize) -> bool {
     da.iter()
         .zip(&db)
         .all(|(p, q)| (p - q).abs() <= 1e-6 * scale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn runs(successes: &[bool]) -> Vec<StartResult> {
+        successes
+            .iter()
+            .enumerate()
+            .map(|(start, &success)| StartResult {
+                start,
+                x: Vec::new(),
+                error: if success { 1e-12 } else { 1e-3 },
+                violation: 0.0,
+                success,
+                evaluations: 1,
+                line_search_failures: 0,
+                time_s: 0.0,
+            })
+            .collect()
+    }
+
+    /// The prefix ends at the start that would have ended a one-at-a-time search, however
+    /// far the last wave ran past it.
+    #[test]
+    fn the_decisive_starts_end_where_one_start_at_a_time_would_stop() {
+        // keep 1: the first success; keep 2: the second.
+        let r = runs(&[false, true, true, false]);
+        assert_eq!(decisive_starts(&r, 16, 1), 2);
+        assert_eq!(decisive_starts(&r, 16, 2), 3);
+        // Fewer successes than kept among all 16 starts: every start decides.
+        let mut r = runs(&[false; 16]);
+        r[5].success = true;
+        assert_eq!(decisive_starts(&r, 16, 2), 16);
+        // None in the first round, so the rounds on a line ran: the first success after
+        // them ends the search whatever `keep` is.
+        let mut r = runs(&[false; 40]);
+        r[33].success = true;
+        r[35].success = true;
+        assert_eq!(decisive_starts(&r, 16, 3), 34);
+        // No success at all: every start.
+        assert_eq!(decisive_starts(&runs(&[false; 8]), 4, 1), 8);
+    }
 }

@@ -156,11 +156,27 @@ impl Parallelism {
         }
     }
 
-    /// faer's setting for an `n × n` problem.
+    /// faer's setting for an `n × n` problem: `Par::Seq` below the size from which it
+    /// may use several threads, `Par::rayon(k)` from there on even when `k` is 1. faer
+    /// runs `Par::rayon(1)` as `Par::Seq`, but the decomposition takes the LAPACK route
+    /// on it ([`lapack_threads`]) as on more threads: that route's results do not depend
+    /// on the thread count, and a design of 300 robots on one thread (faer's
+    /// decomposition) ended at another formation than the same seed on two or more.
     pub(crate) fn par(self, n: usize) -> faer::Par {
-        match self.threads(n) {
-            1 => faer::Par::Seq,
-            k => faer::Par::rayon(k),
+        if self.large(n) {
+            faer::Par::rayon(self.threads(n).max(1))
+        } else {
+            faer::Par::Seq
+        }
+    }
+
+    /// Whether an `n × n` problem is at or above the size from which this setting may
+    /// use several threads.
+    pub(crate) fn large(self, n: usize) -> bool {
+        match self {
+            Parallelism::Sequential => false,
+            Parallelism::AutoFrom(from) => n >= from,
+            Parallelism::Auto | Parallelism::Threads(_) => n >= PARALLEL_FROM,
         }
     }
 }
