@@ -380,12 +380,11 @@ fn a_design_does_not_depend_on_the_thread_count() {
     // - `DESIGN_PARALLEL_FROM` robots, where a start's decompositions take every thread
     //   (on one thread they had taken faer's route, and on two and three faer's
     //   matrix–vector products had split their sums: three formations).
-    let dir = std::env::temp_dir().join(format!("sd-threads-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = tempfile::tempdir().unwrap();
     let n = spectral_design::design::optimizer::DESIGN_PARALLEL_FROM;
     let t = large_target(n, 2, Metric::L2, 1.0, 3);
     let eigenvalues = TargetSpectrum::resolve(&t).eigenvalues.unwrap();
-    let large = dir.join("large.json");
+    let large = dir.path().join("large.json");
     std::fs::write(
         &large,
         format!(r#"{{"dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": {eigenvalues:?}}}"#),
@@ -415,7 +414,6 @@ fn a_design_does_not_depend_on_the_thread_count() {
             );
         }
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -575,17 +573,9 @@ fn large_targets_are_designed_to_the_tolerance_by_levenberg_marquardt() {
                     "n = {n}, d = {d}, {metric:?}, c = {c}: error {:e}",
                     r.max_error
                 );
-                let got = eigenvalues(
-                    &t.model
-                        .adjacency(Formation::from_rows(&r.formation).unwrap().coords()),
-                );
                 let want = TargetSpectrum::resolve(&t).eigenvalues.unwrap();
-                let worst = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max);
-                assert!(worst <= 1e-8, "re-checked error {worst:e}");
+                let what = format!("n = {n}, d = {d}, {metric:?}, c = {c}");
+                recheck(&t, &t.model, &want, &r, &what);
             }
         }
     }

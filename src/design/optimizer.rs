@@ -497,6 +497,12 @@ impl StartResult {
     fn rank(&self) -> (bool, f64) {
         (self.violation > FEASIBILITY_TOLERANCE, self.error)
     }
+
+    /// [`StartResult::rank`] as a total order (errors by `f64::total_cmp`), for sorting.
+    fn cmp_rank(&self, other: &Self) -> std::cmp::Ordering {
+        let ((a, ea), (b, eb)) = (self.rank(), other.rank());
+        a.cmp(&b).then(ea.total_cmp(&eb))
+    }
 }
 
 /// How far a design run has come, for a progress display
@@ -859,7 +865,7 @@ impl<'a> Designer<'a> {
             let Some(trial) = trials
                 .into_iter()
                 .filter(|t| t.error.is_finite())
-                .min_by(|a, b| a.rank().partial_cmp(&b.rank()).expect("finite errors"))
+                .min_by(|a, b| a.cmp_rank(b))
             else {
                 break;
             };
@@ -1381,10 +1387,7 @@ impl<'a> Designer<'a> {
         let mut order: Vec<usize> = (0..decisive).collect();
         order.sort_by(|&a, &b| {
             let (ra, rb) = (&runs[a], &runs[b]);
-            (ra.violation > FEASIBILITY_TOLERANCE)
-                .cmp(&(rb.violation > FEASIBILITY_TOLERANCE))
-                .then(ra.error.total_cmp(&rb.error))
-                .then(ra.start.cmp(&rb.start))
+            ra.cmp_rank(rb).then(ra.start.cmp(&rb.start))
         });
         let best = &runs[order[0]];
         let model = self.target.model;
