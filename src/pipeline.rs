@@ -416,7 +416,9 @@ pub struct PipelineRun {
 /// With a safety radius `r` the
 /// robots are at least `r` apart (Euclidean): the uniform draw when it already is, else
 /// random sequential addition from the same seed; without a workspace, the box grows by
-/// 25% steps until the robots fit.
+/// 25% steps until the robots fit. A workspace too tight for random addition gets `n`
+/// points of a lattice in it (triangular, or close-packed in 3-D), as widely spaced as
+/// `n` allow; it is refused only when not even that holds them.
 ///
 /// ```
 /// use spectral_design::pipeline::random_safe_start;
@@ -475,11 +477,98 @@ pub fn random_safe_start(
         }
         side.iter_mut().for_each(|s| *s *= 1.25);
     }
+    // A workspace too tight for random addition may still hold a packing: the hexagon
+    // with spacing 1 in its own bounding box (7 robots 0.9 apart in 2 × 1.73), which
+    // random addition never filled, holds 8 points of a triangular lattice.
+    if let Some(w) = workspace
+        && let Some(x) = lattice_start(n, w, r, seed)
+    {
+        return Ok(Formation::new(dim, x).expect("n ≥ 2 robots of dim coordinates"));
+    }
     Err(StartError {
         n,
         radius: r,
         in_workspace: workspace.is_some(),
     })
+}
+
+/// `n` points of the densest lattice in the workspace `w` (a line, the triangular
+/// lattice, or hexagonal close packing, in either orientation along the box's first two
+/// axes), at the largest spacing, at least `r`, at which `n` fit, a random subset from
+/// `seed`; `None` when fewer than `n` fit at spacing `r`. The largest spacing leaves the
+/// robots room: at spacing `r` every pair sits at the safety radius.
+fn lattice_start(n: usize, w: &Workspace, r: f64, seed: u64) -> Option<Vec<f64>> {
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+    // A hair over r, so that rounding cannot bring two points under it.
+    let fits = |s: f64| lattice_points(w, s).len() >= n;
+    let (mut lo, mut hi) = (r * (1.0 + 1e-9), w.diameter(Metric::L2).max(r) * 2.0);
+    if !fits(lo) {
+        return None;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if fits(mid) { lo = mid } else { hi = mid }
+    }
+    let mut points = lattice_points(w, lo);
+    points.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    Some(points[..n].concat())
+}
+
+/// The points of [`lattice_start`]'s lattice of spacing `s` in `w`, in the orientation
+/// that holds more.
+fn lattice_points(w: &Workspace, s: f64) -> Vec<Vec<f64>> {
+    let d = w.min.len();
+    let sides = w.sides();
+    let points_with = |swap: bool| -> Vec<Vec<f64>> {
+        // In box coordinates with axes 0 and 1 exchanged when `swap`.
+        let mut sides = sides.clone();
+        if swap && d >= 2 {
+            sides.swap(0, 1);
+        }
+        let row = s * 3f64.sqrt() / 2.0;
+        let layer = s * (2.0f64 / 3.0).sqrt();
+        let count = |side: f64, step: f64| (side / step).floor() as usize + 1;
+        let layers = if d == 3 { count(sides[2], layer) } else { 1 };
+        let rows = if d >= 2 { count(sides[1], row) } else { 1 };
+        let mut out = Vec::new();
+        for k in 0..layers {
+            // Hexagonal close packing: every other layer shifted onto the holes.
+            let (sx, sy) = if k % 2 == 1 {
+                (s / 2.0, s / (2.0 * 3f64.sqrt()))
+            } else {
+                (0.0, 0.0)
+            };
+            for j in 0..rows {
+                let y = sy + j as f64 * row;
+                let x0 = sx + if j % 2 == 1 { s / 2.0 } else { 0.0 };
+                if d >= 2 && y > sides[1] {
+                    continue;
+                }
+                let mut i = 0;
+                while x0 + i as f64 * s <= sides[0] {
+                    let mut p = vec![x0 + i as f64 * s];
+                    if d >= 2 {
+                        p.push(y);
+                    }
+                    if d == 3 {
+                        p.push(k as f64 * layer);
+                    }
+                    if swap && d >= 2 {
+                        p.swap(0, 1);
+                    }
+                    out.push(p.iter().zip(&w.min).map(|(v, lo)| v + lo).collect());
+                    i += 1;
+                }
+            }
+        }
+        out
+    };
+    [false, true]
+        .into_iter()
+        .map(points_with)
+        .max_by_key(Vec::len)
+        .expect("two orientations")
 }
 
 /// Run the pipeline on `target` from `start` (default: a random start from the seed).

@@ -182,6 +182,12 @@ fn bad_input_exits_2_with_one_line_naming_the_file() {
             format!("{{{base}, \"formation\": [[0, 0]]}}"),
             "at least 2 robots",
         ),
+        // It said "dim must be 1, 2 or 3, got 0", the empty list's rows giving the dim.
+        (
+            "n0f.json",
+            format!("{{{base}, \"formation\": []}}"),
+            "at least 2 robots, got 0",
+        ),
         (
             "dup.json",
             format!("{{{base}, \"formation\": [[0, 0], [1, 1], [0, 0]]}}"),

@@ -410,3 +410,21 @@ fn the_step_limit_bounds_the_control_steps() {
     assert!((t - 0.4).abs() < 1e-9, "t_final {t}");
     assert_eq!(v["converged"], false);
 }
+
+/// The contraction into F keeps the decentralized controller's speed limit: robots
+/// spread over a 100 × 100 square ran in at up to 55 under the stated limit of 1.
+#[test]
+fn a_contraction_from_far_apart_keeps_the_speed_limit() {
+    let t = load("hex.json");
+    let ts = TargetSpectrum::resolve(&t);
+    let c = Controller::new(&t, &ts, FlowSettings::default().with_horizon(5.0).unwrap()).unwrap();
+    let robots = DecentralizedController::new(&c, DecentralizedSettings::default()).unwrap();
+    let run = robots.flow(&spread_hexagon_start(100.0)).unwrap();
+    let entry = &run.report.flow.start;
+    assert!(
+        entry.barrier_active && entry.flow_started_at > 25.0,
+        "{entry:?}"
+    );
+    let fastest = max_sampled_speed(&run.times, &run.states, 2, entry.flow_started_at);
+    assert!(fastest <= 1.0 + 1e-6 && fastest > 0.99, "speed {fastest}");
+}

@@ -598,3 +598,60 @@ fn the_step_limit_flag_stops_the_flow_and_says_so() {
         "at least 1",
     );
 }
+
+/// A start is judged on its target's length scale `1/c`: the hexagon at c = 10⁻⁸ is
+/// 10⁸ wide, and a start of that size was refused ("within ±1e6").
+#[test]
+fn a_start_on_the_scale_of_a_small_c_is_accepted() {
+    let dir = tempfile::tempdir().unwrap();
+    let scale = 1e8;
+    let hex: Vec<[f64; 2]> = (0..6)
+        .map(|k| {
+            let a = std::f64::consts::PI * k as f64 / 3.0;
+            [scale * a.cos(), scale * a.sin()]
+        })
+        .chain([[0.0, 0.0]])
+        .collect();
+    let target = dir.path().join("hex-small-c.json");
+    std::fs::write(
+        &target,
+        serde_json::json!({"dim": 2, "c": 1.0 / scale, "metric": "l2", "formation": hex})
+            .to_string(),
+    )
+    .unwrap();
+    let start: Vec<[f64; 2]> = random_start(7, 2, 1)
+        .coords()
+        .chunks(2)
+        .map(|p| [scale * p[0], scale * p[1]])
+        .collect();
+    let from = dir.path().join("start.json");
+    std::fs::write(&from, serde_json::json!(start).to_string()).unwrap();
+    let (t, f) = (target.to_str().unwrap(), from.to_str().unwrap());
+    let v = json_ok(&run(&["flow", t, "--from", f, "--horizon", "50", "--json"]));
+    assert!(v["t_final"].as_f64().unwrap() > 0.0, "{v:#}");
+    // Beyond 10⁶ lengths 1/c it is refused, naming the limit.
+    let far: Vec<[f64; 2]> = start.iter().map(|p| [p[0] * 1e7, p[1]]).collect();
+    std::fs::write(&from, serde_json::json!(far).to_string()).unwrap();
+    assert_bad_input(
+        &run(&["flow", t, "--from", f, "--horizon", "50"]),
+        "start.json",
+        "within ±1e14",
+    );
+}
+
+/// A positive horizon within the integrator's rounding of the start time is reached at
+/// once; it was reported as an integrator failure in diffsol's words ("Stop time is at
+/// the current state time"). More samples than the outputs can hold are refused.
+#[test]
+fn a_horizon_below_the_rounding_is_reached_and_samples_are_bounded() {
+    let hex = target("hex.json");
+    for horizon in ["1e-30", "5e-324"] {
+        let v = json_ok(&run(&["flow", &hex, "--horizon", horizon, "--json"]));
+        assert_eq!(v["ended_by"], "horizon", "{horizon}: {}", v["stop_reason"]);
+    }
+    assert_bad_input(
+        &run(&["flow", &hex, "--samples", "1000001"]),
+        "hex.json",
+        "trajectory samples must be in 1..=1000000",
+    );
+}

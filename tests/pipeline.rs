@@ -453,3 +453,34 @@ fn bad_input_exits_2_with_one_line() {
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot write output"));
 }
+
+/// A workspace too tight for random sequential addition still gets a start when a
+/// lattice fits: the hexagon with spacing 1 in its own bounding box (7 robots 0.9 apart
+/// in 2 × 1.73) was refused ("cannot draw 7 robots 0.9 apart at random"), and `sweep`,
+/// which takes no `--from`, could not run it at all. In 1-D and 3-D the same.
+#[test]
+fn a_tight_workspace_gets_a_lattice_start() {
+    use spectral_design::Workspace;
+    use spectral_design::control::safety::min_euclidean_distance;
+    use spectral_design::pipeline::random_safe_start;
+    let h = 3f64.sqrt() / 2.0;
+    for (n, r, min, max) in [
+        (7, 0.9, vec![-1.0, -h], vec![1.0, h]),
+        (5, 0.24, vec![0.0], vec![1.0]),
+        (14, 0.5, vec![0.0; 3], vec![1.0; 3]),
+    ] {
+        let d = min.len();
+        let w = Workspace::new(min.clone(), max.clone()).unwrap();
+        for seed in 1..=3 {
+            let f = random_safe_start(n, d, seed, Some(r), Some(&w))
+                .unwrap_or_else(|e| panic!("{n} robots in {d}-D: {e}"));
+            assert!(min_euclidean_distance(f.coords(), d).0 >= r);
+            for (k, v) in f.coords().iter().enumerate() {
+                assert!(*v >= min[k % d] && *v <= max[k % d], "{v} outside");
+            }
+        }
+    }
+    // More than the densest lattice holds is still refused.
+    let w = Workspace::new(vec![0.0, 0.0], vec![1.0, 1.0]).unwrap();
+    assert!(random_safe_start(30, 2, 1, Some(0.3), Some(&w)).is_err());
+}

@@ -93,22 +93,76 @@ fn a_tolerance_field_overrides_the_inference() {
 fn optimize_gives_a_verdict_for_moments_with_no_real_spectrum() {
     // m_2 < 0 for a real spectrum is impossible: the characteristic polynomial has
     // complex roots. The command ran, so it exits 0 and says unrealizable, with why.
+    // Exact moments (`tolerance` 0): the complex roots are the proof. Written to one
+    // decimal, the local search for a real spectrum within the rounding proves nothing,
+    // and the Hankel matrix [m_(i+j)] (m_2 < m_1²) rules the target out.
+    let dir = tempfile::tempdir().unwrap();
+    for (moments, reason) in [
+        (
+            r#""moments": [0, -0.5, 0.1], "tolerance": 0"#,
+            "real spectrum",
+        ),
+        (r#""moments": [0, -0.5, 0.1]"#, "Hankel moment matrix PSD"),
+    ] {
+        let f = write(
+            &dir,
+            "complex.json",
+            &format!(r#"{{"dim": 2, "c": 1, "metric": "l2", "n": 3, {moments}}}"#),
+        );
+        let out = run(&["optimize", &f, "--json", "--starts", "2"]);
+        let v = json_ok(&out);
+        assert_eq!(v["verdict"], "unrealizable");
+        let why = v["unrealizable_because"].to_string();
+        assert!(why.contains(reason), "{moments}: {why}");
+        let text = run(&["optimize", &f, "--starts", "2"]);
+        assert_eq!(text.status.code(), Some(0));
+        let text = String::from_utf8_lossy(&text.stdout);
+        assert!(text.contains("verdict: unrealizable"), "{text}");
+        assert!(text.contains(&format!("unrealizable: {reason}")), "{text}");
+    }
+}
+
+/// Rounded full moments whose characteristic polynomial has complex roots are not ruled
+/// out by the failed search for a real spectrum near them: these are the Laplacian
+/// moments of a real 7-robot formation (3-D, ℓ2, c = 0.3934) written to two decimals,
+/// each within 0.0043 of the formation's, and were called unrealizable.
+#[test]
+fn rounded_moments_of_a_formation_are_not_called_unrealizable() {
     let dir = tempfile::tempdir().unwrap();
     let f = write(
         &dir,
-        "complex.json",
-        r#"{"dim": 2, "c": 1, "metric": "l2", "n": 3, "moments": [0, -0.5, 0.1]}"#,
+        "lap7.json",
+        r#"{"dim": 3, "c": 0.39343307003681455, "metric": "l2", "matrix": "laplacian",
+            "n": 7, "moments": [3.20, 12.28, 48.36, 194.56, 796.22, 3304.13, 13867.77]}"#,
     );
-    let out = run(&["optimize", &f, "--json", "--starts", "2"]);
-    let v = json_ok(&out);
-    assert_eq!(v["verdict"], "unrealizable");
-    let why = v["unrealizable_because"].to_string();
-    assert!(why.contains("real spectrum"), "{why}");
-    let text = run(&["optimize", &f, "--starts", "2"]);
-    assert_eq!(text.status.code(), Some(0));
-    let text = String::from_utf8_lossy(&text.stdout);
-    assert!(text.contains("verdict: unrealizable"), "{text}");
-    assert!(text.contains("unrealizable: real spectrum"), "{text}");
+    let v = json_ok(&run(&["check", &f, "--json"]));
+    assert_eq!(v["verdict"], "unknown", "{v:#}");
+    let real = v["checks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == "real spectrum")
+        .expect("the condition is reported");
+    assert_eq!(real["passed"], true);
+    assert!(
+        real["detail"].as_str().unwrap().contains("not a proof"),
+        "{real}"
+    );
+}
+
+/// A formation target is its own certificate: two robots 10⁻¹⁰ apart give
+/// λ_min = −1 + 10⁻¹⁰, short of the numerical tolerance of the strict I + A ≻ 0, and the
+/// target was called unrealizable.
+#[test]
+fn a_formation_with_two_robots_very_close_is_realizable() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = write(
+        &dir,
+        "close.json",
+        r#"{"dim": 2, "c": 1, "metric": "l2", "formation": [[0, 0], [1e-10, 0], [1, 0]]}"#,
+    );
+    let v = json_ok(&run(&["check", &f, "--json"]));
+    assert_eq!(v["verdict"], "realizable", "{v:#}");
 }
 
 #[test]

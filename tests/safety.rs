@@ -832,3 +832,74 @@ proptest::proptest! {
         }
     }
 }
+
+#[test]
+fn a_start_spread_far_apart_contracts_at_the_speed_limit_into_f() {
+    // The hexagon's robots over a 100 × 100 square, radius 0.05. The contraction into F
+    // was given 25 time units, enough for e^{−t}, but held to speed 1 the robots close
+    // in linearly (about 50 here): the flow then ran without its barrier from a vanished
+    // network and ended at a stationary point, eigenvalue error 1.70, where the same
+    // start without the filter ends at 0.033.
+    use spectral_design::design::TargetSpectrum;
+    use spectral_design::{Controller, FlowSettings};
+    let t = Target::load(target("hex.json").as_ref()).unwrap();
+    let ts = TargetSpectrum::resolve(&t);
+    let start = spread_hexagon_start(100.0);
+    let settings = FlowSettings::default().with_horizon(300.0).unwrap();
+    let free = Controller::new(&t, &ts, settings.clone()).unwrap();
+    let filtered = Controller::new(&t, &ts, settings)
+        .unwrap()
+        .with_safety(SafetyFilter::new(0.05, 2).unwrap())
+        .unwrap();
+    let (a, b) = (free.flow(&start).unwrap(), filtered.flow(&start).unwrap());
+    let entry = &b.report.start;
+    assert!(entry.barrier_active, "{:?}", entry.remedy);
+    assert!(entry.flow_started_at > 25.0, "{}", entry.flow_started_at);
+    let error = |f: &spectral_design::control::flow::Flow| {
+        f.report.motion.outcome.max_eigenvalue_error.unwrap()
+    };
+    assert!(
+        (error(&a) - error(&b)).abs() < 1e-3,
+        "filtered {} against {} without the filter",
+        error(&b),
+        error(&a)
+    );
+    // The contraction keeps its shape at the speed limit: the farthest robot runs at 1,
+    // to the integration's accuracy (relative tolerance 10⁻⁶ on positions of size 100,
+    // over sample intervals of about 0.1; 1.4·10⁻⁵ over the limit measured).
+    let fastest = max_sampled_speed(&b.times, &b.states, 2, entry.flow_started_at);
+    assert!(fastest <= 1.0 + 1e-4 && fastest > 0.99, "speed {fastest}");
+}
+
+/// A speed limit far below what the controller asks for holds: the QP was scaled by
+/// `‖û‖_∞`, its speed cones shrank below the solver's tolerance, and under a limit of
+/// 10⁻⁹ the hexagon's robots travelled 3.1 times `v·T` (1.9 times under 10⁻⁷).
+#[test]
+fn a_speed_limit_far_below_the_asked_speeds_holds() {
+    let hex = target("hex.json");
+    for integrator in ["auto", "projected-euler"] {
+        for limit in [1e-9, 1e-7, 1e-3] {
+            let v = json_ok(&run(&[
+                "flow",
+                &hex,
+                "--safety-radius",
+                "0.3",
+                "--horizon",
+                "20",
+                "--max-speed",
+                &limit.to_string(),
+                "--integrator",
+                integrator,
+                "--json",
+            ]));
+            assert_eq!(v["ended_by"], "horizon", "{}", v["stop_reason"]);
+            let t = v["t_final"].as_f64().unwrap();
+            let longest = v["max_path_length"].as_f64().unwrap();
+            assert!(
+                longest <= limit * t * (1.0 + 1e-6),
+                "{integrator}, limit {limit:e}: path {longest:e} against v·T = {:e}",
+                limit * t
+            );
+        }
+    }
+}

@@ -74,7 +74,8 @@ struct PipelineArgs {
     /// Moments the flow matches [default: min(4, the target's moments_to_match)].
     #[arg(long, value_name = "S", value_parser = count)]
     moments: Option<usize>,
-    /// Time horizon of both motions [default: 2000].
+    /// Time horizon of both motions [default: 2000]. A flow whose start is outside the
+    /// barrier's set first contracts into it, and its horizon counts from there.
     #[arg(long, value_name = "T", allow_negative_numbers = true, value_parser = positive)]
     horizon: Option<f64>,
     /// Random starts of the design [default: 16; for a connectivity objective 4, besides
@@ -148,7 +149,7 @@ struct MotionArgs {
     #[arg(long, value_enum, default_value_t = IntegratorArg::Auto)]
     integrator: IntegratorArg,
     /// Trajectory samples kept per motion (log-spaced early, uniform later), besides the
-    /// start and the end.
+    /// start and the end; at most 1000000.
     #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_SAMPLES, value_parser = count)]
     samples: usize,
     /// Step limit of the gradient flow: a flow that reaches it stops there and says so
@@ -210,7 +211,8 @@ struct FlowArgs {
     /// Cost descended: the paper's moments, relative (weighted) moments, or eigenvalues.
     #[arg(long, value_enum, default_value_t = CostArg::Moments)]
     cost: CostArg,
-    /// Time horizon of the flow [default: 2000].
+    /// Time horizon of the flow [default: 2000]. A start outside the barrier's set is
+    /// first contracted into it, and the horizon counts from there.
     #[arg(long, value_name = "T", allow_negative_numbers = true, value_parser = positive)]
     horizon: Option<f64>,
     /// Barrier constant ε of the moment costs [default: 1e-12].

@@ -742,7 +742,9 @@ impl<'a> DecentralizedController<'a> {
         // phase is simulated with their exact values, and its messages are not counted.
         let (entry, start_report) =
             if law.barred && !self.controller.in_feasible_set(start.coords()) {
-                let (entry, report) = self.controller.enter_feasible_set(start);
+                let (entry, report) = self
+                    .controller
+                    .enter_feasible_set(start, Some(self.settings.max_speed));
                 if !report.barrier_active {
                     return Err(DecentralizedError::StartOutsideF);
                 }

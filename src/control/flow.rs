@@ -16,8 +16,8 @@ use crate::control::costs::{
     Barrier, EigenvalueCost, MomentCost, SpectralCost, Sum, evaluate, moment_scale_for,
 };
 use crate::control::motion::{
-    DEFAULT_MAX_STEPS, DEFAULT_SAMPLES, Ending, Integration, Integrator, Motion, MotionReport,
-    Velocity, VelocityField, integrate,
+    DEFAULT_MAX_STEPS, DEFAULT_SAMPLES, Ending, Integration, Integrator, MAX_SAMPLES, Motion,
+    MotionReport, Velocity, VelocityField, integrate,
 };
 use crate::control::safety::{HalfSpace, SafetyError, SafetyFilter};
 use crate::design::realizability::TargetSpectrum;
@@ -93,13 +93,15 @@ pub enum FlowError {
     /// A start coordinate too large for the model (the weights underflow to zero).
     #[error(
         "start formation: robot {robot} has coordinate {value:e}; coordinates must be within \
-         ±1e6"
+         ±{limit:e} (10⁶ lengths 1/c, and at least ±1e6)"
     )]
     FarStart {
         /// Robot index (0-based).
         robot: usize,
         /// The coordinate.
         value: f64,
+        /// The largest coordinate accepted.
+        limit: f64,
     },
     /// The start violates the safety radius.
     #[error(
@@ -139,6 +141,7 @@ fn same_dimension(filter: &SafetyFilter, dim: usize) -> Result<(), SettingError>
 /// assert!(FlowSettings::default().with_horizon(0.0).is_err());
 /// assert!(FlowSettings::default().with_epsilon(-1.0).is_err());
 /// assert!(FlowSettings::default().with_samples(0).is_err());
+/// assert!(FlowSettings::default().with_samples(2_000_000).is_err());
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlowSettings {
@@ -242,9 +245,13 @@ impl FlowSettings {
     }
 
     /// How many trajectory samples to keep besides the start and the end (default
-    /// [`DEFAULT_SAMPLES`], at least 1). Memory does not grow with the number of steps.
+    /// [`DEFAULT_SAMPLES`], from 1 to [`MAX_SAMPLES`]). Memory does not grow with the
+    /// number of steps.
     pub fn with_samples(mut self, samples: usize) -> Result<Self, FlowError> {
-        self.samples = SettingError::at_least("the number of trajectory samples", samples, 1)?;
+        // Every sample holds the whole formation, and the outputs write each one: 10⁷
+        // samples of 7 robots took 51 s and 1.6 GB, 10⁸ would need 16 GB.
+        self.samples =
+            SettingError::count("the number of trajectory samples", samples, 1, MAX_SAMPLES)?;
         Ok(self)
     }
 
@@ -759,22 +766,62 @@ impl Merged {
 }
 
 /// The contraction that brings a start into the barrier's set: every robot heads for the
-/// start's centroid, `u_i = −(x_i − c)`, which scales the formation by `e^{−t}` (through
-/// the safety filter when it is on), until every moment is at least `margin` above its
-/// target, relative to its size ([`Controller::relative_margin`]).
+/// start's centroid, `u_i = −α(x_i − c)`, which scales the formation by `e^{−αt}`
+/// (through the safety filter when it is on), until every moment is at least `margin`
+/// above its target, relative to its size ([`Controller::relative_margin`]). Without a
+/// speed limit `α = 1`; with one, `v` (the safety filter's or the decentralized
+/// controller's), `α = min(1, v/ρ)`, `ρ` the farthest robot's distance from `c`: the
+/// farthest robot runs at the limit and the formation keeps its shape. Clipping each
+/// robot's speed instead would bring the near robots in first and hand the flow another
+/// shape than the start's (a hexagon's start spread over a 100 × 100 square then ended
+/// at eigenvalue error 0.41, against 0.033 from the scaled copy).
 struct Contraction<'a> {
     controller: &'a Controller,
     centroid: Vec<f64>,
     margin: f64,
+    max_speed: Option<f64>,
+}
+
+impl Contraction<'_> {
+    /// `α`, and the farthest robot with its distance `ρ` where the speed limit binds.
+    fn rate(&self, x: &[f64]) -> (f64, Option<(usize, f64)>) {
+        let Some(v) = self.max_speed else {
+            return (1.0, None);
+        };
+        let (far, rho) = farthest(x, &self.centroid);
+        if rho > v {
+            (v / rho, Some((far, rho)))
+        } else {
+            (1.0, None)
+        }
+    }
+}
+
+/// The robot of `x` farthest from `centroid`, and its distance.
+fn farthest(x: &[f64], centroid: &[f64]) -> (usize, f64) {
+    x.chunks(centroid.len())
+        .map(|xi| {
+            xi.iter()
+                .zip(centroid)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .enumerate()
+        .fold(
+            (0, 0.0),
+            |best, (i, rho)| if rho > best.1 { (i, rho) } else { best },
+        )
 }
 
 impl VelocityField for Contraction<'_> {
     fn velocity(&self, x: &[f64]) -> Velocity {
         let d = self.centroid.len();
+        let (alpha, _) = self.rate(x);
         Velocity::Move(
             x.iter()
                 .enumerate()
-                .map(|(k, v)| self.centroid[k % d] - v)
+                .map(|(k, v)| alpha * (self.centroid[k % d] - v))
                 .collect(),
         )
     }
@@ -793,16 +840,41 @@ impl VelocityField for Contraction<'_> {
         self.controller.relative_margin(x) >= self.margin
     }
 
-    fn jacobian(&self, _x: &[f64], out: &mut DMatrix<f64>) -> bool {
+    fn jacobian(&self, x: &[f64], out: &mut DMatrix<f64>) -> bool {
+        let (alpha, bound) = self.rate(x);
         out.fill_with_identity();
-        out.neg_mut();
+        *out *= -alpha;
+        // Held to the limit, α = v/ρ_j with ρ_j the farthest robot j's distance:
+        // ∂u_i/∂x_j = −(x_i − c)·∂α/∂x_j = (v/ρ_j³)(x_i − c)(x_j − c)ᵀ besides −αI.
+        if let Some((j, rho)) = bound {
+            let d = self.centroid.len();
+            let v = alpha * rho;
+            let offset = |i: usize, r: usize| x[i * d + r] - self.centroid[r];
+            for i in 0..x.len() / d {
+                for r in 0..d {
+                    for k in 0..d {
+                        out[(i * d + r, j * d + k)] +=
+                            v / rho.powi(3) * offset(i, r) * offset(j, k);
+                    }
+                }
+            }
+        }
         true
     }
 }
 
-/// How long the contraction into `F` may take: `e^{−25}` shrinks a formation by 10¹¹,
-/// past which no realizable target's moments lie.
+/// How long the contraction into `F` may take at unlimited speed: `e^{−25}` shrinks a
+/// formation by 10¹¹, past which no realizable target's moments lie. Under a speed limit
+/// `v` a robot at distance `ρ` from the centroid first closes in at speed `v`, which
+/// takes up to `ρ/v` more ([`contraction_horizon`]).
 const CONTRACTION_HORIZON: f64 = 25.0;
+
+/// [`CONTRACTION_HORIZON`] plus the time the farthest robot of `x` (its distance from
+/// `centroid`) needs at `max_speed` to come within `max_speed` of the centroid, where the
+/// exponential phase begins.
+fn contraction_horizon(x: &[f64], centroid: &[f64], max_speed: Option<f64>) -> f64 {
+    CONTRACTION_HORIZON + max_speed.map_or(0.0, |v| farthest(x, centroid).1 / v)
+}
 
 /// What the decentralized controller shares with the centralized one
 /// ([`crate::control::decentralized`]): the model, the robots, the cost and its parts.
@@ -1061,7 +1133,7 @@ impl Controller {
     ) -> Result<Flow, FlowError> {
         let clock = Instant::now();
         self.check_start(start)?;
-        let (entry, start_report) = self.enter_feasible_set(start);
+        let (entry, start_report) = self.enter_feasible_set(start, None);
         let x_start = entry.as_ref().map_or(start.coords(), |m| m.last()).to_vec();
         let t0 = start_report.flow_started_at;
         // A start that no contraction brings into F runs without the barrier, which would
@@ -1150,7 +1222,15 @@ impl Controller {
     /// distance at which the barrier's push balances the cost's pull, relative to the size
     /// of the moments ([`Controller::relative_margin`]), so that the flow does not start
     /// against the wall.
-    pub(crate) fn enter_feasible_set(&self, start: &Formation) -> (Option<Motion>, StartReport) {
+    ///
+    /// `max_speed` limits each robot's speed (the decentralized controller's limit); with
+    /// the safety filter on, its speed limit holds instead. Either way the contraction may
+    /// take `ρ/v` longer, `ρ` the farthest robot's distance from the centroid.
+    pub(crate) fn enter_feasible_set(
+        &self,
+        start: &Formation,
+        max_speed: Option<f64>,
+    ) -> (Option<Motion>, StartReport) {
         let x0 = start.coords();
         let margin = self.settings.epsilon.powf(0.25);
         if self.barrier.is_none() || self.feasible_margin(x0) > 0.0 {
@@ -1172,13 +1252,15 @@ impl Controller {
                 centroid[r] += x0[i * d + r] / n as f64;
             }
         }
+        let limit = self.safety.as_ref().map(|f| f.max_speed).or(max_speed);
+        let mut settings = self.settings.integration();
+        settings.horizon = contraction_horizon(x0, &centroid, limit);
         let field = Contraction {
             controller: self,
             centroid,
             margin,
+            max_speed: limit,
         };
-        let mut settings = self.settings.integration();
-        settings.horizon = CONTRACTION_HORIZON;
         let motion = integrate(
             &field,
             self.safety.as_ref(),
@@ -1233,8 +1315,8 @@ impl Controller {
 }
 
 /// Whether `start` can be driven for `target`: the target's number of robots and
-/// dimension, coordinates within ±1e6, no two robots at one position, and, when a safety
-/// filter is on, the safety radius and the filter's workspace. The filter keeps a safe
+/// dimension, coordinates within ±10⁶·max(1, 1/c), no two robots at one position, and,
+/// when a safety filter is on, the safety radius and the filter's workspace. The filter keeps a safe
 /// formation safe; it cannot repair an unsafe one.
 ///
 /// ```
@@ -1254,6 +1336,11 @@ pub fn check_start(
     check_start_shape(target.model, target.n, safety, start)
 }
 
+/// The largest start coordinate [`check_start`] accepts: `10⁶·max(1, 1/c)`.
+fn start_limit(model: &NetworkModel) -> f64 {
+    1e6 * (1.0 / model.c).max(1.0)
+}
+
 pub(crate) fn check_start_shape(
     model: NetworkModel,
     n: usize,
@@ -1268,10 +1355,14 @@ pub(crate) fn check_start_shape(
             d: model.dim,
         });
     }
-    if let Some(k) = start.coords().iter().position(|v| v.abs() > 1e6) {
+    // The target's own length scale is 1/c (its lengths may reach 1e100/c): a start on a
+    // target with c = 1e-8 lies at 10⁸ and more.
+    let limit = start_limit(&model);
+    if let Some(k) = start.coords().iter().position(|v| v.abs() > limit) {
         return Err(FlowError::FarStart {
             robot: k / model.dim,
             value: start.coords()[k],
+            limit,
         });
     }
     if let Some((i, j)) = start.coincident_pair() {

@@ -195,6 +195,10 @@ impl Integrator {
 /// The default number of trajectory samples.
 pub const DEFAULT_SAMPLES: usize = 2000;
 
+/// The most trajectory samples a motion keeps
+/// ([`FlowSettings::with_samples`](crate::control::flow::FlowSettings::with_samples)).
+pub const MAX_SAMPLES: usize = 1_000_000;
+
 /// The default step limit of a motion: a motion that reaches it stops there and says so.
 pub const DEFAULT_MAX_STEPS: usize = 1_000_000;
 
@@ -1172,12 +1176,30 @@ impl<'a, 'b> Run<'a, 'b> {
             // small to advance the time are caught below instead.
             *base.minimum_timestep = f64::MIN_POSITIVE;
         }
-        if let Err(e) = solver.set_stop_time(self.t_end) {
-            self.fail(
-                Ending::IntegratorError,
-                format!("the horizon is invalid ({e})"),
-            );
-            return false;
+        match solver.set_stop_time(self.t_end) {
+            Ok(()) => {}
+            // A horizon within the solver's rounding of the start time (100ε(|t| + |h|),
+            // a positive horizon of 10⁻³⁰ from t = 0): the motion is at its end already.
+            Err(diffsol::DiffsolError::OdeSolverError(
+                diffsol::error::OdeSolverError::StopTimeAtCurrentTime,
+            )) => {
+                let x = self.x.clone();
+                self.accept(self.t_end, x);
+                self.fail(
+                    Ending::Horizon,
+                    "horizon reached (it is within the integrator's rounding of the start \
+                     time)"
+                        .into(),
+                );
+                return false;
+            }
+            Err(e) => {
+                self.fail(
+                    Ending::IntegratorError,
+                    format!("the horizon is invalid ({e})"),
+                );
+                return false;
+            }
         }
         // The first accepted point's velocity: the start must be a valid point.
         if self.loop_.applied_at_state(&self.x).is_none() {

@@ -62,7 +62,7 @@ pub enum SafetyError {
     #[error(transparent)]
     Model(#[from] ModelError),
     /// Two robots are already closer than the safety radius: no filter can make that safe.
-    #[error("robots {i} and {j} are {distance:.4} apart, closer than the safety radius {radius}")]
+    #[error("robots {i} and {j} are {distance} apart, closer than the safety radius {radius}")]
     Unsafe {
         /// First robot (0-based).
         i: usize,
@@ -74,7 +74,7 @@ pub enum SafetyError {
         radius: f64,
     },
     /// A robot is outside the workspace the filter keeps the robots in.
-    #[error("robot {robot} is {distance:.4} outside the workspace (coordinate {coordinate})")]
+    #[error("robot {robot} is {distance:.3e} outside the workspace (coordinate {coordinate})")]
     OutsideWorkspace {
         /// The robot (0-based).
         robot: usize,
@@ -520,10 +520,11 @@ impl SafetyFilter {
 
     /// The QP over `rows`, for `nd` stacked velocity coordinates.
     ///
-    /// The QP is solved for `u/σ` with `σ = ‖û‖_∞`: the interior-point method's tolerances
-    /// are absolute (about `1e-8`), and a robot asking for `10⁻⁵` would otherwise get a
-    /// velocity that is "optimal" to `1e-8` in a cost of size `10⁻¹⁰`, i.e. any velocity
-    /// near zero.
+    /// The QP is solved for `u/σ` with `σ = ‖û‖_∞`, or the speed limit where `û` asks
+    /// for more: the interior-point method's tolerances are absolute (about `1e-8`), and a
+    /// robot asking for `10⁻⁵` would otherwise get a velocity that is "optimal" to `1e-8`
+    /// in a cost of size `10⁻¹⁰`, i.e. any velocity near zero; a speed limit far below
+    /// `‖û‖_∞` would be a cone drowned in the same tolerance.
     ///
     /// With `step = (curvature, τ, u_free)` it is the QP of a step held over `τ`
     /// ([`SafetyFilter::step_keeping`]): `P = I + τH₊`, and `u_free = P⁻¹û` sets the scale.
@@ -538,7 +539,15 @@ impl SafetyFilter {
         let n = nd / d;
         // The inward speeds that faces with a negative bound demand (a robot a little
         // outside the box).
-        let (sigma, push) = scale(rows, step.map_or(u_hat, |s| s.2));
+        let (asked, push) = scale(rows, step.map_or(u_hat, |s| s.2));
+        // Where û asks for more than the speed limit the solution's scale is the limit:
+        // with σ = ‖û‖_∞ a limit of 10⁻⁹ against û of 1 became a cone of radius 10⁻⁹,
+        // below the solver's tolerance, and the robots ran at 3.4 times it (40 robots
+        // asking for 10³ under a limit of 10⁻³: 1.6% over). The cost, ½σ²‖w‖² − σûᵀw in
+        // w = u/σ, is divided by σ‖û‖_∞: P scaled by κ = σ/‖û‖_∞ ≤ 1 and q = −û/‖û‖_∞,
+        // as a linear term a billion times P's made Clarabel report dual infeasibility.
+        let sigma = asked.min(self.max_speed.max(push));
+        let kappa = sigma / asked;
         let v = self.max_speed / sigma;
         let norm = |w: &[f64]| dot(w, w).sqrt();
         // With w a feasible velocity (0 at a safe formation, the push back inside
@@ -555,13 +564,25 @@ impl SafetyFilter {
                     + (1.0 + (1.0 + tau * c.largest()).sqrt()) * push)
             }
         };
-        let keep = |bound: f64, norm: f64| bound < norm * reach;
+        // Under the speed limits, which the QP carries where they can bind, a unit row
+        // over k robots' coordinates has |a·u| ≤ √k·v as well: a row whose bound is
+        // beyond it cannot bind. Dropping it matters most under a tight limit, where the
+        // scaled bounds b/σ of the barrier's rows reached 10⁹ beside a cone of radius 1.
+        let limited = self.max_speed < reach;
+        let reach_over = |robots: f64| {
+            if limited {
+                reach.min(robots.sqrt() * self.max_speed)
+            } else {
+                reach
+            }
+        };
+        let keep = |bound: f64, norm: f64, robots: f64| bound < norm * reach_over(robots);
         let (mut ri, mut ci, mut vals, mut b) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut m = 0;
         for p in &rows.pairs {
             let norm =
                 2.0 * std::f64::consts::SQRT_2 * p.xij.iter().map(|c| c * c).sum::<f64>().sqrt();
-            if !keep(p.bound, norm) {
+            if !keep(p.bound, norm, 2.0) {
                 continue;
             }
             // Normalised, as the other rows are, so that the scaled QP is the same at
@@ -578,7 +599,7 @@ impl SafetyFilter {
             m += 1;
         }
         for f in &rows.faces {
-            if !keep(f.bound, 1.0) {
+            if !keep(f.bound, 1.0, 1.0) {
                 continue;
             }
             ri.push(m);
@@ -591,7 +612,7 @@ impl SafetyFilter {
             // Normalised, as the pair and face rows are: the caller's normals can be of
             // any size (a moment's gradient grows with n and k).
             let norm = dot(&row.normal, &row.normal).sqrt();
-            if norm == 0.0 || !keep(row.bound, norm) {
+            if norm == 0.0 || !keep(row.bound, norm, n as f64) {
                 continue;
             }
             push_unit_row(&row.normal, norm, m, (&mut ri, &mut ci, &mut vals));
@@ -603,7 +624,7 @@ impl SafetyFilter {
         if m > 0 {
             cones.push(NonnegativeConeT(m));
         }
-        if self.max_speed < reach {
+        if limited {
             for i in 0..n {
                 b.push(v);
                 m += 1;
@@ -631,8 +652,8 @@ impl SafetyFilter {
             m += 1;
             zero_rows += 1;
         }
-        let mut diagonal = vec![1.0; nd];
-        let mut q: Vec<f64> = u_hat.iter().map(|u| -u / sigma).collect();
+        let mut diagonal = vec![kappa; nd];
+        let mut q: Vec<f64> = u_hat.iter().map(|u| -u / asked).collect();
         if let Some((c, tau, _)) = step {
             let k = c.stiff(tau);
             zero_rows += k;
@@ -649,7 +670,7 @@ impl SafetyFilter {
                 vals.push(1.0);
                 b.push(0.0);
                 m += 1;
-                diagonal.push(tau * c.values[j]);
+                diagonal.push(kappa * tau * c.values[j]);
                 q.push(0.0);
             }
         }

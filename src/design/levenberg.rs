@@ -260,9 +260,10 @@ impl EigenvalueResiduals<'_> {
 }
 
 /// The moment residuals `r_k(x) = (m_k(x) − m*_k)/max(1, |m*_k|)` of a truncated-moment
-/// target, `k = 2..s` for the adjacency matrix (`m_1 = 0` always) and `k = 1..s` for the
-/// Laplacian; the largest is the designer's moment error
-/// ([`crate::design::TargetSpectrum::error`]). The scale makes the rows comparable: the
+/// target, `k = 2..s` for the adjacency matrix (`m_1 = 0` always, a constant residual
+/// with no gradient) and `k = 1..s` for the Laplacian; the largest is the designer's
+/// moment error ([`crate::design::TargetSpectrum::error`]), which also counts the
+/// adjacency matrix's `m_1` against a target's (nonzero only for an impossible target). The scale makes the rows comparable: the
 /// moments of a target grow like `ρ^k` (`m_6 ≈ 5·10⁶` for 150 robots at the paper's
 /// density), and `m_k` is known to about `10⁻¹⁵ m_k` only.
 ///

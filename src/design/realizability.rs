@@ -547,12 +547,24 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
     };
 
     match (&ts.eigenvalues, &ts.failure) {
+        // Exact moments with complex characteristic roots have no real spectrum: the n
+        // power sums fix the polynomial. Rounded ones were fitted by a local search
+        // ([`nearest_real_spectrum`]), whose miss proves nothing: 35 of 100 Laplacian
+        // moment lists of real formations, n = 4..11, written to a few decimals, were
+        // called unrealizable that way. Then only the other conditions can rule them out.
         (_, Some(why)) => checks.push(Condition {
             name: "real spectrum".into(),
-            passed: false,
+            passed: delta > 0.0,
             margin: f64::NAN,
             tolerance: delta,
-            detail: why.to_string(),
+            detail: if delta > 0.0 {
+                format!(
+                    "{why}: a local search's result, not a proof; a real spectrum within \
+                     the rounding may still exist, so the design works from the moments"
+                )
+            } else {
+                why.to_string()
+            },
         }),
         (Some(l), None) => {
             let finite = l.len() == n && l.iter().all(|v| v.is_finite());
@@ -581,6 +593,22 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
     match target.model.matrix {
         NetworkMatrix::Adjacency => moment_conditions(target, ts, &mut checks),
         NetworkMatrix::Laplacian => laplacian::moment_conditions(target, ts, &mut checks),
+    }
+    if let Spec::Formation(_) = &target.spec {
+        // A formation of distinct robots (the loader refuses coincident ones) meets every
+        // necessary condition on its spectrum, strict ones included (the constraints'
+        // conditions, after these, are another matter: the formation may break them).
+        // The strict inequalities ask for more than the numerical tolerance, so robots
+        // 10⁻¹⁰ apart (λ_min = −1 + 10⁻¹⁰) "failed" I + A ≻ 0 and their own formation was
+        // called unrealizable: such a margin is rounding, and the formation is the proof.
+        for c in checks.iter_mut().filter(|c| !c.passed) {
+            c.passed = true;
+            c.detail.push_str(&format!(
+                "; the margin {:.3e} is short of the numerical tolerance, but the target's \
+                 formation has this spectrum, so the condition holds",
+                c.margin
+            ));
+        }
     }
     constraint_conditions(target, ts, &mut checks);
 
@@ -1088,15 +1116,16 @@ pub fn packing_condition(n: usize, r: f64, sides: &[f64], metric: Metric) -> Con
 pub enum ErrorMeasure {
     /// `max_i |λ_i − λ*_i|` over sorted eigenvalues: the target spectrum is known.
     Eigenvalues,
-    /// `max_k |m_k − m*_k| / max(1, |m*_k|)`, `k = 2..s`: a truncated-moment target (or
+    /// `max_k |m_k − m*_k| / max(1, |m*_k|)`, `k = 1..s`: a truncated-moment target (or
     /// moments with no real spectrum). Moments up to 1 count absolutely, larger ones
     /// relatively: the moments grow like `ρ^k` (`m_6 ≈ 5·10⁶` for 150 robots at the
     /// paper's density), and computed in doubles `m_k` is known only to about
     /// `10⁻¹⁵ m_k`, so an absolute `10⁻⁸` is out of reach from a few hundred on (before
-    /// 2026-12-24 the measure was absolute, docs/optimizer.md, "Moment targets"). `m_1` is
-    /// left out for the adjacency matrix: it is 0 for every formation (`a_ii = 0`), and a
-    /// target with `m*_1 ≠ 0` already fails the check's trace condition. For the
-    /// Laplacian, `k = 1..s`: its trace varies.
+    /// 2026-12-24 the measure was absolute, docs/optimizer.md, "Moment targets"). For the
+    /// adjacency matrix `m_1` is 0 for every formation (`a_ii = 0`): it counts all the
+    /// same, so that a target with `m*_1 ≠ 0` (which the check's trace condition rules
+    /// out) is never reported as reached; it was left out, and such a target's design
+    /// counted successes at error 3·10⁻¹⁵.
     Moments,
 }
 
@@ -1121,7 +1150,7 @@ impl TargetSpectrum {
     }
 
     /// The spectral error of a formation with ascending eigenvalues `got`: against the
-    /// target eigenvalues when known, else against the moments `m_2..m_s`, each relative to
+    /// target eigenvalues when known, else against the moments `m_1..m_s`, each relative to
     /// `max(1, |m*_k|)` ([`ErrorMeasure`]).
     ///
     /// ```
@@ -1142,7 +1171,6 @@ impl TargetSpectrum {
                 moments(got, self.moments.len())
                     .iter()
                     .zip(&self.moments)
-                    .skip(usize::from(self.matrix.is_adjacency()))
                     .map(|(a, b)| (a - b).abs() / b.abs().max(1.0)),
             ),
         }

@@ -623,6 +623,10 @@ impl Target {
                 }
                 .into());
             }
+            // Before the rows fix the dimension: an empty list would read as `dim` 0.
+            if rows.len() < 2 {
+                return Err(ModelError::TooFewRobots(rows.len()).into());
+            }
             let f = Formation::from_rows(rows)?;
             for v in f.coords() {
                 within_length_range("a formation coordinate", *v, file.c)?;

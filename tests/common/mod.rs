@@ -182,3 +182,28 @@ pub fn assert_reached_its_end(m: &spectral_design::control::MotionReport, what: 
         m.steps
     );
 }
+
+/// The hexagon's robots spread over a square of side `side`: the default start's
+/// positions scaled, so far apart that the network has (almost) vanished.
+pub fn spread_hexagon_start(side: f64) -> spectral_design::Formation {
+    let start = spectral_design::control::flow::random_start(7, 2, 3);
+    let scale = side / start.coords().iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    spectral_design::Formation::new(2, start.coords().iter().map(|v| v * scale).collect()).unwrap()
+}
+
+/// The largest speed between consecutive samples of `states` at `times`, over the
+/// samples up to `until`.
+pub fn max_sampled_speed(times: &[f64], states: &[Vec<f64>], d: usize, until: f64) -> f64 {
+    let mut fastest = 0.0f64;
+    for k in 1..times.len() {
+        if times[k] > until {
+            break;
+        }
+        let dt = times[k] - times[k - 1];
+        for (a, b) in states[k].chunks(d).zip(states[k - 1].chunks(d)) {
+            let step = a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>();
+            fastest = fastest.max(step.sqrt() / dt);
+        }
+    }
+    fastest
+}
