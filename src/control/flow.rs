@@ -22,7 +22,7 @@ use crate::control::motion::{
 use crate::control::safety::{HalfSpace, SafetyError, SafetyFilter};
 use crate::design::realizability::TargetSpectrum;
 use crate::model::error::{SettingError, SpectrumError};
-use crate::model::network::{Formation, NetworkModel};
+use crate::model::network::{Formation, Metric, NetworkModel};
 use crate::model::target::{Target, Workspace};
 
 /// Which spectral cost the controller descends.
@@ -667,7 +667,7 @@ impl Merged {
             return pairs;
         }
         match model.metric {
-            crate::model::network::Metric::L2 => {
+            Metric::L2 => {
                 crate::model::neighbours::for_each_pair_within(x, d, 2.0 * gap, |i, j| {
                     if model
                         .metric
@@ -678,7 +678,7 @@ impl Merged {
                     }
                 });
             }
-            crate::model::network::Metric::L1 => {
+            Metric::L1 => {
                 // Per coordinate, the robots sorted by it: a tie is a run of values
                 // within `gap` of each other. Pairs listed with i < j, in no particular
                 // order (the groups they form do not depend on it).
@@ -800,13 +800,7 @@ impl Contraction<'_> {
 /// The robot of `x` farthest from `centroid`, and its distance.
 fn farthest(x: &[f64], centroid: &[f64]) -> (usize, f64) {
     x.chunks(centroid.len())
-        .map(|xi| {
-            xi.iter()
-                .zip(centroid)
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f64>()
-                .sqrt()
-        })
+        .map(|xi| Metric::L2.distance(xi, centroid))
         .enumerate()
         .fold(
             (0, 0.0),

@@ -263,9 +263,10 @@ impl EigenvalueResiduals<'_> {
 /// target, `k = 2..s` for the adjacency matrix (`m_1 = 0` always, a constant residual
 /// with no gradient) and `k = 1..s` for the Laplacian; the largest is the designer's
 /// moment error ([`crate::design::TargetSpectrum::error`]), which also counts the
-/// adjacency matrix's `m_1` against a target's (nonzero only for an impossible target). The scale makes the rows comparable: the
-/// moments of a target grow like `ρ^k` (`m_6 ≈ 5·10⁶` for 150 robots at the paper's
-/// density), and `m_k` is known to about `10⁻¹⁵ m_k` only.
+/// adjacency matrix's `m_1` against a target's (nonzero only for an impossible target).
+/// The scale makes the rows comparable: the moments of a target grow like `ρ^k`
+/// (`m_6 ≈ 5·10⁶` for 150 robots at the paper's density), and `m_k` is known to about
+/// `10⁻¹⁵ m_k` only.
 ///
 /// Row `k` of the Jacobian is `∇_x m_k = (k/n) ∂tr(M^k)/∂x`, through
 /// [`crate::control::costs::moment_gradients`]: `s` rows whatever `n`, so `JJᵀ` is
