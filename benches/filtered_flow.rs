@@ -38,7 +38,7 @@ fn main() {
     for n in sizes {
         let (target, _) = density::target(n, dir.path());
         let spectrum = TargetSpectrum::resolve(&target);
-        let start = random_safe_start(n, 2, 1, Some(radius), None).unwrap();
+        let start = random_safe_start(&target.model, n, 1, Some(radius), None).unwrap();
         for method in [Integrator::Bdf, Integrator::ProjectedEuler] {
             let settings = FlowSettings::default()
                 .with_moments(4)

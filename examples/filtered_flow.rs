@@ -33,7 +33,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         FlowSettings::default().with_moments(s)?,
     )?
     .with_safety(SafetyFilter::new(radius, dim)?)?;
-    let start = random_safe_start(n, dim, seed, Some(radius), None)?;
+    let start = random_safe_start(&target.model, n, seed, Some(radius), None)?;
     let flow = controller.flow(&start)?;
     let (report, m) = (&flow.report, &flow.report.motion);
     println!(

@@ -23,7 +23,7 @@ use crate::design::optimizer::{
 };
 use crate::design::realizability::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
 use crate::model::error::{SettingError, one_line};
-use crate::model::network::{Formation, Metric, uniform_in_box};
+use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
 use crate::model::target::{Spec, Target, Workspace};
 
 pub use crate::model::target::DEFAULT_FLOW_MOMENTS;
@@ -410,10 +410,14 @@ pub struct PipelineRun {
     pub designed: Option<Target>,
 }
 
-/// The pipeline's random start, from `seed`: uniform in the workspace when the target
-/// has one, else in the unit square or cube as in the paper (beyond 10 robots the larger
-/// box of the paper's density, [`start_box_side`](crate::model::network::start_box_side)).
-/// With a safety radius `r` the
+/// The random start of the pipeline and of `flow`, from `seed`: uniform in the workspace
+/// when the target has one, else in the unit square or cube as in the paper (beyond 10
+/// robots the larger box of the paper's density,
+/// [`start_box_side`](crate::model::network::start_box_side)), on the model's length
+/// scale `1/c`. That scale makes the start what the paper's is at `c = 1`: the weights
+/// `exp(−c‖x_i − x_j‖)` depend on `c·x` only. In the unit square a target with
+/// `c = 10⁻⁸` started as a complete graph of weights `1 − 10⁻⁸` that barely moved, and
+/// one with `c = 100` as a network of weights `e⁻³⁰`. With a safety radius `r` the
 /// robots are at least `r` apart (Euclidean): the uniform draw when it already is, else
 /// random sequential addition from the same seed; without a workspace, the box grows by
 /// 25% steps until the robots fit. A workspace too tight for random addition gets `n`
@@ -422,24 +426,32 @@ pub struct PipelineRun {
 ///
 /// ```
 /// use spectral_design::pipeline::random_safe_start;
-/// let f = random_safe_start(7, 2, 3, Some(0.2), None).unwrap();
+/// use spectral_design::{Metric, NetworkModel};
+/// let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+/// let f = random_safe_start(&model, 7, 3, Some(0.2), None).unwrap();
 /// assert!(spectral_design::control::safety::min_euclidean_distance(f.coords(), 2).0 >= 0.2);
+/// // At c = 100 the start is the same network, in a box of side 0.01.
+/// let fine = NetworkModel::new(2, 100.0, Metric::L2).unwrap();
+/// let g = random_safe_start(&fine, 7, 3, None, None).unwrap();
+/// assert!(g.coords().iter().all(|v| (0.0..0.01).contains(v)));
+/// let line = NetworkModel::new(1, 1.0, Metric::L2).unwrap();
 /// let w = spectral_design::Workspace::new(vec![0.0], vec![1.0]).unwrap();
-/// assert!(random_safe_start(50, 1, 3, Some(0.5), Some(&w)).is_err());
+/// assert!(random_safe_start(&line, 50, 3, Some(0.5), Some(&w)).is_err());
 /// ```
 pub fn random_safe_start(
+    model: &NetworkModel,
     n: usize,
-    dim: usize,
     seed: u64,
     radius: Option<f64>,
     workspace: Option<&Workspace>,
 ) -> Result<Formation, StartError> {
     use rand::SeedableRng;
+    let dim = model.dim;
     let (lo, mut side): (Vec<f64>, Vec<f64>) = match workspace {
         Some(w) => (w.min.clone(), w.sides()),
         None => (
             vec![0.0; dim],
-            vec![crate::model::network::start_box_side(n, dim); dim],
+            vec![crate::model::network::start_box_side(n, dim) / model.c; dim],
         ),
     };
     let plain = uniform_in_box(
@@ -623,8 +635,8 @@ pub fn run_observed(
     let start = match start {
         Some(f) => f.clone(),
         None => random_safe_start(
+            &target.model,
             target.n,
-            target.model.dim,
             settings.seed,
             settings.safety.as_ref().map(|f| f.radius),
             target.constraints.workspace.as_ref(),

@@ -102,6 +102,15 @@ fn an_impossible_spectrum_is_unrealizable_with_exit_zero() {
         .map(|c| c["name"].as_str().unwrap())
         .collect();
     assert!(failed.contains(&"I + A positive definite"), "{failed:?}");
+    // An unnamed target is named by what it holds, and its n is given once: the header
+    // read "target: spectrum target, n = 3 (n = 3)".
+    let text = run(&["check", &p.to_string_lossy()]);
+    let header = String::from_utf8_lossy(&text.stdout);
+    assert_eq!(
+        header.lines().next(),
+        Some("target: spectrum target (n = 3)"),
+        "{header}"
+    );
 }
 
 #[test]

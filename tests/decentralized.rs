@@ -411,6 +411,70 @@ fn the_step_limit_bounds_the_control_steps() {
     assert_eq!(v["converged"], false);
 }
 
+/// Robots of the decentralized controller that leave the workspace are reported without
+/// pointing at `--safety-radius`, which the decentralized controller refuses.
+#[test]
+fn a_decentralized_run_that_leaves_the_workspace_does_not_suggest_the_filter() {
+    let out = run(&["flow", &target("line5-l1.json"), "--decentralized"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("WORKSPACE LEFT"))
+        .unwrap_or_else(|| panic!("no workspace line: {text}"));
+    assert!(
+        line.ends_with("the decentralized controller has no safety filter to keep them inside"),
+        "{line}"
+    );
+    assert!(!text.contains("--safety-radius"), "{text}");
+}
+
+/// A horizon the default step limit cannot reach is refused before the first step: at
+/// `--control-period 1e-9` the default horizon 2000 is 2·10¹² control steps, and the run
+/// had spent 174 s on a million of them before stopping at the limit. A limit the user
+/// sets still bounds a run that stops there (above).
+#[test]
+fn a_horizon_beyond_the_default_step_limit_is_refused_up_front() {
+    let hex = target("hex.json");
+    let started = std::time::Instant::now();
+    let out = run(&[
+        "flow",
+        hex.as_str(),
+        "--decentralized",
+        "--control-period",
+        "1e-9",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.starts_with("error: ") && err.trim_end().lines().count() == 1,
+        "{err}"
+    );
+    assert!(
+        err.contains("takes 2.000e12 control steps, more than the step limit 1000000"),
+        "{err}"
+    );
+    // Refused, not run: a million steps take minutes; the check takes the process start.
+    assert!(started.elapsed().as_secs() < 60, "{:?}", started.elapsed());
+    // Within the limit it runs: 1e-4 over a horizon of 1 is 10⁴ steps.
+    let v = json_ok(&run(&[
+        "flow",
+        hex.as_str(),
+        "--decentralized",
+        "--control-period",
+        "1e-4",
+        "--horizon",
+        "1",
+        "--json",
+    ]));
+    assert_eq!(v["ended_by"], "horizon", "{}", v["stop_reason"]);
+    assert_eq!(v["decentralized"]["control_steps"], 10_000);
+}
+
 /// The contraction into F keeps the decentralized controller's speed limit: robots
 /// spread over a 100 × 100 square ran in at up to 55 under the stated limit of 1.
 #[test]

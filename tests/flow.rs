@@ -528,6 +528,13 @@ fn flow_bad_input_exits_2() {
             r#"{"formation": [[0,0],[1,0],[0,1],[1,1],[2,2],[0,0],[3,3]]}"#,
             "same position",
         ),
+        // 1e-300 apart: the squared ℓ2 distance underflows, the gradient vanished and the
+        // flow stopped at once as "converged" at eigenvalue error 4.3.
+        (
+            "underflow.json",
+            "[[0,0],[1,0],[0,1],[1,1],[2,2],[1e-300,0],[3,3]]",
+            "same position (closer than 1e-150)",
+        ),
         ("ragged.json", "[[0,0],[1]]", "robot 1"),
     ] {
         let start = write(name, contents);
@@ -537,6 +544,13 @@ fn flow_bad_input_exits_2() {
         &run(&["flow", &hex, "--moments", "8"]),
         "hex.json",
         "outside 1..=7",
+    );
+    // m_1 = tr(A)/n is 0 for every formation: the flow had "converged" at once, with
+    // nothing moved, at eigenvalue error 2.1.
+    assert_bad_input(
+        &run(&["flow", &hex, "--moments", "1"]),
+        "hex.json",
+        "match at least 2 moments",
     );
     for (flag, value, needle) in [
         ("--moments", "0", "at least 1"),
@@ -636,6 +650,44 @@ fn a_start_on_the_scale_of_a_small_c_is_accepted() {
         &run(&["flow", t, "--from", f, "--horizon", "50"]),
         "start.json",
         "within ±1e14",
+    );
+}
+
+/// The default start is drawn on the target's length scale `1/c`, where the weights
+/// `exp(−c‖x_i − x_j‖)` are the paper's at `c = 1`. In the unit square the hexagon's
+/// spectrum at c = 1000 started as a network of weights below e⁻¹⁰⁰, outside the
+/// barrier's set, and the robots had to be contracted into it first.
+#[test]
+fn the_default_start_is_on_the_targets_length_scale() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = 1000.0;
+    let target = dir.path().join("hex-large-c.json");
+    std::fs::write(
+        &target,
+        serde_json::json!({
+            "dim": 2, "c": c, "metric": "l2", "tolerance": 1e-4,
+            "eigenvalues": [-0.5173, -0.4771, -0.4095, -0.4095, 0.0556, 0.0556, 1.7020],
+        })
+        .to_string(),
+    )
+    .unwrap();
+    let out_dir = dir.path().join("out");
+    let (t, o) = (target.to_str().unwrap(), out_dir.to_str().unwrap());
+    let v = json_ok(&run(&["flow", t, "--horizon", "5", "--out", o, "--json"]));
+    assert_eq!(v["start"]["in_feasible_set"], true, "{:#}", v["start"]);
+    // The start's rows of the trajectory: inside the box of side 1/c.
+    let csv = std::fs::read_to_string(out_dir.join("trajectory.csv")).unwrap();
+    let start: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .take_while(|f| f[0] == "0")
+        .flat_map(|f| [f[2].parse::<f64>().unwrap(), f[3].parse().unwrap()])
+        .collect();
+    assert_eq!(start.len(), 14);
+    assert!(
+        start.iter().all(|v| (0.0..1.0 / c).contains(v)),
+        "{start:?}"
     );
 }
 

@@ -122,6 +122,48 @@ fn the_pipeline_drives_the_robots_to_the_designed_formation_through_the_filter()
     }
 }
 
+/// The design is the best exactly feasible formation of either search. On 10 robots in a
+/// 2 × 2 × 1 box under ℓ1 the L-BFGS comparison reached λ₂ = 2.599 while the iterated
+/// SDP's best was 2.527, and the design (and so `formation.json` and the pipeline's goal)
+/// had been the SDP's.
+#[test]
+fn the_design_keeps_the_better_of_the_two_searches() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("box-3d-l1.json");
+    std::fs::write(
+        &p,
+        r#"{"objective": "max_algebraic_connectivity", "n": 10, "dim": 3, "c": 1.0,
+            "metric": "l1", "spacing": 1.0, "workspace": {"min": [0, 0, 0], "max": [2, 2, 1]}}"#,
+    )
+    .unwrap();
+    let v = json_ok(&run(&["optimize", p.to_str().unwrap(), "--json"]));
+    let lambda = v["algebraic_connectivity"].as_f64().unwrap();
+    let sdp = v["iterated_sdp_connectivity"].as_f64().unwrap();
+    let lbfgs = &v["lbfgs"];
+    assert!(lambda >= sdp, "{lambda} < the SDP's {sdp}");
+    if lbfgs["feasible"] == true {
+        let l = lbfgs["algebraic_connectivity"].as_f64().unwrap();
+        assert!(lambda >= l - 1e-12, "{lambda} < L-BFGS's {l}");
+    }
+    assert!(
+        lambda > 2.55,
+        "λ₂ {lambda}: neither search reached 2.599 here"
+    );
+    let expected = if lambda > sdp {
+        "lbfgs"
+    } else {
+        "iterated_sdp"
+    };
+    assert_eq!(v["found_by"], expected);
+    // The formation reported is the one measured: λ₂ recomputed from its rows.
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v["formation"].clone()).unwrap();
+    let f = spectral_design::Formation::from_rows(&rows).unwrap();
+    let model = spectral_design::NetworkModel::new(3, 1.0, spectral_design::Metric::L1).unwrap();
+    let again = spectral_design::design::connectivity::algebraic_connectivity(&model, &f);
+    assert!((again - lambda).abs() < 1e-12, "{again} vs {lambda}");
+    assert!(v["violation"].as_f64().unwrap() == 0.0);
+}
+
 #[test]
 fn commands_without_meaning_for_an_objective_are_one_line_errors() {
     let path = target("connectivity/seven.json");

@@ -236,6 +236,35 @@ fn exported_formations_meet_spacing_and_workspace() {
             assert!(out.join(f).exists(), "{f}");
         }
     }
+    // Run again into grid9's directory with --keep 1: the directory holds that run alone.
+    // `solution-2.json` and `-3` of the run above had stayed beside the new formation.
+    let out = dir.path().join("grid9-spaced.json");
+    assert!(out.join("solution-2.json").exists());
+    std::fs::write(out.join("notes.txt"), "the user's own").unwrap();
+    let again = run(&[
+        "optimize",
+        &target("grid9-spaced.json"),
+        "--out",
+        &out.to_string_lossy(),
+    ]);
+    assert!(again.status.success());
+    let mut left: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(
+        left,
+        [
+            ".spectral-design-files",
+            "eigenvalue_errors.svg",
+            "eigenvalues.svg",
+            "formation.csv",
+            "formation.json",
+            "formation.svg",
+            "notes.txt",
+        ],
+    );
 }
 
 #[test]
@@ -688,6 +717,46 @@ fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
             "{what}: {} starts",
             r.starts
         );
+        recheck(&t, &model, &l, &r, &what);
+    }
+}
+
+/// Spectra of formations within a communication range are designed by the default 16
+/// starts. The starts' box had been matched to the untruncated weights, so within the
+/// range the starts were sparser than the target, and none of 16 reached the spectrum of
+/// 10 random robots at R = 0.8 (errors 0.06–0.26 over six such formations).
+#[test]
+fn spectra_within_a_communication_range_are_designed() {
+    for (seed, n, d, metric, range, matrix) in [
+        (1, 10, 2, Metric::L2, 0.8, "adjacency"),
+        (2, 15, 3, Metric::L2, 1.0, "adjacency"),
+        (3, 30, 2, Metric::L1, 1.0, "adjacency"),
+        (4, 12, 2, Metric::L2, 0.8, "laplacian"),
+    ] {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let side = (n as f64 / 10.0).powf(1.0 / d as f64).max(1.0);
+        let x: Vec<f64> = (0..n * d).map(|_| side * rng.random::<f64>()).collect();
+        let formation = Target::from_json(
+            &serde_json::json!({"dim": d, "c": 1.0, "metric": metric.name(), "range": range,
+                "matrix": matrix, "formation": x.chunks(d).collect::<Vec<_>>()})
+            .to_string(),
+        )
+        .unwrap();
+        let model = formation.model;
+        let l = eigenvalues(&model.spectral_matrix(&x));
+        let t = Target::from_json(
+            &serde_json::json!({"dim": d, "c": 1.0, "metric": metric.name(), "range": range,
+                "matrix": matrix, "eigenvalues": l})
+            .to_string(),
+        )
+        .unwrap();
+        let ts = TargetSpectrum::resolve(&t);
+        let r = Designer::new(&t, &ts, DesignSettings::default())
+            .unwrap()
+            .run(&check(&t));
+        let what = format!("n = {n}, d = {d}, {metric:?}, R = {range}, {matrix}");
+        assert!(r.successes >= 1, "{what}: error {:e}", r.max_error);
+        assert_eq!(r.verdict, Verdict::Realizable, "{what}");
         recheck(&t, &model, &l, &r, &what);
     }
 }

@@ -216,6 +216,26 @@ fn from_start_file_is_used_and_a_start_violating_the_radius_is_refused() {
     assert_bad_input(&out, "start.json", "closer than the safety radius 0.6");
 }
 
+/// Without `--out` the CSV alone is on stdout, so `sweep … > runs.csv` is a CSV file: the
+/// summary table had followed it there, and CSV readers choked on its rows.
+#[test]
+fn a_sweep_without_out_prints_only_csv_on_stdout() {
+    let out = run(&["sweep", &target("hex.json"), "--seeds", "1..2"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<&str> = csv.lines().filter(|l| !l.is_empty()).collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert!(rows[0].starts_with("seed,"), "{csv}");
+    let fields = rows[0].split(',').count();
+    assert!(rows.iter().all(|r| r.split(',').count() == fields), "{csv}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("success rate"), "{err}");
+}
+
 #[test]
 fn sweep_rows_match_the_bare_command_and_summarise() {
     let dir = tempfile::tempdir().unwrap();
@@ -471,8 +491,10 @@ fn a_tight_workspace_gets_a_lattice_start() {
     ] {
         let d = min.len();
         let w = Workspace::new(min.clone(), max.clone()).unwrap();
+        let model =
+            spectral_design::NetworkModel::new(d, 1.0, spectral_design::Metric::L2).unwrap();
         for seed in 1..=3 {
-            let f = random_safe_start(n, d, seed, Some(r), Some(&w))
+            let f = random_safe_start(&model, n, seed, Some(r), Some(&w))
                 .unwrap_or_else(|e| panic!("{n} robots in {d}-D: {e}"));
             assert!(min_euclidean_distance(f.coords(), d).0 >= r);
             for (k, v) in f.coords().iter().enumerate() {
@@ -482,5 +504,6 @@ fn a_tight_workspace_gets_a_lattice_start() {
     }
     // More than the densest lattice holds is still refused.
     let w = Workspace::new(vec![0.0, 0.0], vec![1.0, 1.0]).unwrap();
-    assert!(random_safe_start(30, 2, 1, Some(0.3), Some(&w)).is_err());
+    let plane = spectral_design::NetworkModel::new(2, 1.0, spectral_design::Metric::L2).unwrap();
+    assert!(random_safe_start(&plane, 30, 1, Some(0.3), Some(&w)).is_err());
 }

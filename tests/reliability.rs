@@ -389,7 +389,9 @@ fn a_filtered_flow_whose_bdf_stalls_hands_over_to_projected_euler() {
     assert!(r.motion.safety.as_ref().unwrap().min_euclidean_distance >= radius);
 }
 
-/// The flow of `t` through `filter` from the seeded safe start.
+/// The flow of `t` through `filter` from the seeded safe start on the unit length scale
+/// (as `c = 1` draws it): the starts the sweeps that found these flows ran from, before
+/// the default start moved to the target's scale `1/c`.
 fn filtered_flow(
     t: &Target,
     filter: SafetyFilter,
@@ -403,7 +405,8 @@ fn filtered_flow(
         .unwrap()
         .with_safety(filter)
         .unwrap();
-    let start = random_safe_start(t.n, t.model.dim, 1, Some(radius), None).unwrap();
+    let unit = spectral_design::NetworkModel::new(t.model.dim, 1.0, t.model.metric).unwrap();
+    let start = random_safe_start(&unit, t.n, 1, Some(radius), None).unwrap();
     controller.flow(&start).unwrap().report
 }
 

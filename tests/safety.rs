@@ -351,7 +351,7 @@ fn filtered_flows_stay_in_the_barriers_set_and_reach_their_end() {
     let (n, r) = (30, 0.1);
     let (controller, model) = filtered_controller(n, 30, r);
     for seed in 1..=3 {
-        let start = pipeline::random_safe_start(n, 2, seed, Some(r), None).unwrap();
+        let start = pipeline::random_safe_start(&model, n, seed, Some(r), None).unwrap();
         let flow = controller.flow(&start).unwrap();
         let m = &flow.report.motion;
         assert_reached_its_end(m, &format!("seed {seed}"));
@@ -689,7 +689,7 @@ fn a_filtered_flow_of_fifty_robots_keeps_the_radius_and_f_with_the_default_metho
     // every state after the entry is inside F, and the flow reaches its end.
     let (n, r) = (50, 0.1);
     let (controller, model) = filtered_controller(n, 50, r);
-    let start = pipeline::random_safe_start(n, 2, 1, Some(r), None).unwrap();
+    let start = pipeline::random_safe_start(&model, n, 1, Some(r), None).unwrap();
     let flow = controller.flow(&start).unwrap();
     let m = &flow.report.motion;
     assert_reached_its_end(m, "50 robots");
@@ -723,7 +723,7 @@ fn an_l1_tie_moves_as_one_through_the_filter() {
         .unwrap()
         .with_safety(SafetyFilter::new(r, 2).unwrap())
         .unwrap();
-    let start = pipeline::random_safe_start(t.n, 2, 1, Some(r), None).unwrap();
+    let start = pipeline::random_safe_start(&t.model, t.n, 1, Some(r), None).unwrap();
     let flow = controller.flow(&start).unwrap();
     let m = &flow.report.motion;
     assert_reached_its_end(m, "t023");

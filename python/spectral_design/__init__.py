@@ -107,8 +107,8 @@ def flow(
 ):
     """The paper's gradient controller u = -grad(f_s + b_s) (``spectral-design flow --json``).
 
-    From ``start`` (an (n, d) array; default a random start in the unit square or cube
-    from ``seed``), matching the first ``moments`` moments (default min(4, the target's
+    From ``start`` (an (n, d) array; default a random start from ``seed``, uniform in
+    the workspace, else in the unit square or cube in units of ``1/c``), matching the first ``moments`` moments (default min(4, the target's
     ``moments_to_match``)), or the eigenvalues with ``cost="eigen"`` ("weighted" weighs
     the moments), up to ``horizon``. The report (``final_formation``,
     ``max_eigenvalue_error``, ``ended_by``, ...) with the trajectory as ``t`` (T,) and

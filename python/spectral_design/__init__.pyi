@@ -52,7 +52,8 @@ def flow(
     safety_radius: Optional[float] = None,
 ) -> dict[str, Any]:
     """The paper's gradient controller u = -grad(f_s + b_s) from ``start`` (an (n, d)
-    array; default a random start in the unit square or cube from ``seed``), matching
+    array; default a random start from ``seed``, uniform in the workspace, else in the unit
+    square or cube in units of ``1/c``), matching
     the first ``moments`` moments (default min(4, the target's moments_to_match)) or the
     eigenvalues (``cost="eigen"``), up to ``horizon``.
 

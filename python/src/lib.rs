@@ -15,7 +15,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use serde_json::Value;
 
-use spectral_design::control::flow::{CostKind, random_start};
+use spectral_design::control::flow::CostKind;
 use spectral_design::design::connectivity::{
     ConnectivityError, ConnectivitySettings, maximize_connectivity,
 };
@@ -379,18 +379,15 @@ fn flow<'py>(
                 .map_err(|e| PyValueError::new_err(format!("start: {}", one_line(&e))))?;
             f
         }
-        // As the CLI's: with a radius, a random start that keeps it (in the workspace).
-        None => match safety_radius {
-            Some(r) => random_safe_start(
-                t.n,
-                t.model.dim,
-                seed,
-                Some(r),
-                t.constraints.workspace.as_ref(),
-            )
-            .map_err(|e| g.bad(&e))?,
-            None => random_start(t.n, t.model.dim, seed),
-        },
+        // As the CLI's: in the workspace, on the length scale 1/c, keeping the radius.
+        None => random_safe_start(
+            &t.model,
+            t.n,
+            seed,
+            safety_radius,
+            t.constraints.workspace.as_ref(),
+        )
+        .map_err(|e| g.bad(&e))?,
     };
     let flow = py
         .detach(|| controller.flow(&start))

@@ -9,7 +9,6 @@ use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 
 use spectral_design::Target;
-use spectral_design::control::flow::random_start;
 use spectral_design::control::{
     Controller, CostKind, FlowError, FlowSettings, Integrator, SafetyFilter,
 };
@@ -56,7 +55,8 @@ struct Cli {
 #[derive(Args, Clone)]
 struct RunArgs {
     /// Seed of the random start (uniform in the workspace, else in the unit square/cube,
-    /// beyond 10 robots in the box of the paper's density) and of the design.
+    /// beyond 10 robots in the box of the paper's density, in units of the target's length
+    /// scale 1/c) and of the design.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Start formation (array of rows, or an object with `formation`); default: random.
@@ -148,15 +148,26 @@ struct MotionArgs {
     /// safety QP per step, the velocity held over the step).
     #[arg(long, value_enum, default_value_t = IntegratorArg::Auto)]
     integrator: IntegratorArg,
-    /// Trajectory samples kept per motion (log-spaced early, uniform later), besides the
-    /// start and the end; at most 1000000.
+    /// Trajectory samples kept per motion, the start and the end among them (log-spaced
+    /// early, uniform later; fewer where the integrator's steps are longer than their
+    /// spacing); at most 1000000.
     #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_SAMPLES, value_parser = count)]
     samples: usize,
     /// Step limit of the gradient flow: a flow that reaches it stops there and says so
     /// (the explicit Dormand–Prince can need a million steps on a stiff flow, about a
-    /// minute for 10 robots). With --decentralized it bounds the control steps.
-    #[arg(long, value_name = "N", default_value_t = spectral_design::control::motion::DEFAULT_MAX_STEPS, value_parser = count)]
-    max_steps: usize,
+    /// minute for 10 robots). With --decentralized it bounds the control steps, and a
+    /// horizon beyond the default limit is refused before the first step
+    /// [default: 1000000].
+    #[arg(long, value_name = "N", value_parser = count)]
+    max_steps: Option<usize>,
+}
+
+impl MotionArgs {
+    /// The step limit, given or default.
+    fn max_steps(&self) -> usize {
+        self.max_steps
+            .unwrap_or(spectral_design::control::motion::DEFAULT_MAX_STEPS)
+    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy)]
@@ -200,8 +211,9 @@ struct FlowArgs {
     /// Start formation (array of rows, or an object with `formation`); default: random.
     #[arg(long, value_name = "START.json")]
     from: Option<PathBuf>,
-    /// Seed of the random start, uniform in the unit square/cube as in the paper (beyond
-    /// 10 robots in the box that keeps its density, 10 robots per unit area).
+    /// Seed of the random start: uniform in the workspace, else in the unit square/cube as
+    /// in the paper (beyond 10 robots in the box that keeps its density, 10 robots per
+    /// unit area), in units of the target's length scale 1/c.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Number of moments matched, 1..=n [default: the target's `moments_to_match`, else
@@ -316,7 +328,8 @@ enum Command {
         /// A motion succeeds when its final max eigenvalue error is at most this.
         #[arg(long, default_value_t = 0.15)]
         tolerance: f64,
-        /// Write sweep.csv and summary.json into this directory (default: CSV on stdout).
+        /// Write sweep.csv and summary.json into this directory (default: CSV on stdout,
+        /// the summary on stderr).
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
         #[command(flatten)]
@@ -463,7 +476,7 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         .with_cost(cost)
         .with_integrator(args.motion.integrator.method())
         .with_samples(args.motion.samples)
-        .and_then(|s| s.with_max_steps(args.motion.max_steps))
+        .and_then(|s| s.with_max_steps(args.motion.max_steps()))
         .map_err(|e| bad(path, e))?;
     if let Some(h) = args.horizon {
         settings = settings.with_horizon(h).map_err(|e| bad(path, e))?;
@@ -504,14 +517,25 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
             controller.check_start(&f).map_err(|e| bad(p, e))?;
             f
         }
-        None => match args.safety_radius {
-            Some(r) => random_safe_start(target.n, target.model.dim, args.seed, Some(r), workspace)
-                .map_err(|e| bad(path, e))?,
-            None => random_start(target.n, target.model.dim, args.seed),
-        },
+        None => random_safe_start(
+            &target.model,
+            target.n,
+            args.seed,
+            args.safety_radius,
+            workspace,
+        )
+        .map_err(|e| bad(path, e))?,
     };
     if args.decentralized {
-        return run_decentralized(path, &target, &controller, &start, args, out);
+        return run_decentralized(
+            path,
+            &target,
+            &controller,
+            settings_horizon,
+            &start,
+            args,
+            out,
+        );
     }
     prepare_output(args.out.as_deref())?;
     let bar = FlowProgress::new(settings_horizon, out.json);
@@ -529,7 +553,7 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     if out.json {
         println!("{}", serde_json::to_string_pretty(&flow.report)?);
     } else {
-        print!("{}", report::flow_table(&target, &flow.report));
+        print!("{}", report::flow_table(&target, &flow.report, true));
     }
     Ok(())
 }
@@ -539,6 +563,7 @@ fn run_decentralized(
     path: &std::path::Path,
     target: &Target,
     controller: &Controller,
+    horizon: f64,
     start: &spectral_design::Formation,
     args: &FlowArgs,
     out: Output,
@@ -557,6 +582,22 @@ fn run_decentralized(
             .with_control_period(t)
             .map_err(|e| BadInput(format!("--control-period: {e}")))?;
     }
+    // A million control steps of message passing take minutes, so a horizon the default
+    // step limit cannot reach is refused up front. A limit the user set is a bounded run
+    // they asked for, and it stops at its limit as the centralized flow does.
+    let period = settings.control_period();
+    let steps = horizon / period;
+    let limit = args.motion.max_steps();
+    if args.motion.max_steps.is_none() && steps > limit as f64 * (1.0 + 1e-9) {
+        return Err(bad(
+            path,
+            format!(
+                "the horizon {horizon} at the control period {period} takes {steps:.3e} \
+                 control steps, more than the step limit {limit}: raise --control-period \
+                 or --max-steps, or shorten --horizon"
+            ),
+        ));
+    }
     let robots = DecentralizedController::new(controller, settings).map_err(|e| bad(path, e))?;
     prepare_output(args.out.as_deref())?;
     let run = robots.flow(start).map_err(|e| bad(path, e))?;
@@ -571,7 +612,7 @@ fn run_decentralized(
     if out.json {
         println!("{}", serde_json::to_string_pretty(&run.report)?);
     } else {
-        print!("{}", report::flow_table(target, &run.report.flow));
+        print!("{}", report::flow_table(target, &run.report.flow, false));
         print!("{}", report::decentralized_table(&run.report.decentralized));
     }
     Ok(())
@@ -701,7 +742,7 @@ fn pipeline_settings_for(
     let mut settings = PipelineSettings::for_constraints(model, constraints)
         .with_starts(args.starts.unwrap_or(DEFAULT_STARTS))
         .and_then(|s| s.with_samples(args.motion.samples))
-        .and_then(|s| s.with_max_steps(args.motion.max_steps))
+        .and_then(|s| s.with_max_steps(args.motion.max_steps()))
         .map_err(|e| bad(path, e))?
         .with_integrator(args.motion.integrator.method());
     if let Some(h) = args.horizon {
@@ -1027,10 +1068,11 @@ fn run_sweep(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({"runs": rows, "summary": summary}))?
         );
+    } else if out_dir.is_none() {
+        // The CSV is the data and stdout stays parseable; the summary is for the reader.
+        println!("{csv}");
+        eprint!("{}", report::sweep_table(&summary));
     } else {
-        if out_dir.is_none() {
-            println!("{csv}");
-        }
         print!("{}", report::sweep_table(&summary));
     }
     Ok(())

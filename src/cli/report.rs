@@ -16,11 +16,47 @@ pub fn numbers(v: &[f64], precision: usize) -> String {
     format!("[{}]", parts.join(", "))
 }
 
-/// A formation, one robot per line, under a heading.
+/// A length at a fixed precision, scientific below 10⁻³ and from 10⁷ on. Lengths live
+/// on the target's scale `1/c`: at c = 10⁴ a formation is 10⁻⁴ wide, and a fixed six
+/// decimals printed its distances as 0.000000.
+struct Len(f64);
+
+impl std::fmt::Display for Len {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = f.precision().unwrap_or(6);
+        let x = self.0.abs();
+        if self.0.is_finite() && x != 0.0 && !(1e-3..1e7).contains(&x) {
+            write!(f, "{:.*e}", p, self.0)
+        } else {
+            write!(f, "{:.*}", p, self.0)
+        }
+    }
+}
+
+/// Lengths on one scale, as [`numbers`], but all scientific when the largest is below
+/// 10⁻³ (a formation on the scale of a large `c`).
+fn lengths(v: &[f64], precision: usize) -> String {
+    let largest = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    if largest > 0.0 && largest < 1e-3 {
+        let parts: Vec<String> = v.iter().map(|&x| format!("{x:.precision$e}")).collect();
+        format!("[{}]", parts.join(", "))
+    } else {
+        numbers(v, precision)
+    }
+}
+
+/// A formation, one robot per line, under a heading, on the formation's own scale.
 fn formation_rows(s: &mut String, heading: &str, rows: &[Vec<f64>]) {
     let _ = writeln!(s, "{heading}");
+    let largest = rows.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+    let small = largest > 0.0 && largest < 1e-3;
     for (i, row) in rows.iter().enumerate() {
-        let _ = writeln!(s, "  {i:>3}  {}", numbers(row, 6));
+        let text = if small {
+            lengths(row, 6)
+        } else {
+            numbers(row, 6)
+        };
+        let _ = writeln!(s, "  {i:>3}  {text}");
     }
 }
 
@@ -74,9 +110,13 @@ pub fn check_table(r: &CheckReport) -> String {
 }
 
 /// A flow's summary as text.
+///
+/// `filter_available`: whether `--safety-radius` applies to this run (the decentralized
+/// controller has no safety filter, so it is not suggested there).
 pub fn flow_table(
     target: &spectral_design::Target,
     r: &spectral_design::control::FlowReport,
+    filter_available: bool,
 ) -> String {
     let mut s = String::new();
     let _ = writeln!(
@@ -129,7 +169,7 @@ pub fn flow_table(
     let _ = writeln!(
         s,
         "min distance along path: {:.4}",
-        r.motion.path.min_distance
+        Len(r.motion.path.min_distance)
     );
     if let Some(f) = &r.motion.safety {
         let _ = writeln!(
@@ -139,7 +179,7 @@ pub fn flow_table(
             format_setting(f.filter.radius),
             format_setting(f.filter.gain),
             format_setting(f.filter.max_speed),
-            f.min_euclidean_distance,
+            Len(f.min_euclidean_distance),
             f.qp_solves,
             f.passed_unchanged
         );
@@ -153,8 +193,10 @@ pub fn flow_table(
     );
     let _ = writeln!(
         s,
-        "path length per robot:   {} (total {total:.4}, max {max:.4})",
-        numbers(&r.motion.path.path_length, 3)
+        "path length per robot:   {} (total {:.4}, max {:.4})",
+        lengths(&r.motion.path.path_length, 3),
+        Len(total),
+        Len(max)
     );
     let _ = writeln!(
         s,
@@ -183,8 +225,10 @@ pub fn flow_table(
                 format_quantity(last),
                 if r.motion.safety.is_some() {
                     ""
-                } else {
+                } else if filter_available {
                     "; the safety filter (--safety-radius) keeps them inside"
+                } else {
+                    "; the decentralized controller has no safety filter to keep them inside"
                 }
             );
         } else if most > 0.0 {
@@ -284,7 +328,7 @@ pub fn design_table(
     let _ = writeln!(
         s,
         "min distance: {:.6}{}; constraint violation {:.1e}",
-        r.min_distance,
+        Len(r.min_distance),
         if spacing > 0.0 {
             format!(" (spacing {spacing})")
         } else {
@@ -363,7 +407,9 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
                 .map(|d| {
                     format!(
                         "total travel {:.4} after aligning ({} candidate isometries); {}",
-                        d.alignment.total_travel, d.alignment.candidates, d.motion.stop_reason
+                        Len(d.alignment.total_travel),
+                        d.alignment.candidates,
+                        d.motion.stop_reason
                     )
                 })
                 .unwrap_or_default(),
@@ -456,7 +502,12 @@ pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
             format_quantity(d)
         );
     }
-    let _ = writeln!(s, "min distance along any path: {:.4}", m.min_distance);
+    let _ = if m.min_distance.is_finite() {
+        writeln!(s, "min distance along any path: {:.4}", Len(m.min_distance))
+    } else {
+        // No run moved (every one failed before its motions): "inf" read as a measurement.
+        writeln!(s, "min distance along any path: none (no motion ran)")
+    };
     let _ = writeln!(s, "runs stopped by the safety filter: {}", m.safety_stops);
     s
 }
@@ -544,8 +595,18 @@ pub fn connectivity_table(
     let _ = writeln!(s, "eigenvalues: {}", numbers(&r.eigenvalues, 6));
     let _ = writeln!(
         s,
-        "algebraic connectivity λ₂: {:.10}",
-        r.algebraic_connectivity
+        "algebraic connectivity λ₂: {:.10}{}",
+        r.algebraic_connectivity,
+        match r.found_by {
+            spectral_design::design::connectivity::ConnectivityMethod::IteratedSdp => {
+                String::new()
+            }
+            m => format!(
+                " (found by {}; the iterated SDP's best {:.10})",
+                m.name(),
+                r.iterated_sdp_connectivity
+            ),
+        }
     );
     let _ = writeln!(
         s,
@@ -576,7 +637,9 @@ pub fn connectivity_table(
     let _ = writeln!(
         s,
         "min distance: {:.10} (spacing {}); constraint violation {:.1e}",
-        r.min_distance, t.constraints.spacing, r.violation
+        Len(r.min_distance),
+        t.constraints.spacing,
+        r.violation
     );
     let _ = writeln!(s, "compute: {:.3} s", r.time_s);
     s
@@ -597,8 +660,9 @@ pub fn objective_pipeline_table(
     );
     let _ = writeln!(
         s,
-        "design: λ₂ = {:.10} by iterated SDP in {:.3} s (best lattice patch {}; start {:.6})",
+        "design: λ₂ = {:.10} by {} in {:.3} s (best lattice patch {}; start {:.6})",
         r.design.algebraic_connectivity,
+        r.design.found_by.name(),
         r.design.time_s,
         r.design
             .lattice
@@ -613,7 +677,9 @@ pub fn objective_pipeline_table(
     let _ = writeln!(
         s,
         "direct: {}; total travel {:.4}, max {:.4}",
-        r.direct.motion.stop_reason, path.total_path_length, path.max_path_length
+        r.direct.motion.stop_reason,
+        Len(path.total_path_length),
+        Len(path.max_path_length)
     );
     let _ = writeln!(
         s,
@@ -631,7 +697,8 @@ pub fn objective_pipeline_table(
     let _ = writeln!(
         s,
         "min distance along the path: {:.6} (spacing {})",
-        path.min_distance, t.constraints.spacing
+        Len(path.min_distance),
+        t.constraints.spacing
     );
     let _ = writeln!(
         s,

@@ -70,7 +70,7 @@ pub enum FlowError {
         d: usize,
     },
     /// Two robots of the start coincide.
-    #[error("start formation has robots {0} and {1} at the same position")]
+    #[error("start formation has robots {0} and {1} at the same position (closer than 1e-150)")]
     Coincident(usize, usize),
     /// A setting is out of range.
     #[error(transparent)]
@@ -87,6 +87,13 @@ pub enum FlowError {
         /// Robots.
         n: usize,
     },
+    /// A moment cost of `m_1` alone on an adjacency target: `m_1 = tr(A)/n = 0` for every
+    /// formation, so the flow "converges" at once and nothing moves.
+    #[error(
+        "1 moment asked for: the adjacency's m_1 = tr(A)/n is 0 for every formation, so \
+         matching it alone moves nothing; match at least 2 moments"
+    )]
+    TrivialMoments,
     /// Moments asked for beyond the double range.
     #[error(transparent)]
     MomentOverflow(#[from] crate::design::realizability::MomentOverflow),
@@ -244,7 +251,7 @@ impl FlowSettings {
         self
     }
 
-    /// How many trajectory samples to keep besides the start and the end (default
+    /// About how many trajectory samples to keep, the start and the end among them (default
     /// [`DEFAULT_SAMPLES`], from 1 to [`MAX_SAMPLES`]). Memory does not grow with the
     /// number of steps.
     pub fn with_samples(mut self, samples: usize) -> Result<Self, FlowError> {
@@ -951,6 +958,12 @@ impl Controller {
                 available,
                 n,
             });
+        }
+        if s == 1
+            && target.model.matrix == crate::model::network::NetworkMatrix::Adjacency
+            && matches!(settings.cost, CostKind::Moments | CostKind::Weighted)
+        {
+            return Err(FlowError::TrivialMoments);
         }
         let target_moments: Vec<f64> = spectrum.leading_moments(s)?.to_vec();
         // The Laplacian's eigenvalues sit near the weighted degrees, so its unscaled

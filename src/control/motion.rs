@@ -215,7 +215,8 @@ pub struct Integration {
     pub max_steps: usize,
     /// The method.
     pub integrator: Integrator,
-    /// How many trajectory samples to keep (besides the start and the end).
+    /// About how many trajectory samples to keep, the start and the end among them
+    /// ([`sample_times`]).
     pub samples: usize,
 }
 

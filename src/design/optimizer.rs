@@ -756,19 +756,26 @@ impl<'a> Designer<'a> {
         let (order, power) = weight_moment(model.matrix);
         let rate = power as f64 * model.c;
         let sides_at = |side: f64| -> Vec<f64> { caps.iter().map(|&w| side.min(w)).collect() };
+        // `a^power` at a distance: within a communication range with its cutoff, which a
+        // box matched to the untruncated weights ignored, so the starts were sparser than
+        // the target by the links out of range (10 robots within R = 0.8: no start of 16
+        // reached the spectrum of a formation).
+        let weight_power = |dist: f64| -> f64 {
+            match model.range {
+                None => (-rate * dist).exp(),
+                Some(_) => model.weight_at(dist).powi(power),
+            }
+        };
         let moment_at = |side: f64| -> f64 {
             let sides = sides_at(side);
             let sum: f64 = if sides.iter().all(|&s| s == side) {
-                distances
-                    .iter()
-                    .map(|dist| (-rate * side * dist).exp())
-                    .sum()
+                distances.iter().map(|dist| weight_power(side * dist)).sum()
             } else {
                 differences
                     .chunks(d)
                     .map(|delta| {
                         let scaled = delta.iter().zip(&sides).map(|(t, s)| t * s);
-                        (-rate * model.metric.length(scaled)).exp()
+                        weight_power(model.metric.length(scaled))
                     })
                     .sum()
             };

@@ -357,7 +357,7 @@ pub enum TargetProblem {
         n: usize,
     },
     /// Two robots of a formation target at the same position.
-    #[error("robots {i} and {j} are at the same position")]
+    #[error("robots {i} and {j} are at the same position (closer than 1e-150)")]
     Coincident {
         /// First robot (0-based).
         i: usize,

@@ -672,12 +672,27 @@ impl Formation {
         min_pair_distance(&self.coords, self.dim, metric)
     }
 
-    /// The first pair of robots at exactly the same position, if any.
+    /// The first pair of robots at the same position, if any: closer than
+    /// [`COINCIDENT`] in ℓ1.
+    ///
+    /// ```
+    /// # use spectral_design::Formation;
+    /// assert_eq!(Formation::new(1, vec![0.0, 1.0, 1e-300]).unwrap().coincident_pair(), Some((0, 2)));
+    /// assert_eq!(Formation::new(1, vec![0.0, 1.0, 1e-100]).unwrap().coincident_pair(), None);
+    /// ```
     pub fn coincident_pair(&self) -> Option<(usize, usize)> {
         let (dist, i, j) = self.min_distance(Metric::L1);
-        (dist == 0.0).then_some((i, j))
+        (dist < COINCIDENT).then_some((i, j))
     }
 }
+
+/// Robots closer than this (in ℓ1) are at the same position. Below about 1.5·10⁻¹⁵⁴
+/// the squared differences of an ℓ2 distance underflow to zero, so the distance and its
+/// gradient vanish: robots 10⁻³⁰⁰ apart had a gradient of exactly zero, and the flow
+/// stopped at once as "converged" at eigenvalue error 4.3. Nothing is lost: even at the
+/// largest `c`, 10¹⁰⁰, robots 10⁻¹⁵⁰ apart have `c‖x_i − x_j‖ ≤ 10⁻⁵⁰`, a link weight of
+/// 1 to the last bit.
+pub const COINCIDENT: f64 = 1e-150;
 
 /// The side of the default random start box for `n` robots in `dim` dimensions: the unit
 /// square (cube, segment) of the paper, which places 10 robots in it, for up to 10 robots,

@@ -419,11 +419,12 @@ pub struct ObjectiveTarget {
 }
 
 impl ObjectiveTarget {
-    /// The display name: its `name`, or what it asks for.
+    /// The display name: its `name`, or what it asks for. No `n`: every report puts
+    /// it beside the name.
     pub fn display_name(&self) -> String {
         self.name
             .clone()
-            .unwrap_or_else(|| format!("{}, n = {}", self.objective.name(), self.n))
+            .unwrap_or_else(|| self.objective.name().to_string())
     }
 
     /// A Laplacian formation target for `formation` under this target's model and
@@ -713,7 +714,9 @@ impl Target {
             .unwrap_or(DEFAULT_FLOW_MOMENTS.min(self.moments_available()))
     }
 
-    /// The target's display name: its `name`, or a description of what it holds.
+    /// The target's display name: its `name`, or a description of what it holds. No
+    /// `n`: every report puts it beside the name (an unnamed target's header read
+    /// "spectrum target, n = 7 (n = 7)").
     pub fn display_name(&self) -> String {
         self.name.clone().unwrap_or_else(|| {
             let what = match self.spec {
@@ -721,7 +724,7 @@ impl Target {
                 Spec::Eigenvalues(_) => "spectrum",
                 Spec::Moments(_) => "moments",
             };
-            format!("{what} target, n = {}", self.n)
+            format!("{what} target")
         })
     }
 

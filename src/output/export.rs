@@ -177,10 +177,51 @@ pub fn positions_csv(x: &[f64], dim: usize) -> String {
     s
 }
 
+/// The file in an output directory that lists, one name per line, what the last
+/// [`write_all`] wrote there.
+pub const MANIFEST: &str = ".spectral-design-files";
+
 /// Write several files into `dir`, each atomically. Files are first written under
 /// temporary names and renamed only when every one has been written, so a failure leaves
 /// no partial set behind.
+///
+/// Files an earlier call wrote into `dir` (its [`MANIFEST`]) that this one does not
+/// rewrite are removed, so a directory holds one run: a pipeline run of another target,
+/// or `optimize --keep 1` after `--keep 3`, had left the earlier run's trajectories or
+/// `solution-2.json` beside the new report. Nothing the manifest does not list is
+/// touched.
+///
+/// ```
+/// use spectral_design::output::export::write_all;
+/// let dir = tempfile::tempdir().unwrap();
+/// write_all(dir.path(), &[("a.txt".into(), b"1".to_vec()), ("b.txt".into(), b"2".to_vec())]).unwrap();
+/// std::fs::write(dir.path().join("mine.txt"), "kept").unwrap();
+/// write_all(dir.path(), &[("a.txt".into(), b"3".to_vec())]).unwrap();
+/// assert!(!dir.path().join("b.txt").exists());
+/// assert!(dir.path().join("mine.txt").exists());
+/// assert_eq!(std::fs::read_to_string(dir.path().join("a.txt")).unwrap(), "3");
+/// ```
 pub fn write_all(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>, ExportError> {
+    let earlier = std::fs::read_to_string(dir.join(MANIFEST)).unwrap_or_default();
+    let written = write_staged(dir, files)?;
+    for name in earlier.lines() {
+        // Only plain names in `dir` are ours to remove: a manifest edited by hand must not
+        // reach outside it.
+        let plain = Path::new(name).file_name().is_some_and(|f| f == name)
+            && !name.starts_with('.')
+            && !files.iter().any(|(n, _)| n == name);
+        let stale = dir.join(name);
+        if plain && stale.is_file() {
+            let _ = std::fs::remove_file(stale);
+        }
+    }
+    let manifest: String = files.iter().map(|(n, _)| format!("{n}\n")).collect();
+    write_staged(dir, &[(MANIFEST.to_string(), manifest.into_bytes())])?;
+    Ok(written)
+}
+
+/// [`write_all`] without the manifest: stage every file, then rename them all.
+fn write_staged(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>, ExportError> {
     let staged: Vec<(PathBuf, PathBuf)> = files
         .iter()
         .map(|(name, _)| {

@@ -131,8 +131,8 @@ pub fn run_objective(
     let start = match start {
         Some(f) => f.clone(),
         None => random_safe_start(
+            &model,
             target.n,
-            model.dim,
             settings.seed,
             safety.map(|f| f.radius),
             target.constraints.workspace.as_ref(),

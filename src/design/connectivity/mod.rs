@@ -453,11 +453,38 @@ impl ActiveConstraints {
     }
 }
 
+/// Which search found a connectivity design.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConnectivityMethod {
+    /// The iterated SDP (Kim–Mesbahi) on Clarabel's PSD cone.
+    IteratedSdp,
+    /// The L-BFGS comparison on a smooth soft-min of `λ_2..λ_n`.
+    Lbfgs,
+}
+
+impl ConnectivityMethod {
+    /// A name for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ConnectivityMethod::IteratedSdp => "iterated SDP",
+            ConnectivityMethod::Lbfgs => "L-BFGS",
+        }
+    }
+}
+
 /// The outcome of [`maximize_connectivity`].
 #[derive(Debug, Clone, Serialize)]
 pub struct ConnectivityReport {
-    /// `λ_2` of the formation's Laplacian.
+    /// `λ_2` of the formation's Laplacian: the best exactly feasible formation either
+    /// search found.
     pub algebraic_connectivity: f64,
+    /// Which search found it. Neither is global: on a 10-robot ℓ1 box in 3-D the L-BFGS
+    /// comparison reached 2.599 where the SDP's best was 2.527, and the design had
+    /// returned the SDP's.
+    pub found_by: ConnectivityMethod,
+    /// The iterated SDP's best `λ_2` (equal to `algebraic_connectivity` when it found it).
+    pub iterated_sdp_connectivity: f64,
     /// The formation, one row per robot, in the target's units.
     pub formation: Vec<Vec<f64>>,
     /// The full Laplacian spectrum, ascending (the first is 0 to rounding).
@@ -982,7 +1009,7 @@ pub fn maximize_connectivity(
             }
         }
     }
-    let Some((best_start, formation, lambda)) = best else {
+    let Some((sdp_start, sdp_formation, sdp_lambda)) = best else {
         // Every start is exactly feasible and a search only moves to points that are, so
         // this cannot happen; it is an error rather than a formation that breaks a
         // constraint.
@@ -1013,6 +1040,27 @@ pub fn maximize_connectivity(
             .is_none_or(|&(_, l, f)| (*feasible, lb.connectivity) > (f, l))
         {
             lbfgs_best = Some((k, lb.connectivity, *feasible));
+        }
+    }
+    // The design is the better of the two searches' exactly feasible formations, each
+    // judged by the same exact λ₂.
+    let (mut best_start, mut formation, mut lambda, mut found_by) = (
+        sdp_start,
+        sdp_formation,
+        sdp_lambda,
+        ConnectivityMethod::IteratedSdp,
+    );
+    for (k, result) in lbfgs_results.iter().enumerate() {
+        let Some(f) = result
+            .as_ref()
+            .filter(|(_, feasible)| *feasible)
+            .and_then(|(x, _)| exact(x.clone()))
+        else {
+            continue;
+        };
+        let l = connectivity(&full, f.coords());
+        if l > lambda {
+            (best_start, formation, lambda, found_by) = (k, f, l, ConnectivityMethod::Lbfgs);
         }
     }
     let lbfgs_time: f64 = outcomes
@@ -1060,6 +1108,8 @@ pub fn maximize_connectivity(
     let start_connectivity = runs[best_start].start_connectivity;
     Ok(ConnectivityReport {
         algebraic_connectivity: lambda,
+        found_by,
+        iterated_sdp_connectivity: sdp_lambda,
         formation: formation.rows(),
         eigenvalues: spectrum::eigenvalues(&full.spectral_matrix(formation.coords())),
         active_constraints: ActiveConstraints::of(&formation, model.metric, constraints),
