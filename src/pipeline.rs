@@ -23,7 +23,7 @@ use crate::design::optimizer::{
 };
 use crate::design::realizability::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
 use crate::model::error::{SettingError, one_line};
-use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
+use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel, uniform_in_box};
 use crate::model::target::{Spec, Target, Workspace};
 
 pub use crate::model::target::DEFAULT_FLOW_MOMENTS;
@@ -743,6 +743,13 @@ pub fn run_observed(
 
 /// The moments the flow matches, and the flow's and the designer's settings, from the
 /// pipeline's.
+/// Whether `settings` can run the pipeline on `target` (the moments it matches, the
+/// stages' own settings), before any work: a sweep checks once rather than failing
+/// every seed.
+pub fn check_settings(target: &Target, settings: &PipelineSettings) -> Result<(), PipelineError> {
+    stage_settings(target, settings).map(|_| ())
+}
+
 fn stage_settings(
     target: &Target,
     settings: &PipelineSettings,
@@ -755,6 +762,10 @@ fn stage_settings(
             n: target.n,
         }
         .into());
+    }
+    // The pipeline's flow matches moments; m_1 alone is no cost on an adjacency target.
+    if s == 1 && target.model.matrix == NetworkMatrix::Adjacency {
+        return Err(FlowError::TrivialMoments.into());
     }
     let flow = FlowSettings::default()
         .with_horizon(settings.horizon)?

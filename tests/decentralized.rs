@@ -455,7 +455,10 @@ fn a_horizon_beyond_the_default_step_limit_is_refused_up_front() {
         "{err}"
     );
     assert!(
-        err.contains("takes 2.000e12 control steps, more than the step limit 1000000"),
+        err.contains(
+            "the horizon 2000 at the control period 1e-9 takes 2e12 control steps, more than \
+             the step limit 1000000"
+        ),
         "{err}"
     );
     // Refused, not run: a million steps take minutes; the check takes the process start.
@@ -473,6 +476,28 @@ fn a_horizon_beyond_the_default_step_limit_is_refused_up_front() {
     ]));
     assert_eq!(v["ended_by"], "horizon", "{}", v["stop_reason"]);
     assert_eq!(v["decentralized"]["control_steps"], 10_000);
+}
+
+/// A horizon of exactly as many control periods as the step limit is reached: the time
+/// was a running sum of the period, which after 10⁵ sums of 0.003 fell short of 300 by
+/// more than its rounding, and the run ended at the step limit "before the horizon".
+#[test]
+fn a_horizon_of_exactly_the_step_limit_is_reached() {
+    let v = json_ok(&run(&[
+        "flow",
+        &target("hex.json"),
+        "--decentralized",
+        "--control-period",
+        "0.003",
+        "--horizon",
+        "300",
+        "--max-steps",
+        "100000",
+        "--json",
+    ]));
+    assert_eq!(v["ended_by"], "horizon", "{}", v["stop_reason"]);
+    assert_eq!(v["decentralized"]["control_steps"], 100_000);
+    assert_eq!(v["t_final"], 300.0);
 }
 
 /// The contraction into F keeps the decentralized controller's speed limit: robots

@@ -183,3 +183,40 @@ fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
     let straight = run.report.alignment.total_travel;
     assert!((run.report.motion.path.total_path_length - straight).abs() < 1e-6 * (1.0 + straight));
 }
+
+/// Design-then-go arrives on the target's length scale `1/c`. Its stopping distance and
+/// its speed at rest had an absolute length 1 in them: the hexagon scaled to c = 10⁸
+/// stopped at an eigenvalue error of 1.4·10⁻³, and at c = 10¹² of 1.77, "every robot
+/// within 7.4e-13 of its goal" on a formation 10⁻¹² wide.
+#[test]
+fn design_then_go_arrives_at_any_length_scale() {
+    use spectral_design::control::Integrator;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let hexagon: Vec<f64> = (0..6)
+        .flat_map(|k| {
+            let a = std::f64::consts::PI * k as f64 / 3.0;
+            [a.cos(), a.sin()]
+        })
+        .chain([0.0, 0.0])
+        .collect();
+    let start = points(&mut rng, 7, 2, 1.0);
+    for c in [1e-6, 1.0, 1e4, 1e8, 1e12] {
+        let model = NetworkModel::new(2, c, Metric::L2).unwrap();
+        let goal: Vec<f64> = hexagon.iter().map(|v| v / c).collect();
+        let x0: Vec<f64> = start.iter().map(|v| v / c).collect();
+        let run = drive(
+            &model,
+            None,
+            &x0,
+            &goal,
+            &[0.0],
+            None,
+            2000.0,
+            Integrator::Bdf,
+        );
+        let m = &run.report.motion;
+        assert!(m.converged, "c = {c}: {}", m.stop_reason);
+        let error = m.outcome.max_eigenvalue_error.unwrap();
+        assert!(error < 1e-9, "c = {c}: eigenvalue error {error:e}");
+    }
+}

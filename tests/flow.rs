@@ -547,11 +547,16 @@ fn flow_bad_input_exits_2() {
     );
     // m_1 = tr(A)/n is 0 for every formation: the flow had "converged" at once, with
     // nothing moved, at eigenvalue error 2.1.
-    assert_bad_input(
-        &run(&["flow", &hex, "--moments", "1"]),
-        "hex.json",
-        "match at least 2 moments",
-    );
+    // The same for the pipeline and the sweep, whose flows match moments: the pipeline
+    // had exited 1 after its design ("the flow stage failed"), the sweep 0 with every
+    // row failed.
+    for args in [
+        vec!["flow", hex.as_str(), "--moments", "1"],
+        vec![hex.as_str(), "--moments", "1"],
+        vec!["sweep", hex.as_str(), "--seeds", "1..2", "--moments", "1"],
+    ] {
+        assert_bad_input(&run(&args), "hex.json", "match at least 2 moments");
+    }
     for (flag, value, needle) in [
         ("--moments", "0", "at least 1"),
         ("--horizon", "0", "finite number > 0"),
@@ -689,6 +694,39 @@ fn the_default_start_is_on_the_targets_length_scale() {
         start.iter().all(|v| (0.0..1.0 / c).contains(v)),
         "{start:?}"
     );
+}
+
+/// The gradient in x carries a factor c, so the convergence test is taken in units of
+/// the target's scale below c = 1: the hexagon at c = 10⁻¹², from a start at its scale,
+/// had a gradient of 2.5·10⁻¹⁰ and "converged" at t = 10⁻⁶ at eigenvalue error 2.1, where
+/// it started.
+#[test]
+fn a_flow_at_a_small_c_does_not_converge_where_it_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let scale = 1e12;
+    let hex: Vec<[f64; 2]> = (0..6)
+        .map(|k| {
+            let a = std::f64::consts::PI * k as f64 / 3.0;
+            [scale * a.cos(), scale * a.sin()]
+        })
+        .chain([[0.0, 0.0]])
+        .collect();
+    let target = dir.path().join("hex-tiny-c.json");
+    std::fs::write(
+        &target,
+        serde_json::json!({"dim": 2, "c": 1.0 / scale, "metric": "l2", "formation": hex})
+            .to_string(),
+    )
+    .unwrap();
+    let v = json_ok(&run(&[
+        "flow",
+        target.to_str().unwrap(),
+        "--horizon",
+        "50",
+        "--json",
+    ]));
+    assert_eq!(v["converged"], false, "{}", v["stop_reason"]);
+    assert_eq!(v["ended_by"], "horizon", "{}", v["stop_reason"]);
 }
 
 /// A positive horizon within the integrator's rounding of the start time is reached at

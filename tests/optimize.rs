@@ -265,6 +265,27 @@ fn exported_formations_meet_spacing_and_workspace() {
             "notes.txt",
         ],
     );
+    // A run whose target is a file of the earlier run keeps it: the flow on
+    // DIR/formation.json writes no formation.json, and had removed its own target.
+    let own = out.join("formation.json");
+    let flow = run(&[
+        "flow",
+        &own.to_string_lossy(),
+        "--horizon",
+        "5",
+        "--out",
+        &out.to_string_lossy(),
+    ]);
+    assert!(
+        flow.status.success(),
+        "{}",
+        String::from_utf8_lossy(&flow.stderr)
+    );
+    assert!(own.exists(), "the flow removed its own target");
+    assert!(
+        !out.join("formation.csv").exists(),
+        "an earlier run's file stayed"
+    );
 }
 
 #[test]

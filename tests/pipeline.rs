@@ -227,7 +227,9 @@ fn a_sweep_without_out_prints_only_csv_on_stdout() {
         String::from_utf8_lossy(&out.stderr)
     );
     let csv = String::from_utf8_lossy(&out.stdout);
-    let rows: Vec<&str> = csv.lines().filter(|l| !l.is_empty()).collect();
+    // No blank line after the last row (a CSV reader reads it as an empty record).
+    assert!(csv.ends_with('\n') && !csv.ends_with("\n\n"), "{csv:?}");
+    let rows: Vec<&str> = csv.lines().collect();
     assert_eq!(rows.len(), 3, "{csv}");
     assert!(rows[0].starts_with("seed,"), "{csv}");
     let fields = rows[0].split(',').count();

@@ -432,9 +432,15 @@ fn prepare_output(dir: Option<&std::path::Path>) -> Result<()> {
     Ok(())
 }
 
-/// Write a command's output files together, listing them on stderr.
-fn write_output(dir: &std::path::Path, files: &[(String, Vec<u8>)]) -> Result<()> {
-    let written = export::write_all(dir, files)
+/// Write a command's output files together, listing them on stderr. `inputs` are the
+/// files the run read (target, start): an earlier run's file among them is not removed.
+fn write_output(
+    dir: &std::path::Path,
+    files: &[(String, Vec<u8>)],
+    inputs: &[Option<&std::path::Path>],
+) -> Result<()> {
+    let inputs: Vec<&std::path::Path> = inputs.iter().flatten().copied().collect();
+    let written = export::write_all_keeping(dir, files, &inputs)
         .map_err(|e| BadInput(format!("cannot write output: {}", one_line(&e))))?;
     for p in written {
         eprintln!("wrote {}", p.display());
@@ -548,7 +554,11 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
         })?;
     bar.finish();
     if let Some(dir) = &args.out {
-        write_output(dir, &export::flow_files(&target, &flow, ""))?;
+        write_output(
+            dir,
+            &export::flow_files(&target, &flow, ""),
+            &[Some(path), args.from.as_deref()],
+        )?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&flow.report)?);
@@ -589,12 +599,23 @@ fn run_decentralized(
     let steps = horizon / period;
     let limit = args.motion.max_steps();
     if args.motion.max_steps.is_none() && steps > limit as f64 * (1.0 + 1e-9) {
+        // Plain numbers where they read plainly; a period of 1e-300 is not 300 zeros.
+        let plain = |v: f64| {
+            if (1e-4..1e9).contains(&v.abs()) {
+                format!("{v}")
+            } else {
+                format!("{v:e}")
+            }
+        };
         return Err(bad(
             path,
             format!(
-                "the horizon {horizon} at the control period {period} takes {steps:.3e} \
-                 control steps, more than the step limit {limit}: raise --control-period \
-                 or --max-steps, or shorten --horizon"
+                "the horizon {} at the control period {} takes {} control steps, more than \
+                 the step limit {limit}: raise --control-period or --max-steps, or shorten \
+                 --horizon",
+                plain(horizon),
+                plain(period),
+                plain(steps.ceil())
             ),
         ));
     }
@@ -607,7 +628,11 @@ fn run_decentralized(
             times: run.times.clone(),
             states: run.states.clone(),
         };
-        write_output(dir, &export::flow_files(target, &flow, ""))?;
+        write_output(
+            dir,
+            &export::flow_files(target, &flow, ""),
+            &[Some(path), args.from.as_deref()],
+        )?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&run.report)?);
@@ -655,7 +680,11 @@ fn run_objective_optimize(
         Err(e) => return Err(bad(path, e)),
     };
     if let Some(dir) = &args.out {
-        write_output(dir, &export::objective_design_files(t, &report))?;
+        write_output(
+            dir,
+            &export::objective_design_files(t, &report),
+            &[Some(path)],
+        )?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -708,7 +737,7 @@ fn run_optimize(path: &std::path::Path, args: &OptimizeArgs, out: Output) -> Res
     let report = designer.run_with_progress(&check, &|p| line.at(p));
     line.finish();
     if let Some(dir) = &args.out {
-        write_output(dir, &export::design_files(&target, &report))?;
+        write_output(dir, &export::design_files(&target, &report), &[Some(path)])?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -811,7 +840,11 @@ fn run_pipeline(
         bad(file, e)
     })?;
     if let Some(dir) = &run.out {
-        write_output(dir, &export::pipeline_files(&result))?;
+        write_output(
+            dir,
+            &export::pipeline_files(&result),
+            &[Some(path), run.from.as_deref()],
+        )?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&result.report)?);
@@ -860,7 +893,11 @@ fn run_objective_pipeline(
         bad(file, e)
     })?;
     if let Some(dir) = &run.out {
-        write_output(dir, &export::objective_pipeline_files(t, &result))?;
+        write_output(
+            dir,
+            &export::objective_pipeline_files(t, &result),
+            &[Some(path), run.from.as_deref()],
+        )?;
     }
     if out.json {
         println!("{}", serde_json::to_string_pretty(&result.report)?);
@@ -1036,6 +1073,7 @@ fn run_sweep(
         Ok(_) | Err(DesignError::Infeasible { .. }) => {}
         Err(e) => return Err(bad(path, e)),
     }
+    pipeline::check_settings(&target, &settings).map_err(|e| bad(path, e))?;
     prepare_output(out_dir)?;
     let bar = indicatif::ProgressBar::new(seeds.clone().count() as u64).with_style(
         indicatif::ProgressStyle::with_template(
@@ -1061,6 +1099,7 @@ fn run_sweep(
                     export::sweep_errors_svg(&rows, tolerance).into_bytes(),
                 ),
             ],
+            &[Some(path)],
         )?;
     }
     if out.json {
@@ -1070,7 +1109,7 @@ fn run_sweep(
         );
     } else if out_dir.is_none() {
         // The CSV is the data and stdout stays parseable; the summary is for the reader.
-        println!("{csv}");
+        print!("{csv}");
         eprint!("{}", report::sweep_table(&summary));
     } else {
         print!("{}", report::sweep_table(&summary));

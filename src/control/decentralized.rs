@@ -815,10 +815,13 @@ impl<'a> DecentralizedController<'a> {
             if x.iter().any(|v| !v.is_finite()) {
                 return Err(DecentralizedError::NonFinite { t });
             }
+            // The time from the step count, not a running sum: a million sums of 10⁻³
+            // fell short of a horizon of 1000 by more than its rounding, and the run
+            // "reached the step limit at t = 1000 before the horizon".
             t = if horizon - t <= period {
                 horizon
             } else {
-                t + dt
+                (t0 + (step + 1) as f64 * period).min(horizon)
             };
             step += 1;
             recorder.step(t, &x);

@@ -354,6 +354,10 @@ struct GoToGoal<'a> {
     goals: &'a [f64],
     gain: f64,
     tolerance: f64,
+    /// A speed below which robots short of their goals are at rest: `10⁻¹²` lengths
+    /// `1/c` per unit time (an absolute 10⁻¹² stopped a formation 10⁻⁶ wide, at c = 10⁶,
+    /// at an eigenvalue error of 10⁻⁵).
+    rest: f64,
 }
 
 impl VelocityField for GoToGoal<'_> {
@@ -379,7 +383,7 @@ impl VelocityField for GoToGoal<'_> {
             ));
         }
         let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
-        (speed < 1e-12 * self.gain).then(|| {
+        (speed < self.rest * self.gain).then(|| {
             (
                 format!(
                     "the robots are at rest {off:.3e} short of their goals: the safety filter \
@@ -457,11 +461,15 @@ pub fn drive(
     let clock = Instant::now();
     let alignment = align(model, workspace, x0, designed);
     let goals: Vec<f64> = alignment.goals.concat();
-    let scale = 1.0 + alignment.max_travel;
+    // Lengths on the target's scale 1/c: with an absolute 1 here, at c = 10¹² every robot
+    // "within 7.4e-13 of its goal" was 0.74 of the formation's own lengths away, and the
+    // eigenvalue error 1.77.
+    let scale = 1.0 / model.c + alignment.max_travel;
     let field = GoToGoal {
         goals: &goals,
         gain: 1.0,
         tolerance: 1e-11 * scale,
+        rest: 1e-12 / model.c,
     };
     let mut settings = Integration::new(horizon, 1e-8, 1e-12 * scale);
     settings.integrator = integrator;

@@ -496,8 +496,13 @@ impl VelocityField for GradientField<'_> {
                 Ending::Converged,
             ));
         }
+        // The gradient in x carries a factor c (the weights depend on c·x): at c = 10⁻¹²
+        // the hexagon's start had a gradient of 2.5·10⁻¹⁰ and "converged" at t = 10⁻⁶
+        // where it started. Below c = 1 the tolerance is the scale-free gradient's,
+        // `‖∇_x‖/c`; above, it stays absolute (stricter).
+        let tolerance = settings.gradient_tolerance * self.controller.model.c.min(1.0);
         let speed = applied.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if speed >= settings.gradient_tolerance {
+        if speed >= tolerance {
             return None;
         }
         // Slow is not held: a flow that crosses the tolerance a little ahead of its
@@ -505,10 +510,10 @@ impl VelocityField for GradientField<'_> {
         // targets) is still converging, and goes on until its gradient is below the
         // tolerance too. The push is the controller's velocity, in which robots that move
         // as one share their mean, not the raw gradient.
-        if gradient_norm >= settings.gradient_tolerance && speed >= HELD * push {
+        if gradient_norm >= tolerance && speed >= HELD * push {
             return None;
         }
-        Some(if gradient_norm < settings.gradient_tolerance {
+        Some(if gradient_norm < tolerance {
             // Every weight is a factor of the cost's gradient, so a formation whose
             // links have all vanished (robots many times 1/c apart: a start far away, or
             // a safety radius the target's links cannot span) is stationary however far

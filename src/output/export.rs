@@ -202,8 +202,33 @@ pub const MANIFEST: &str = ".spectral-design-files";
 /// assert_eq!(std::fs::read_to_string(dir.path().join("a.txt")).unwrap(), "3");
 /// ```
 pub fn write_all(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>, ExportError> {
+    write_all_keeping(dir, files, &[])
+}
+
+/// [`write_all`], never removing one of `inputs`: the files the run read. A run on
+/// `DIR/formation.json` with `--out DIR` had deleted its own target, listed by the run
+/// that wrote it.
+///
+/// ```
+/// use spectral_design::output::export::write_all_keeping;
+/// let dir = tempfile::tempdir().unwrap();
+/// let f = |name: &str| (name.to_string(), b"1".to_vec());
+/// write_all_keeping(dir.path(), &[f("a.txt"), f("start.json")], &[]).unwrap();
+/// let start = dir.path().join("start.json");
+/// write_all_keeping(dir.path(), &[f("a.txt")], &[start.as_path()]).unwrap();
+/// assert!(start.exists());
+/// ```
+pub fn write_all_keeping(
+    dir: &Path,
+    files: &[(String, Vec<u8>)],
+    inputs: &[&Path],
+) -> Result<Vec<PathBuf>, ExportError> {
     let earlier = std::fs::read_to_string(dir.join(MANIFEST)).unwrap_or_default();
     let written = write_staged(dir, files)?;
+    let inputs: Vec<PathBuf> = inputs
+        .iter()
+        .filter_map(|p| std::fs::canonicalize(p).ok())
+        .collect();
     for name in earlier.lines() {
         // Only plain names in `dir` are ours to remove: a manifest edited by hand must not
         // reach outside it.
@@ -211,12 +236,15 @@ pub fn write_all(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<Vec<PathBuf>
             && !name.starts_with('.')
             && !files.iter().any(|(n, _)| n == name);
         let stale = dir.join(name);
-        if plain && stale.is_file() {
+        let read_by_this_run = std::fs::canonicalize(&stale).is_ok_and(|c| inputs.contains(&c));
+        if plain && stale.is_file() && !read_by_this_run {
             let _ = std::fs::remove_file(stale);
         }
     }
+    // The run's files are written; a manifest that cannot be (a directory of that name)
+    // only means the next run removes nothing.
     let manifest: String = files.iter().map(|(n, _)| format!("{n}\n")).collect();
-    write_staged(dir, &[(MANIFEST.to_string(), manifest.into_bytes())])?;
+    let _ = write_staged(dir, &[(MANIFEST.to_string(), manifest.into_bytes())]);
     Ok(written)
 }
 
