@@ -618,12 +618,9 @@ fn the_step_limit_flag_stops_the_flow_and_says_so() {
     );
 }
 
-/// A start is judged on its target's length scale `1/c`: the hexagon at c = 10⁻⁸ is
-/// 10⁸ wide, and a start of that size was refused ("within ±1e6").
-#[test]
-fn a_start_on_the_scale_of_a_small_c_is_accepted() {
-    let dir = tempfile::tempdir().unwrap();
-    let scale = 1e8;
+/// The hexagon with its centre, `scale` wide, as a formation target at `c = 1/scale`
+/// (the paper's hexagon on another length scale), written into `dir`.
+fn scaled_hexagon(dir: &std::path::Path, scale: f64) -> std::path::PathBuf {
     let hex: Vec<[f64; 2]> = (0..6)
         .map(|k| {
             let a = std::f64::consts::PI * k as f64 / 3.0;
@@ -631,13 +628,23 @@ fn a_start_on_the_scale_of_a_small_c_is_accepted() {
         })
         .chain([[0.0, 0.0]])
         .collect();
-    let target = dir.path().join("hex-small-c.json");
+    let target = dir.join("hex-scaled.json");
     std::fs::write(
         &target,
         serde_json::json!({"dim": 2, "c": 1.0 / scale, "metric": "l2", "formation": hex})
             .to_string(),
     )
     .unwrap();
+    target
+}
+
+/// A start is judged on its target's length scale `1/c`: the hexagon at c = 10⁻⁸ is
+/// 10⁸ wide, and a start of that size was refused ("within ±1e6").
+#[test]
+fn a_start_on_the_scale_of_a_small_c_is_accepted() {
+    let dir = tempfile::tempdir().unwrap();
+    let scale = 1e8;
+    let target = scaled_hexagon(dir.path(), scale);
     let start: Vec<[f64; 2]> = random_start(7, 2, 1)
         .coords()
         .chunks(2)
@@ -703,21 +710,7 @@ fn the_default_start_is_on_the_targets_length_scale() {
 #[test]
 fn a_flow_at_a_small_c_does_not_converge_where_it_starts() {
     let dir = tempfile::tempdir().unwrap();
-    let scale = 1e12;
-    let hex: Vec<[f64; 2]> = (0..6)
-        .map(|k| {
-            let a = std::f64::consts::PI * k as f64 / 3.0;
-            [scale * a.cos(), scale * a.sin()]
-        })
-        .chain([[0.0, 0.0]])
-        .collect();
-    let target = dir.path().join("hex-tiny-c.json");
-    std::fs::write(
-        &target,
-        serde_json::json!({"dim": 2, "c": 1.0 / scale, "metric": "l2", "formation": hex})
-            .to_string(),
-    )
-    .unwrap();
+    let target = scaled_hexagon(dir.path(), 1e12);
     let v = json_ok(&run(&[
         "flow",
         target.to_str().unwrap(),
