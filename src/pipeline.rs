@@ -23,7 +23,7 @@ use crate::design::optimizer::{
 };
 use crate::design::realizability::{CheckReport, TargetSpectrum, Verdict, check_spectrum};
 use crate::model::error::{SettingError, one_line};
-use crate::model::network::{Formation, Metric, NetworkMatrix, NetworkModel, uniform_in_box};
+use crate::model::network::{Formation, Metric, NetworkModel, uniform_in_box};
 use crate::model::target::{Spec, Target, Workspace};
 
 pub use crate::model::target::DEFAULT_FLOW_MOMENTS;
@@ -755,19 +755,10 @@ fn stage_settings(
     settings: &PipelineSettings,
 ) -> Result<(usize, FlowSettings, DesignSettings), PipelineError> {
     let s = settings.moments.unwrap_or(target.flow_moments());
-    if s < 1 || s > target.n {
-        return Err(FlowError::Moments {
-            asked: s,
-            available: target.n,
-            n: target.n,
-        }
-        .into());
-    }
-    // The pipeline's flow matches moments; m_1 alone is no cost on an adjacency target.
-    if s == 1 && target.model.matrix == NetworkMatrix::Adjacency {
-        return Err(FlowError::TrivialMoments.into());
-    }
-    let flow = FlowSettings::default()
+    let flow = FlowSettings::default();
+    // The pipeline's flow matches moments (its default cost), up to n of them.
+    crate::control::flow::check_moments(target, s, target.n, flow.cost())?;
+    let flow = flow
         .with_horizon(settings.horizon)?
         .with_moments(s)?
         .with_integrator(settings.integrator)

@@ -33,11 +33,17 @@ impl std::fmt::Display for Len {
     }
 }
 
-/// Lengths on one scale, as [`numbers`], but all scientific when the largest is below
-/// 10⁻³ (a formation on the scale of a large `c`).
+/// Whether the lengths `values` are on a scale below 10⁻³: their largest absolute value
+/// is positive and below it (a formation on the scale of a large `c`).
+fn below_milli<'a>(values: impl IntoIterator<Item = &'a f64>) -> bool {
+    let largest = values.into_iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    largest > 0.0 && largest < 1e-3
+}
+
+/// Lengths on one scale, as [`numbers`], but all scientific when they are
+/// [`below_milli`].
 fn lengths(v: &[f64], precision: usize) -> String {
-    let largest = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-    if largest > 0.0 && largest < 1e-3 {
+    if below_milli(v) {
         let parts: Vec<String> = v.iter().map(|&x| format!("{x:.precision$e}")).collect();
         format!("[{}]", parts.join(", "))
     } else {
@@ -48,8 +54,7 @@ fn lengths(v: &[f64], precision: usize) -> String {
 /// A formation, one robot per line, under a heading, on the formation's own scale.
 fn formation_rows(s: &mut String, heading: &str, rows: &[Vec<f64>]) {
     let _ = writeln!(s, "{heading}");
-    let largest = rows.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
-    let small = largest > 0.0 && largest < 1e-3;
+    let small = below_milli(rows.iter().flatten());
     for (i, row) in rows.iter().enumerate() {
         let text = if small {
             lengths(row, 6)

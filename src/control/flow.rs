@@ -956,20 +956,7 @@ impl Controller {
     ) -> Result<Controller, FlowError> {
         let n = target.n;
         let s = settings.moments.unwrap_or(target.flow_moments());
-        let available = spectrum.moments.len();
-        if s < 1 || s > available {
-            return Err(FlowError::Moments {
-                asked: s,
-                available,
-                n,
-            });
-        }
-        if s == 1
-            && target.model.matrix == crate::model::network::NetworkMatrix::Adjacency
-            && matches!(settings.cost, CostKind::Moments | CostKind::Weighted)
-        {
-            return Err(FlowError::TrivialMoments);
-        }
+        check_moments(target, s, spectrum.moments.len(), settings.cost)?;
         let target_moments: Vec<f64> = spectrum.leading_moments(s)?.to_vec();
         // The Laplacian's eigenvalues sit near the weighted degrees, so its unscaled
         // moments grow like (mean degree)^k and the paper's cost makes the flow fast
@@ -1324,6 +1311,32 @@ impl Controller {
         };
         (Some(motion), report)
     }
+}
+
+/// Whether a flow of `cost` can match `s` moments of `target`, of the `available` ones
+/// it determines: `1..=available`, and for a moment cost on an adjacency target more
+/// than `m_1`, which is 0 at every formation. Checked by [`Controller::new`], and by the
+/// pipeline before its design.
+pub(crate) fn check_moments(
+    target: &Target,
+    s: usize,
+    available: usize,
+    cost: CostKind,
+) -> Result<(), FlowError> {
+    if s < 1 || s > available {
+        return Err(FlowError::Moments {
+            asked: s,
+            available,
+            n: target.n,
+        });
+    }
+    if s == 1
+        && target.model.matrix == crate::model::network::NetworkMatrix::Adjacency
+        && matches!(cost, CostKind::Moments | CostKind::Weighted)
+    {
+        return Err(FlowError::TrivialMoments);
+    }
+    Ok(())
 }
 
 /// Whether `start` can be driven for `target`: the target's number of robots and

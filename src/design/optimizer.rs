@@ -759,7 +759,8 @@ impl<'a> Designer<'a> {
         // `a^power` at a distance: within a communication range with its cutoff, which a
         // box matched to the untruncated weights ignored, so the starts were sparser than
         // the target by the links out of range (10 robots within R = 0.8: no start of 16
-        // reached the spectrum of a formation).
+        // reached the spectrum of a formation). Without a range the untruncated
+        // expression stays, so those boxes keep their bits.
         let weight_power = |dist: f64| -> f64 {
             match model.range {
                 None => (-rate * dist).exp(),
