@@ -289,6 +289,8 @@ pub struct Comparison {
     /// Whether the target has a workspace (the comparison then reports how far the
     /// robots strayed outside it).
     pub has_workspace: bool,
+    /// The target's metric, in which the distances between robots are measured.
+    pub metric: Metric,
     /// The gradient flow.
     pub flow: MethodSummary,
     /// Design, then drive straight to the formation.
@@ -915,6 +917,7 @@ fn compare(
         flow_moments: s,
         safety_radius: settings.safety.as_ref().map(|f| f.radius),
         has_workspace: target.constraints.workspace.is_some(),
+        metric: target.model.metric,
         flow: flow_summary,
         direct: direct_summary,
         notes,
@@ -976,9 +979,10 @@ impl Comparison {
                 &format!("max moment error (k ≤ {})", self.flow_moments),
                 &|m| format_quantity(m.max_moment_error),
             ),
-            both("min distance along path", &|m| {
-                format_quantity(m.min_distance)
-            }),
+            both(
+                &format!("{} along path", self.metric.min_distance_label()),
+                &|m| format_quantity(m.min_distance),
+            ),
             both("total path length", &|m| {
                 format_quantity(m.total_path_length)
             }),

@@ -562,3 +562,49 @@ fn forty_full_moments_of_a_formation_are_not_unrealizable() {
         report.checks
     );
 }
+
+/// The full Laplacian moments of formations of 24 and 26 robots (uniform in a
+/// `√(n/10)` square, c = 1, ℓ2), computed from their own eigenvalues. The characteristic
+/// roots come out complex (imaginary parts near 5 on a spectrum within [0, 15]), and the
+/// nearest real spectrum found missed the moments by 0.7–28 tolerances, where the
+/// formation's own spectrum meets them to 10⁻¹⁴: they were called unrealizable. The same
+/// search misses the moments of the real spectrum it finds just as far, so at this size
+/// the miss is no proof, and `optimize` then designs a formation with those moments (run
+/// on the first only, for time).
+#[test]
+fn full_laplacian_moments_of_two_dozen_robots_are_not_called_unrealizable() {
+    use rand::{Rng, SeedableRng};
+    use spectral_design::model::spectrum::{eigenvalues, moments};
+    for (n, seed) in [(24, 1), (26, 3)] {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let side = (n as f64 / 10.0).sqrt();
+        let x: Vec<f64> = (0..2 * n).map(|_| side * rng.random::<f64>()).collect();
+        let model = spectral_design::NetworkModel::new(2, 1.0, spectral_design::Metric::L2)
+            .unwrap()
+            .with_matrix(spectral_design::NetworkMatrix::Laplacian);
+        let m = moments(&eigenvalues(&model.spectral_matrix(&x)), n);
+        let json = format!(
+            r#"{{"dim": 2, "c": 1, "metric": "l2", "matrix": "laplacian", "n": {n}, "moments": {m:?}}}"#
+        );
+        let target = Target::from_json(&json).unwrap();
+        let report = check(&target);
+        assert_ne!(
+            report.verdict,
+            Verdict::Unrealizable,
+            "n = {n}: {:?}",
+            report.checks
+        );
+        if n != 24 {
+            continue;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("moments.json");
+        std::fs::write(&f, &json).unwrap();
+        let v = json_ok(&run(&["optimize", f.to_str().unwrap(), "--json"]));
+        assert_eq!(
+            v["verdict"], "realizable",
+            "n = {n}: {}",
+            v["unrealizable_because"]
+        );
+    }
+}

@@ -738,3 +738,111 @@ fn a_horizon_below_the_rounding_is_reached_and_samples_are_bounded() {
         "trajectory samples must be in 1..=1000000",
     );
 }
+
+/// Below `c = 1` the flow's time runs as `1/c²`: a flow there that ends at its horizon
+/// says so on stderr and names the horizon of the same motion at `c = 1`, and that
+/// horizon does give the `c = 1` flow's result. At `c = 1` there is no such note.
+#[test]
+fn a_flow_out_of_time_below_c_one_names_the_horizon_of_the_same_motion() {
+    let (small, unit) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (small, unit) = (
+        scaled_hexagon(small.path(), 1e3),
+        scaled_hexagon(unit.path(), 1.0),
+    );
+    let short = run(&["flow", small.to_str().unwrap(), "--horizon", "50", "--json"]);
+    assert_eq!(json_ok(&short)["ended_by"], "horizon");
+    let note = String::from_utf8_lossy(&short.stderr);
+    assert!(
+        note.contains("at c = 0.001 the horizon 50 is the c = 1 flow's 5e-5")
+            && note.contains("--horizon 50000000 gives the c = 1 flow's 50"),
+        "{note}"
+    );
+    let scaled = run(&[
+        "flow",
+        small.to_str().unwrap(),
+        "--horizon",
+        "50000000",
+        "--json",
+    ]);
+    let at_one = run(&["flow", unit.to_str().unwrap(), "--horizon", "50", "--json"]);
+    let (scaled_error, unit_error) = (
+        json_ok(&scaled)["max_eigenvalue_error"].as_f64().unwrap(),
+        json_ok(&at_one)["max_eigenvalue_error"].as_f64().unwrap(),
+    );
+    assert!(
+        (scaled_error - unit_error).abs() <= 1e-3 * unit_error,
+        "c = 0.001 over 5e7: {scaled_error}, c = 1 over 50: {unit_error}"
+    );
+    assert!(
+        !String::from_utf8_lossy(&at_one.stderr).contains("note: the flow reached its horizon"),
+        "no note at c = 1"
+    );
+}
+
+/// The exported trajectory reproduces the path the report measures. This 8-robot 3-D ℓ1
+/// flow moves 0.33 within its first 0.002 time units, the sample grid's first time at the
+/// default horizon, and had no sample there: its trajectory.csv gave a closest ℓ1
+/// approach of 0.262 and a total path of 0.889 against the reported 0.235 and 0.954.
+#[test]
+fn the_exported_trajectory_holds_the_early_transient() {
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("l1.json");
+    std::fs::write(
+        &target,
+        r#"{"dim": 3, "c": 1.0, "metric": "l1", "eigenvalues": [-0.7568094203528924,
+            -0.6476724439791993, -0.6247151797722871, -0.501844561932321,
+            -0.315254681407378, -0.1566445522841387, 0.15112562872884347,
+            2.8518152109993733]}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let v = json_ok(&run(&[
+        "flow",
+        target.to_str().unwrap(),
+        "--moments",
+        "8",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let csv = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
+    // Rows `t,robot,x,y,z`, robot by robot within each time.
+    let mut states: Vec<Vec<[f64; 3]>> = Vec::new();
+    for line in csv.lines().skip(1) {
+        let f: Vec<f64> = line.split(',').map(|s| s.parse().unwrap()).collect();
+        if f[1] == 0.0 {
+            states.push(Vec::new());
+        }
+        states.last_mut().unwrap().push([f[2], f[3], f[4]]);
+    }
+    let l1 = |a: &[f64; 3], b: &[f64; 3]| a.iter().zip(b).map(|(p, q)| (p - q).abs()).sum::<f64>();
+    let l2 = |a: &[f64; 3], b: &[f64; 3]| {
+        a.iter()
+            .zip(b)
+            .map(|(p, q)| (p - q) * (p - q))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let closest = states
+        .iter()
+        .flat_map(|x| (0..8).flat_map(move |i| (i + 1..8).map(move |j| l1(&x[i], &x[j]))))
+        .fold(f64::INFINITY, f64::min);
+    let travel: f64 = states
+        .windows(2)
+        .map(|w| (0..8).map(|i| l2(&w[0][i], &w[1][i])).sum::<f64>())
+        .sum();
+    let (reported_closest, reported_travel) = (
+        v["min_distance"].as_f64().unwrap(),
+        v["total_path_length"].as_f64().unwrap(),
+    );
+    // The samples are points of the measured polygon, so the closest sampled pair is no
+    // closer than the measured closest approach, and the sampled path no longer.
+    assert!(
+        closest >= reported_closest - 1e-12 && closest <= 1.01 * reported_closest,
+        "sampled closest ℓ1 pair {closest}, reported {reported_closest}"
+    );
+    assert!(
+        travel <= reported_travel + 1e-9 && travel >= 0.99 * reported_travel,
+        "sampled path {travel}, reported {reported_travel}"
+    );
+}

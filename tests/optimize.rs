@@ -745,20 +745,28 @@ fn large_targets_with_spacing_and_workspace_are_designed_within_them() {
 /// Spectra of formations within a communication range are designed by the default 16
 /// starts. The starts' box had been matched to the untruncated weights, so within the
 /// range the starts were sparser than the target, and none of 16 reached the spectrum of
-/// 10 random robots at R = 0.8 (errors 0.06–0.26 over six such formations).
+/// 10 random robots at R = 0.8 (errors 0.06–0.26 over six such formations). Above
+/// c = 1 the search runs in units where c = 1, and the range had stayed in the target's
+/// units: at c = 4 a design was reported exact (error 2e-16) for a network of range R/4,
+/// whose spectrum missed the target's by 3.5.
 #[test]
 fn spectra_within_a_communication_range_are_designed() {
-    for (seed, n, d, metric, range, matrix) in [
-        (1, 10, 2, Metric::L2, 0.8, "adjacency"),
-        (2, 15, 3, Metric::L2, 1.0, "adjacency"),
-        (3, 30, 2, Metric::L1, 1.0, "adjacency"),
-        (4, 12, 2, Metric::L2, 0.8, "laplacian"),
+    for (seed, n, d, metric, range, matrix, c) in [
+        (1, 10, 2, Metric::L2, 0.8, "adjacency", 1.0),
+        (2, 15, 3, Metric::L2, 1.0, "adjacency", 1.0),
+        (3, 30, 2, Metric::L1, 1.0, "adjacency", 1.0),
+        (4, 12, 2, Metric::L2, 0.8, "laplacian", 1.0),
+        (1, 10, 2, Metric::L2, 0.8, "adjacency", 4.0),
+        (4, 12, 2, Metric::L2, 0.8, "laplacian", 2.5),
+        (2, 15, 3, Metric::L2, 1.0, "adjacency", 0.004),
     ] {
+        // The same network at every c: lengths, the range among them, in units of 1/c.
+        let range = range / c;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let side = (n as f64 / 10.0).powf(1.0 / d as f64).max(1.0);
+        let side = (n as f64 / 10.0).powf(1.0 / d as f64).max(1.0) / c;
         let x: Vec<f64> = (0..n * d).map(|_| side * rng.random::<f64>()).collect();
         let formation = Target::from_json(
-            &serde_json::json!({"dim": d, "c": 1.0, "metric": metric.name(), "range": range,
+            &serde_json::json!({"dim": d, "c": c, "metric": metric.name(), "range": range,
                 "matrix": matrix, "formation": x.chunks(d).collect::<Vec<_>>()})
             .to_string(),
         )
@@ -766,7 +774,7 @@ fn spectra_within_a_communication_range_are_designed() {
         let model = formation.model;
         let l = eigenvalues(&model.spectral_matrix(&x));
         let t = Target::from_json(
-            &serde_json::json!({"dim": d, "c": 1.0, "metric": metric.name(), "range": range,
+            &serde_json::json!({"dim": d, "c": c, "metric": metric.name(), "range": range,
                 "matrix": matrix, "eigenvalues": l})
             .to_string(),
         )
@@ -775,7 +783,7 @@ fn spectra_within_a_communication_range_are_designed() {
         let r = Designer::new(&t, &ts, DesignSettings::default())
             .unwrap()
             .run(&check(&t));
-        let what = format!("n = {n}, d = {d}, {metric:?}, R = {range}, {matrix}");
+        let what = format!("n = {n}, d = {d}, {metric:?}, R = {range}, {matrix}, c = {c}");
         assert!(r.successes >= 1, "{what}: error {:e}", r.max_error);
         assert_eq!(r.verdict, Verdict::Realizable, "{what}");
         recheck(&t, &model, &l, &r, &what);
@@ -1025,4 +1033,39 @@ fn line_targets_of_forty_and_sixty_robots_are_designed_in_one_round() {
         assert!(r.starts <= 16, "{what}: {} starts", r.starts);
         recheck(&t, &model, &l, &r, &what);
     }
+}
+
+/// A spectrum within the design's tolerance of a realizable one but outside the check's:
+/// the hexagon's eigenvalues with a trace of 6·10⁻⁸. The check calls it unrealizable
+/// (m_1 ≠ 0) and a formation meets it to 8.6·10⁻⁹; the table had said both "1 reached
+/// error ≤ 1e-8" and "no formation has the requested spectrum".
+#[test]
+fn a_design_within_tolerance_of_an_unrealizable_target_says_which_tolerance() {
+    let hexagon: Vec<f64> = (0..6)
+        .flat_map(|k| {
+            let a = std::f64::consts::PI * k as f64 / 3.0;
+            [a.cos(), a.sin()]
+        })
+        .chain([0.0, 0.0])
+        .collect();
+    let model = spectral_design::NetworkModel::new(2, 1.0, Metric::L2).unwrap();
+    let shifted: Vec<f64> = eigenvalues(&model.spectral_matrix(&hexagon))
+        .iter()
+        .map(|l| l + 6e-8 / 7.0)
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("shifted.json");
+    std::fs::write(
+        &f,
+        serde_json::json!({"dim": 2, "c": 1.0, "metric": "l2", "eigenvalues": shifted}).to_string(),
+    )
+    .unwrap();
+    let out = run(&["optimize", f.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("verdict: unrealizable"), "{text}");
+    assert!(
+        text.contains("within the design's tolerance")
+            && !text.contains("no formation has the requested spectrum"),
+        "{text}"
+    );
 }

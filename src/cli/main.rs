@@ -565,6 +565,7 @@ fn run_flow(path: &std::path::Path, args: &FlowArgs, out: Output) -> Result<()> 
     } else {
         print!("{}", report::flow_table(&target, &flow.report, true));
     }
+    horizon_note(target.model.c, settings_horizon, &flow.report.motion);
     Ok(())
 }
 
@@ -599,14 +600,6 @@ fn run_decentralized(
     let steps = horizon / period;
     let limit = args.motion.max_steps();
     if args.motion.max_steps.is_none() && steps > limit as f64 * (1.0 + 1e-9) {
-        // Plain numbers where they read plainly; a period of 1e-300 is not 300 zeros.
-        let plain = |v: f64| {
-            if (1e-4..1e9).contains(&v.abs()) {
-                format!("{v}")
-            } else {
-                format!("{v:e}")
-            }
-        };
         return Err(bad(
             path,
             format!(
@@ -851,6 +844,9 @@ fn run_pipeline(
     } else {
         print!("{}", report::pipeline_table(&result.report));
     }
+    if let Some(flow) = &result.report.flow {
+        horizon_note(target.model.c, settings.horizon(), &flow.motion);
+    }
     // Every stage is reported above; a stage that failed on its own (not because the
     // target cannot be met) is an internal failure, exit code 1.
     if let Some(stage) = result.report.failure() {
@@ -905,6 +901,37 @@ fn run_objective_pipeline(
         print!("{}", report::objective_pipeline_table(t, &result.report));
     }
     Ok(())
+}
+
+/// A number as a user would type it, to 12 significant digits (`50/c²` at `c = 0.001` is
+/// 49999999.99999999 in doubles): plain where it reads plainly, scientific otherwise (a
+/// period of 1e-300 is not 300 zeros).
+fn plain(v: f64) -> String {
+    let v: f64 = format!("{v:.11e}").parse().unwrap_or(v);
+    if (1e-4..1e9).contains(&v.abs()) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
+/// A flow that ran out of time below `c = 1` has probably run out of its own time scale:
+/// the weights depend on `c·x`, so in `y = c·x` the flow is `ẏ = −c²∇_y` and a horizon
+/// `T` is the `c = 1` flow's `c²T` (docs/controller.md, "Ending"). The note says so on
+/// stderr and gives the horizon of the same motion.
+fn horizon_note(c: f64, horizon: f64, motion: &spectral_design::control::MotionReport) {
+    if motion.ended_by == spectral_design::control::Ending::Horizon && c * c < 0.5 {
+        eprintln!(
+            "note: the flow reached its horizon unconverged; its time runs as 1/c², so at \
+             c = {} the horizon {} is the c = 1 flow's {}: --horizon {} gives the c = 1 \
+             flow's {}",
+            plain(c),
+            plain(horizon),
+            plain(horizon * c * c),
+            plain(horizon / (c * c)),
+            plain(horizon)
+        );
+    }
 }
 
 /// A progress bar for a flow on stderr: simulated time against the horizon. It appears
@@ -1110,9 +1137,9 @@ fn run_sweep(
     } else if out_dir.is_none() {
         // The CSV is the data and stdout stays parseable; the summary is for the reader.
         print!("{csv}");
-        eprint!("{}", report::sweep_table(&summary));
+        eprint!("{}", report::sweep_table(&summary, target.model.metric));
     } else {
-        print!("{}", report::sweep_table(&summary));
+        print!("{}", report::sweep_table(&summary, target.model.metric));
     }
     Ok(())
 }

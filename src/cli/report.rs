@@ -173,7 +173,8 @@ pub fn flow_table(
     let _ = writeln!(s, "max moment error:     {worst:.3e}");
     let _ = writeln!(
         s,
-        "min distance along path: {:.4}",
+        "{} along path: {:.4}",
+        target.model.metric.min_distance_label(),
         Len(r.motion.path.min_distance)
     );
     if let Some(f) = &r.motion.safety {
@@ -332,7 +333,8 @@ pub fn design_table(
     let spacing = target.constraints.spacing;
     let _ = writeln!(
         s,
-        "min distance: {:.6}{}; constraint violation {:.1e}",
+        "{}: {:.6}{}; constraint violation {:.1e}",
+        target.model.metric.min_distance_label(),
         Len(r.min_distance),
         if spacing > 0.0 {
             format!(" (spacing {spacing})")
@@ -348,7 +350,18 @@ pub fn design_table(
     for why in &r.unrealizable_because {
         let _ = writeln!(s, "unrealizable: {why}");
     }
-    if !r.unrealizable_because.is_empty() {
+    if !r.unrealizable_because.is_empty() && r.successes > 0 {
+        // Both hold: the design's success is an absolute 1e-8 on its error measure, the
+        // check's conditions allow a relative 1e-9, and a spectrum can lie between.
+        let _ = writeln!(
+            s,
+            "note: the formation above meets the requested spectrum within the design's \
+             tolerance ({:.1e} ≤ {:.0e}), but not within the check's tighter one: no \
+             formation has it exactly",
+            r.max_error,
+            spectral_design::design::optimizer::SUCCESS_TOLERANCE
+        );
+    } else if !r.unrealizable_because.is_empty() {
         let _ = writeln!(
             s,
             "note: no formation has the requested spectrum; the formation above is the \
@@ -463,7 +476,10 @@ pub fn pipeline_table(r: &spectral_design::pipeline::PipelineReport) -> String {
 }
 
 /// A sweep's summary as text.
-pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
+pub fn sweep_table(
+    m: &spectral_design::pipeline::SweepSummary,
+    metric: spectral_design::Metric,
+) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
@@ -508,10 +524,19 @@ pub fn sweep_table(m: &spectral_design::pipeline::SweepSummary) -> String {
         );
     }
     let _ = if m.min_distance.is_finite() {
-        writeln!(s, "min distance along any path: {:.4}", Len(m.min_distance))
+        writeln!(
+            s,
+            "{} along any path: {:.4}",
+            metric.min_distance_label(),
+            Len(m.min_distance)
+        )
     } else {
         // No run moved (every one failed before its motions): "inf" read as a measurement.
-        writeln!(s, "min distance along any path: none (no motion ran)")
+        writeln!(
+            s,
+            "{} along any path: none (no motion ran)",
+            metric.min_distance_label()
+        )
     };
     let _ = writeln!(s, "runs stopped by the safety filter: {}", m.safety_stops);
     s
@@ -641,7 +666,8 @@ pub fn connectivity_table(
     );
     let _ = writeln!(
         s,
-        "min distance: {:.10} (spacing {}); constraint violation {:.1e}",
+        "{}: {:.10} (spacing {}); constraint violation {:.1e}",
+        t.model.metric.min_distance_label(),
         Len(r.min_distance),
         t.constraints.spacing,
         r.violation
@@ -701,7 +727,8 @@ pub fn objective_pipeline_table(
     );
     let _ = writeln!(
         s,
-        "min distance along the path: {:.6} (spacing {})",
+        "{} along the path: {:.6} (spacing {})",
+        t.model.metric.min_distance_label(),
         Len(path.min_distance),
         t.constraints.spacing
     );

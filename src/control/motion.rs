@@ -244,7 +244,8 @@ impl Integration {
 /// The sample times of a motion from `t0` over `horizon`: half of `count` spaced
 /// logarithmically from `horizon·10⁻⁶` after `t0` (the fast transient, where the paper's
 /// flow does its moving), half uniformly, merged, with `t0` first. Times beyond where the
-/// motion ends are simply not reached.
+/// motion ends are simply not reached. A motion whose first step is shorter than
+/// `horizon·10⁻⁶` starts its logarithmic half there instead ([`sample_times_from`]).
 ///
 /// ```
 /// use spectral_design::control::motion::sample_times;
@@ -255,13 +256,24 @@ impl Integration {
 /// assert!(t.iter().filter(|&&v| v < 1.0).count() > 100);
 /// ```
 pub fn sample_times(t0: f64, horizon: f64, count: usize) -> Vec<f64> {
+    sample_times_from(t0, horizon, count, horizon * 1e-6)
+}
+
+/// [`sample_times`] with the logarithmic half from `first` after `t0`.
+///
+/// ```
+/// use spectral_design::control::motion::sample_times_from;
+/// let t = sample_times_from(1.0, 2000.0, 2000, 1e-8);
+/// assert_eq!((t[0], t[1]), (1.0, 1.0 + 1e-8));
+/// assert!(t.iter().filter(|&&v| v < 1.002).count() > 200);
+/// ```
+pub fn sample_times_from(t0: f64, horizon: f64, count: usize, first: f64) -> Vec<f64> {
     let mut t = vec![t0];
     if count == 0 || horizon <= 0.0 {
         return t;
     }
     let logs = count / 2;
     let uniform = count - logs;
-    let first = horizon * 1e-6;
     for k in 0..logs {
         let f = if logs > 1 {
             k as f64 / (logs - 1) as f64
@@ -1416,6 +1428,24 @@ impl<'a, 'b> Run<'a, 'b> {
         stop: bool,
         progress: &dyn Fn(f64),
     ) -> bool {
+        // The first step measures the motion's own time scale. A flow that moved 0.33
+        // within its first 0.002 (the grid's first time at the default horizon) had no
+        // sample there, and its export could not reproduce the path it reported; the
+        // paper's flows can begin with transients of 10⁻¹² time units. The logarithmic
+        // grid then starts at the first step (not below 10⁻¹² of the horizon), and the
+        // step's end is the first sample after the start.
+        let mut keep_end = false;
+        if self.times.len() == 1 && self.t == self.t_start {
+            let (h, horizon) = (t_new - self.t_start, self.settings.horizon);
+            if h > 0.0 && self.samples.first().is_some_and(|&t1| t_new < t1) {
+                let first = h.max(horizon * 1e-12);
+                self.samples =
+                    sample_times_from(self.t_start, horizon, self.settings.samples, first);
+                self.samples.remove(0);
+                self.next_sample = 0;
+                keep_end = first == h && arrival.is_none();
+            }
+        }
         let t_end = arrival.as_ref().map_or(t_new, |a| a.0);
         while self
             .samples
@@ -1436,6 +1466,10 @@ impl<'a, 'b> Run<'a, 'b> {
             return true;
         }
         self.accept(t_new, x_new.clone());
+        if keep_end {
+            self.times.push(t_new);
+            self.states.push(x_new.clone());
+        }
         progress(t_new);
         if let Some((why, ending)) = self.loop_.field.done(&x_new, applied) {
             self.fail(ending, why);

@@ -653,7 +653,11 @@ impl<'a> Designer<'a> {
         let unit = target.model.c / search_c;
         let mut target = target.clone();
         if unit != 1.0 {
+            // Every length of the target scales, the communication range with the rest:
+            // left in the target's units it was a range 1/unit times too short in the
+            // search, and a target at c = 4 was "met" by a network of range R/4.
             target.model.c = search_c;
+            target.model.range = target.model.range.map(|r| r * unit);
             target.constraints.spacing *= unit;
             if let Some(w) = &mut target.constraints.workspace {
                 w.min

@@ -19,6 +19,11 @@ mod laplacian;
 
 pub use crate::model::target::{NUMERICAL, Precision};
 
+/// How many times farther than its tolerance (or than the same search's miss on the
+/// moments of a real spectrum nearby, if larger) the nearest real spectrum found must miss
+/// exact full moments before the miss counts as proof that they have none.
+const PROOF_MARGIN: f64 = 10.0;
+
 /// The spectrum and moments a target asks for, resolved from whichever form it was given
 /// in.
 #[derive(Debug, Clone, Serialize)]
@@ -130,6 +135,11 @@ impl TargetSpectrum {
                         // is at least 1 + |m_k|): a fit within it is a real spectrum that the
                         // map's polish, weighted by the complex roots, did not reach (100
                         // full moments of a formation did not).
+                        let tolerance = |m: &[f64]| -> Vec<f64> {
+                            m.iter()
+                                .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
+                                .collect()
+                        };
                         let (l, worst) = nearest_real_spectrum(m, &tol);
                         if worst <= 1.0 {
                             let within = if precision.delta > 0.0 {
@@ -144,9 +154,31 @@ impl TargetSpectrum {
                             ));
                             out.recovered(l);
                         } else {
-                            out.failure = Some(SpectrumError::NoNearbyRealSpectrum {
-                                why: Box::new(e),
-                                worst,
+                            // A miss is a proof only well beyond what the search misses
+                            // on moments that do have a real spectrum: those of the
+                            // spectrum it found nearest. The full Laplacian moments of
+                            // formations of 24–30 robots were missed by 1.0–74
+                            // tolerances and called unrealizable, while the search's miss
+                            // on the moments of its own real result was of the same
+                            // order; a genuinely complex pair is missed by many orders
+                            // of magnitude more ([0, −0.5, 0.1]: 10⁸).
+                            let own = moments(&l, n);
+                            let reach = match moments_to_eigenvalues(&own) {
+                                Ok(_) => 0.0,
+                                Err(_) => nearest_real_spectrum(&own, &tolerance(&own)).1,
+                            };
+                            let decisive = worst > PROOF_MARGIN * reach.max(1.0);
+                            out.failure = Some(if !decisive {
+                                SpectrumError::BeyondReach {
+                                    why: Box::new(e),
+                                    worst,
+                                    reach,
+                                }
+                            } else {
+                                SpectrumError::NoNearbyRealSpectrum {
+                                    why: Box::new(e),
+                                    worst,
+                                }
                             });
                         }
                     }
@@ -552,9 +584,11 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
         // ([`nearest_real_spectrum`]), whose miss proves nothing: 35 of 100 Laplacian
         // moment lists of real formations, n = 4..11, written to a few decimals, were
         // called unrealizable that way. Then only the other conditions can rule them out.
+        // So do exact ones beyond the search's reach (`BeyondReach`): full Laplacian
+        // moments of formations of 24–30 robots were.
         (_, Some(why)) => checks.push(Condition {
             name: "real spectrum".into(),
-            passed: delta > 0.0,
+            passed: delta > 0.0 || matches!(why, SpectrumError::BeyondReach { .. }),
             margin: f64::NAN,
             tolerance: delta,
             detail: if delta > 0.0 {
@@ -562,6 +596,8 @@ pub fn check_spectrum(target: &Target, ts: &TargetSpectrum) -> CheckReport {
                     "{why}: a local search's result, not a proof; a real spectrum within \
                      the rounding may still exist, so the design works from the moments"
                 )
+            } else if matches!(why, SpectrumError::BeyondReach { .. }) {
+                format!("{why}; the design works from the moments")
             } else {
                 why.to_string()
             },

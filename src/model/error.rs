@@ -240,6 +240,24 @@ pub enum SpectrumError {
         /// The nearest real spectrum's worst moment error, in units of its tolerance.
         worst: f64,
     },
+    /// Full moments without an exactly real spectrum, whose miss proves nothing: it is
+    /// within ten times the tolerance, or within ten times the same search's miss on the
+    /// moments of the real spectrum it found nearest, which have one by construction.
+    /// Power sums of many clustered eigenvalues (the Laplacian of 24 robots) are at the
+    /// edge of its numerical reach.
+    #[error(
+        "{why}; the nearest real spectrum found misses a moment by {worst:.3e} times its \
+         tolerance, and the same search misses the moments of that real spectrum itself by \
+         {reach:.3e} times: a miss this close to the search's numerical reach is no proof"
+    )]
+    BeyondReach {
+        /// Why the exact inverse map failed.
+        why: Box<SpectrumError>,
+        /// The nearest real spectrum's worst moment error, in units of its tolerance.
+        worst: f64,
+        /// The same search's worst error on that spectrum's own moments.
+        reach: f64,
+    },
     /// Truncated moments `m_1..m_s` with `s < n` do not determine the eigenvalues.
     #[error(
         "the target gives only {s} of its n = {n} moments, which do not determine the eigenvalues"

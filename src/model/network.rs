@@ -29,6 +29,20 @@ pub enum Metric {
 }
 
 impl Metric {
+    /// How tables name the smallest distance between two robots in this metric: under ℓ1
+    /// it is not the Euclidean distance a reader would otherwise check it against.
+    ///
+    /// ```
+    /// # use spectral_design::Metric;
+    /// assert_eq!(Metric::L1.min_distance_label(), "min ℓ1 distance");
+    /// ```
+    pub fn min_distance_label(self) -> &'static str {
+        match self {
+            Metric::L1 => "min ℓ1 distance",
+            Metric::L2 => "min distance",
+        }
+    }
+
     /// The distance between two points of equal dimension.
     ///
     /// ```
