@@ -14,6 +14,7 @@ pub mod costs;
 pub mod decentralized;
 pub mod direct;
 pub mod flow;
+mod lu;
 pub mod motion;
 pub mod safety;
 

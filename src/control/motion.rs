@@ -20,7 +20,7 @@
 use std::cell::{Cell, RefCell};
 
 use diffsol::{
-    FaerLU, FaerMat, OdeBuilder, OdeEquations, OdeSolverConfig, OdeSolverMethod, OdeSolverState,
+    FaerMat, OdeBuilder, OdeEquations, OdeSolverConfig, OdeSolverMethod, OdeSolverState,
     OdeSolverStopReason, Tableau, TableauMat, TableauVec, Vector,
 };
 use nalgebra::DMatrix;
@@ -1108,11 +1108,21 @@ impl<'a, 'b> Run<'a, 'b> {
             }
         };
         match method {
-            Integrator::Bdf | Integrator::Auto | Integrator::ProjectedEuler => {
-                self.drive(problem.bdf::<FaerLU<f64>>(), watch_stall, progress)
-            }
-            Integrator::Esdirk34 => self.drive(problem.esdirk34::<FaerLU<f64>>(), false, progress),
-            Integrator::TrBdf2 => self.drive(problem.tr_bdf2::<FaerLU<f64>>(), false, progress),
+            Integrator::Bdf | Integrator::Auto | Integrator::ProjectedEuler => self.drive(
+                problem.bdf::<super::lu::PartialPivotingLu>(),
+                watch_stall,
+                progress,
+            ),
+            Integrator::Esdirk34 => self.drive(
+                problem.esdirk34::<super::lu::PartialPivotingLu>(),
+                false,
+                progress,
+            ),
+            Integrator::TrBdf2 => self.drive(
+                problem.tr_bdf2::<super::lu::PartialPivotingLu>(),
+                false,
+                progress,
+            ),
             Integrator::Dopri5 | Integrator::SampledData => {
                 let tableau = dopri5_tableau();
                 let solver = problem
