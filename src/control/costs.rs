@@ -622,6 +622,24 @@ fn evaluate_with(
     }
 }
 
+/// From this many robots the moment Hessian's matrix products run side by side on
+/// rayon's threads ([`hessian`]): below, a task costs more than its product saves.
+const HESSIAN_PARALLEL_FROM: usize = 64;
+
+/// `f(0), …, f(count − 1)` in order, on rayon's threads when `parallel`.
+fn map_in_order<T: Send>(
+    count: usize,
+    parallel: bool,
+    f: impl Fn(usize) -> T + Sync + Send,
+) -> Vec<T> {
+    use rayon::prelude::*;
+    if parallel {
+        (0..count).into_par_iter().map(f).collect()
+    } else {
+        (0..count).map(f).collect()
+    }
+}
+
 /// The Hessian `∇²_x F` of a moment cost at stacked positions `x`, in closed form, or
 /// `None` when the cost has no moment form with a known second derivative (the
 /// eigenvalue cost), its order exceeds [`POWERS_UP_TO`], the model's matrix is the
@@ -716,17 +734,32 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     let orders = s.saturating_sub(1);
     let product = crate::model::spectrum::product;
     let product_t = crate::model::spectrum::product_transposed;
-    // b[r][p] = A^p W_rᵀ, e[ρ][q] = W_ρ A^q.
-    let b: Vec<Vec<DMatrix<f64>>> = w
-        .iter()
-        .map(|wr| (0..orders).map(|p| product_t(&powers[p], wr)).collect())
-        .collect();
-    let e: Vec<Vec<DMatrix<f64>>> = w
-        .iter()
-        .map(|wr| (0..orders).map(|q| product(wr, &powers[q])).collect())
-        .collect();
-    for (r, b_r) in b.iter().enumerate() {
-        for (rho, w_rho) in w.iter().enumerate() {
+    // The products are independent, each on one thread: from HESSIAN_PARALLEL_FROM robots
+    // they run side by side on rayon's threads, and the result is the same bits on any
+    // number of them.
+    let parallel = n >= HESSIAN_PARALLEL_FROM;
+    // b[r][p] = A^p W_rᵀ, e[ρ][q] = W_ρ A^q, computed as one list of 2·d·orders.
+    let mut both = map_in_order(2 * d * orders, parallel, |t| {
+        let (set, r, p) = (t / (d * orders), (t / orders) % d, t % orders);
+        if set == 0 {
+            product_t(&powers[p], &w[r])
+        } else {
+            product(&w[r], &powers[p])
+        }
+    })
+    .into_iter();
+    let mut grouped = |count: usize| -> Vec<Vec<DMatrix<f64>>> {
+        (0..count)
+            .map(|_| both.by_ref().take(orders).collect())
+            .collect()
+    };
+    let b = grouped(d);
+    let e = grouped(d);
+    // S[l, i] for every pair of directions (r, ρ), as the next loop defines it.
+    let sums = map_in_order(d * d, parallel, |t| {
+        let (r, rho) = (t / d, t % d);
+        let (b_r, w_rho) = (&b[r], &w[rho]);
+        {
             let c_q: Vec<DMatrix<f64>> = b_r.iter().map(|bq| product(w_rho, bq)).collect();
             // S[l, i] = Σ_k 2c_k Σ_{p+q=k−2} (A^p ∘ C_q + B_p ∘ E_q)[l, i].
             let mut sum = DMatrix::<f64>::zeros(n, n);
@@ -748,10 +781,14 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
                     }
                 }
             }
-            for i in 0..n {
-                for l in 0..n {
-                    h[(l * d + rho, i * d + r)] += sum[(l, i)];
-                }
+            sum
+        }
+    });
+    for (t, sum) in sums.iter().enumerate() {
+        let (r, rho) = (t / d, t % d);
+        for i in 0..n {
+            for l in 0..n {
+                h[(l * d + rho, i * d + r)] += sum[(l, i)];
             }
         }
     }
