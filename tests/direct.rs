@@ -192,13 +192,7 @@ fn goals_stay_inside_the_workspace_and_the_robots_arrive() {
 fn design_then_go_arrives_at_any_length_scale() {
     use spectral_design::control::Integrator;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-    let hexagon: Vec<f64> = (0..6)
-        .flat_map(|k| {
-            let a = std::f64::consts::PI * k as f64 / 3.0;
-            [a.cos(), a.sin()]
-        })
-        .chain([0.0, 0.0])
-        .collect();
+    let hexagon = hexagon();
     let start = points(&mut rng, 7, 2, 1.0);
     for c in [1e-6, 1.0, 1e4, 1e8, 1e12] {
         let model = NetworkModel::new(2, c, Metric::L2).unwrap();

@@ -1041,13 +1041,7 @@ fn line_targets_of_forty_and_sixty_robots_are_designed_in_one_round() {
 /// error ≤ 1e-8" and "no formation has the requested spectrum".
 #[test]
 fn a_design_within_tolerance_of_an_unrealizable_target_says_which_tolerance() {
-    let hexagon: Vec<f64> = (0..6)
-        .flat_map(|k| {
-            let a = std::f64::consts::PI * k as f64 / 3.0;
-            [a.cos(), a.sin()]
-        })
-        .chain([0.0, 0.0])
-        .collect();
+    let hexagon = hexagon();
     let model = spectral_design::NetworkModel::new(2, 1.0, Metric::L2).unwrap();
     let shifted: Vec<f64> = eigenvalues(&model.spectral_matrix(&hexagon))
         .iter()

@@ -96,27 +96,21 @@ impl PartialPivotingLu {
             solve::solve_in_place_scratch::<usize, f64>(n, 1, Par::Seq)
         });
         let stack = MemStack::new(&mut scratch);
-        if transpose {
-            solve::solve_transpose_in_place_with_conj(
-                lu.rb(),
-                lu.rb(),
-                perm.rb(),
-                Conj::No,
-                rhs.as_mut(),
-                Par::Seq,
-                stack,
-            );
+        // The two solves take the same arguments.
+        let solve_with = if transpose {
+            solve::solve_transpose_in_place_with_conj::<usize, f64>
         } else {
-            solve::solve_in_place_with_conj(
-                lu.rb(),
-                lu.rb(),
-                perm.rb(),
-                Conj::No,
-                rhs.as_mut(),
-                Par::Seq,
-                stack,
-            );
-        }
+            solve::solve_in_place_with_conj::<usize, f64>
+        };
+        solve_with(
+            lu.rb(),
+            lu.rb(),
+            perm.rb(),
+            Conj::No,
+            rhs.as_mut(),
+            Par::Seq,
+            stack,
+        );
         for i in 0..n {
             x[i] = rhs[(i, 0)];
         }

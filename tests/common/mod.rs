@@ -207,3 +207,15 @@ pub fn max_sampled_speed(times: &[f64], states: &[Vec<f64>], d: usize, until: f6
     }
     fastest
 }
+
+/// The paper's hexagon with its centre, stacked 2-D positions: six robots on the unit
+/// circle and one at the origin.
+pub fn hexagon() -> Vec<f64> {
+    (0..6)
+        .flat_map(|k| {
+            let a = std::f64::consts::PI * k as f64 / 3.0;
+            [a.cos(), a.sin()]
+        })
+        .chain([0.0, 0.0])
+        .collect()
+}
