@@ -759,30 +759,28 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     let sums = map_in_order(d * d, parallel, |t| {
         let (r, rho) = (t / d, t % d);
         let (b_r, w_rho) = (&b[r], &w[rho]);
-        {
-            let c_q: Vec<DMatrix<f64>> = b_r.iter().map(|bq| product(w_rho, bq)).collect();
-            // S[l, i] = Σ_k 2c_k Σ_{p+q=k−2} (A^p ∘ C_q + B_p ∘ E_q)[l, i].
-            let mut sum = DMatrix::<f64>::zeros(n, n);
-            for k in 2..=s {
-                let ck = 2.0 * c[k - 1];
-                if ck == 0.0 {
-                    continue;
-                }
-                for p in 0..=(k - 2) {
-                    let q = k - 2 - p;
-                    let (ap, cq, bp, eq) = (
-                        powers[p].as_slice(),
-                        c_q[q].as_slice(),
-                        b_r[p].as_slice(),
-                        e[rho][q].as_slice(),
-                    );
-                    for (t, out) in sum.as_mut_slice().iter_mut().enumerate() {
-                        *out += ck * (ap[t] * cq[t] + bp[t] * eq[t]);
-                    }
+        let c_q: Vec<DMatrix<f64>> = b_r.iter().map(|bq| product(w_rho, bq)).collect();
+        // S[l, i] = Σ_k 2c_k Σ_{p+q=k−2} (A^p ∘ C_q + B_p ∘ E_q)[l, i].
+        let mut sum = DMatrix::<f64>::zeros(n, n);
+        for k in 2..=s {
+            let ck = 2.0 * c[k - 1];
+            if ck == 0.0 {
+                continue;
+            }
+            for p in 0..=(k - 2) {
+                let q = k - 2 - p;
+                let (ap, cq, bp, eq) = (
+                    powers[p].as_slice(),
+                    c_q[q].as_slice(),
+                    b_r[p].as_slice(),
+                    e[rho][q].as_slice(),
+                );
+                for (t, out) in sum.as_mut_slice().iter_mut().enumerate() {
+                    *out += ck * (ap[t] * cq[t] + bp[t] * eq[t]);
                 }
             }
-            sum
         }
+        sum
     });
     for (t, sum) in sums.iter().enumerate() {
         let (r, rho) = (t / d, t % d);

@@ -101,10 +101,12 @@ impl TargetSpectrum {
             Spec::Eigenvalues(l) => Self::from_eigenvalues(l.clone(), target.precision, None),
             Spec::Moments(m) => {
                 let precision = target.precision;
-                let tol: Vec<f64> = m
-                    .iter()
-                    .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
-                    .collect();
+                let tolerance = |m: &[f64]| -> Vec<f64> {
+                    m.iter()
+                        .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
+                        .collect()
+                };
+                let tol = tolerance(m);
                 let mut out = TargetSpectrum {
                     n,
                     matrix: NetworkMatrix::Adjacency,
@@ -135,11 +137,6 @@ impl TargetSpectrum {
                         // is at least 1 + |m_k|): a fit within it is a real spectrum that the
                         // map's polish, weighted by the complex roots, did not reach (100
                         // full moments of a formation did not).
-                        let tolerance = |m: &[f64]| -> Vec<f64> {
-                            m.iter()
-                                .map(|v| precision.delta + NUMERICAL * (1.0 + v.abs()))
-                                .collect()
-                        };
                         let (l, worst) = nearest_real_spectrum(m, &tol);
                         if worst <= 1.0 {
                             let within = if precision.delta > 0.0 {
