@@ -623,51 +623,78 @@ fn evaluations_that_reuse_their_buffers_carry_nothing_over() {
     }
 }
 
-/// From 64 robots the moment Hessian's products run side by side on rayon's threads: the
-/// result is the same bits on one thread and on two, and it is the derivative of the
-/// gradient (a column against central differences), at 70 robots in the plane.
+/// From 64 robots the moment Hessian's products run side by side on rayon's threads, and
+/// from 128 each product and pass over the pairs is split among them too: the Hessian and
+/// the gradient are the same bits on one, two and three threads, and the Hessian is the
+/// derivative of the gradient (a column against central differences) and symmetric, at
+/// 70 robots in the plane and 150 in space.
 #[test]
 fn the_parallel_moment_hessian_is_the_same_on_any_thread_count() {
     use rand::{Rng, SeedableRng};
     use spectral_design::control::costs::{MomentCost, evaluate, hessian};
-    let n = 70;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-    let x: Vec<f64> = (0..2 * n).map(|_| 2.6 * rng.random::<f64>()).collect();
-    let model = NetworkModel::new(2, 1.0, Metric::L2).unwrap();
-    let target = moments(&eigenvalues(&model.spectral_matrix(&x)), 4)
-        .iter()
-        .map(|m| 1.1 * m)
-        .collect();
-    let cost = MomentCost::paper(target);
-    let on = |threads: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| hessian(&model, &x, &cost).unwrap())
-    };
-    let (one, two) = (on(1), on(2));
-    assert!(
-        one.iter()
-            .zip(two.iter())
-            .all(|(a, b)| a.to_bits() == b.to_bits()),
-        "the Hessian depends on the thread count"
-    );
-    let step = 1e-6;
-    let (mut p, mut m) = (x.clone(), x.clone());
-    p[3] += step;
-    m[3] -= step;
-    let (gp, gm) = (
-        evaluate(&model, &p, &cost).gradient,
-        evaluate(&model, &m, &cost).gradient,
-    );
-    let scale = one.column(3).amax();
-    for i in 0..2 * n {
-        let fd = (gp[i] - gm[i]) / (2.0 * step);
+    // 70 robots: the products side by side; 150 in space: each product, the adjacency
+    // matrix and the chain rule on the pool's threads as well (from 128).
+    for (n, d, side) in [(70, 2, 2.6), (150, 3, 2.5)] {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let x: Vec<f64> = (0..d * n).map(|_| side * rng.random::<f64>()).collect();
+        let model = NetworkModel::new(d, 1.0, Metric::L2).unwrap();
+        let target = moments(&eigenvalues(&model.spectral_matrix(&x)), 4)
+            .iter()
+            .map(|m| 1.1 * m)
+            .collect();
+        let cost = MomentCost::paper(target);
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    (
+                        hessian(&model, &x, &cost).unwrap(),
+                        evaluate(&model, &x, &cost),
+                    )
+                })
+        };
+        let (one, gradient) = on(1);
+        for threads in [2, 3] {
+            let (other, other_gradient) = on(threads);
+            assert!(
+                one.iter()
+                    .zip(other.iter())
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "n = {n}: the Hessian on {threads} threads is not the one on 1"
+            );
+            assert!(
+                gradient
+                    .gradient
+                    .iter()
+                    .zip(&other_gradient.gradient)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "n = {n}: the gradient on {threads} threads is not the one on 1"
+            );
+        }
+        let step = 1e-6;
+        let (mut p, mut m) = (x.clone(), x.clone());
+        p[3] += step;
+        m[3] -= step;
+        let (gp, gm) = (
+            evaluate(&model, &p, &cost).gradient,
+            evaluate(&model, &m, &cost).gradient,
+        );
+        let scale = one.column(3).amax();
+        for i in 0..d * n {
+            let fd = (gp[i] - gm[i]) / (2.0 * step);
+            assert!(
+                (one[(i, 3)] - fd).abs() <= 1e-6 * scale,
+                "n = {n}, entry ({i}, 3): {} against {fd}",
+                one[(i, 3)]
+            );
+        }
+        // The closed form is symmetric: its middle term is summed once per pair of
+        // directions and mirrored.
         assert!(
-            (one[(i, 3)] - fd).abs() <= 1e-6 * scale,
-            "entry ({i}, 3): {} against {fd}",
-            one[(i, 3)]
+            (&one - one.transpose()).amax() <= 1e-12 * one.amax(),
+            "n = {n}: not symmetric"
         );
     }
 }

@@ -691,10 +691,13 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     let a = model.spectral_matrix(x);
     let n = a.nrows();
     let nf = n as f64;
-    // powers[r] = A^r, r = 0..s−1.
+    // powers[r] = A^r, r = 0..s−1, one triangle per product (they are symmetric).
     let mut powers: Vec<DMatrix<f64>> = vec![DMatrix::identity(n, n)];
+    if s >= 2 {
+        powers.push(a.clone());
+    }
     while powers.len() < s {
-        let next = crate::model::spectrum::product(powers.last().expect("A^0"), &a);
+        let next = crate::model::spectrum::symmetric_product(powers.last().expect("A"), &a);
         powers.push(next);
     }
     let m: Vec<f64> = (1..=s).map(|k| powers[k - 1].dot(&a) / nf).collect();
@@ -708,7 +711,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     let c: Vec<f64> = (1..=s).map(|k| first[k - 1] * k as f64 / nf).collect();
     let mut g = DMatrix::zeros(n, n);
     for k in 1..=s {
-        g += &powers[k - 1] * c[k - 1];
+        g.zip_apply(&powers[k - 1], |gij, pij| *gij += c[k - 1] * pij);
     }
     // W_r[i, j] = ∂a_ij/∂x_ir = −c a_ij u_ij,r, with u_ij = ∂‖x_i − x_j‖/∂x_i.
     let w = model.weight_directions(x, &a, -model.c);
@@ -719,9 +722,11 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
         if second[k - 1] == 0.0 {
             continue;
         }
-        let gk = model.pull_back(x, &a, &(&powers[k - 1] * (k as f64 / nf)));
-        let gk = nalgebra::DVector::from_vec(gk);
-        h += &gk * gk.transpose() * second[k - 1];
+        // The pull-back is linear: the factor k/n goes into the rank-one update's weight,
+        // not into a scaled copy of A^{k−1}.
+        let gk = nalgebra::DVector::from_vec(model.pull_back(x, &a, &powers[k - 1]));
+        let scale = k as f64 / nf;
+        h.ger(second[k - 1] * scale * scale, &gk, &gk, 1.0);
     }
     // The middle term. Moving robot i along coordinate r perturbs A by a rank-two E, and
     // with α_p = A^p e_i, β_p = A^p ω (ω = row i of W_r) its pull-back is
@@ -732,34 +737,55 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     // Hadamard sums, where direction by direction it was O(s d n²) scalar work per
     // direction (ten times slower at n = 200).
     let orders = s.saturating_sub(1);
-    let product = crate::model::spectrum::product;
     let product_t = crate::model::spectrum::product_transposed;
-    // The products are independent, each on one thread: from HESSIAN_PARALLEL_FROM robots
-    // they run side by side on rayon's threads, and the result is the same bits on any
-    // number of them.
+    let symmetric = crate::model::spectrum::symmetric_product;
+    // The products are independent: from HESSIAN_PARALLEL_FROM robots they run side by
+    // side on rayon's threads, and the result is the same bits on any number of them
+    // (a product splits its output among threads, never a sum).
     let parallel = n >= HESSIAN_PARALLEL_FROM;
-    // b[r][p] = A^p W_rᵀ, e[ρ][q] = W_ρ A^q, computed as one list of 2·d·orders.
-    let mut both = map_in_order(2 * d * orders, parallel, |t| {
-        let (set, r, p) = (t / (d * orders), (t / orders) % d, t % orders);
-        if set == 0 {
-            product_t(&powers[p], &w[r])
-        } else {
-            product(&w[r], &powers[p])
-        }
+    // b[r][p] = B_{p,r} = A^p W_rᵀ. B_{0,r} = W_rᵀ needs no product, and
+    // e[ρ][q] = E_{q,ρ} = W_ρ A^q is B_{q,ρ}ᵀ because A^q is symmetric: a transpose
+    // where it was a product.
+    let later = orders.saturating_sub(1);
+    let mut products = map_in_order(d * later, parallel, |t| {
+        let (r, p) = (t / later, 1 + t % later);
+        product_t(&powers[p], &w[r])
     })
     .into_iter();
-    let mut grouped = |count: usize| -> Vec<Vec<DMatrix<f64>>> {
-        (0..count)
-            .map(|_| both.by_ref().take(orders).collect())
-            .collect()
-    };
-    let b = grouped(d);
-    let e = grouped(d);
-    // S[l, i] for every pair of directions (r, ρ), as the next loop defines it.
-    let sums = map_in_order(d * d, parallel, |t| {
-        let (r, rho) = (t / d, t % d);
-        let (b_r, w_rho) = (&b[r], &w[rho]);
-        let c_q: Vec<DMatrix<f64>> = b_r.iter().map(|bq| product(w_rho, bq)).collect();
+    let b: Vec<Vec<DMatrix<f64>>> = w
+        .iter()
+        .map(|w_r| {
+            let first = (orders > 0).then(|| w_r.transpose());
+            first
+                .into_iter()
+                .chain(products.by_ref().take(later))
+                .collect()
+        })
+        .collect();
+    let e: Vec<Vec<DMatrix<f64>>> = b
+        .iter()
+        .map(|b_r| b_r.iter().map(|m| m.transpose()).collect())
+        .collect();
+    // The middle term is symmetric, so S for the directions (ρ, r) is S for (r, ρ)
+    // transposed: only the pairs r ≤ ρ are summed.
+    let pairs: Vec<(usize, usize)> = (0..d)
+        .flat_map(|r| (r..d).map(move |rho| (r, rho)))
+        .collect();
+    // S[l, i] for the pair of directions (r, ρ), as the loop below defines it.
+    let sums = map_in_order(pairs.len(), parallel, |t| {
+        let (r, rho) = pairs[t];
+        let (b_r, e_rho) = (&b[r], &e[rho]);
+        // C_{q,ρ,r} = W_ρ B_{q,r} = E_{q,ρ} W_rᵀ, symmetric when ρ = r.
+        let c_q: Vec<DMatrix<f64>> = e_rho
+            .iter()
+            .map(|eq| {
+                if r == rho {
+                    symmetric(eq, &w[r])
+                } else {
+                    product_t(eq, &w[r])
+                }
+            })
+            .collect();
         // S[l, i] = Σ_k 2c_k Σ_{p+q=k−2} (A^p ∘ C_q + B_p ∘ E_q)[l, i].
         let mut sum = DMatrix::<f64>::zeros(n, n);
         for k in 2..=s {
@@ -773,7 +799,7 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
                     powers[p].as_slice(),
                     c_q[q].as_slice(),
                     b_r[p].as_slice(),
-                    e[rho][q].as_slice(),
+                    e_rho[q].as_slice(),
                 );
                 for (t, out) in sum.as_mut_slice().iter_mut().enumerate() {
                     *out += ck * (ap[t] * cq[t] + bp[t] * eq[t]);
@@ -782,11 +808,14 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
         }
         sum
     });
-    for (t, sum) in sums.iter().enumerate() {
-        let (r, rho) = (t / d, t % d);
+    for (&(r, rho), sum) in pairs.iter().zip(&sums) {
         for i in 0..n {
             for l in 0..n {
-                h[(l * d + rho, i * d + r)] += sum[(l, i)];
+                let v = sum[(l, i)];
+                h[(l * d + rho, i * d + r)] += v;
+                if r != rho {
+                    h[(i * d + r, l * d + rho)] += v;
+                }
             }
         }
     }
@@ -976,10 +1005,11 @@ fn by_eigendecomposition_into(
 pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
     let n = a.nrows();
     let nf = n as f64;
-    // powers[j] = A^(j+1) for j + 1 ≤ s − 1; m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n.
+    // powers[j] = A^(j+1) for j + 1 ≤ s − 1; m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n. The
+    // powers of a symmetric matrix are symmetric: each product computes one triangle.
     let mut powers: Vec<DMatrix<f64>> = vec![a.clone()];
     while powers.len() + 1 < s {
-        let next = crate::model::spectrum::product(powers.last().unwrap(), a);
+        let next = crate::model::spectrum::symmetric_product(powers.last().unwrap(), a);
         powers.push(next);
     }
     let mut m = vec![0.0; s];

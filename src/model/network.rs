@@ -328,7 +328,7 @@ impl NetworkModel {
         use rayon::prelude::*;
         let d = self.dim;
         let n = x.len() / d;
-        if n >= crate::model::spectrum::PARALLEL_FROM {
+        if n >= PAIR_PASSES_PARALLEL_FROM {
             // The columns in parallel, each its entries below the diagonal (contiguous in
             // memory), then the upper triangle mirrored: the same weights as below.
             a.as_mut_slice()
@@ -433,7 +433,7 @@ impl NetworkModel {
     pub fn pull_back(&self, x: &[f64], m: &DMatrix<f64>, g: &DMatrix<f64>) -> Vec<f64> {
         use rayon::prelude::*;
         let n = m.nrows();
-        if n < crate::model::spectrum::PARALLEL_FROM {
+        if n < PAIR_PASSES_PARALLEL_FROM {
             return self.pull_back_rows(x, m, g, 0..n);
         }
         // Fixed blocks of rows with about equal numbers of pairs, each summed into a
@@ -766,7 +766,14 @@ pub fn min_pair_distance(x: &[f64], dim: usize, metric: Metric) -> (f64, usize, 
     best
 }
 
-/// Row blocks for [`NetworkModel::pull_back`] above [`crate::model::spectrum::PARALLEL_FROM`]:
+/// From this many robots the passes over all pairs (the adjacency matrix,
+/// [`NetworkModel::pull_back`]) run on rayon's threads. Each costs `O(n²)`, about 0.4 ms
+/// at n = 200 on one thread, and a flow makes one of each per velocity evaluation, beside
+/// matrix products that go parallel from the same size
+/// ([`crate::model::spectrum::PRODUCT_PARALLEL_FROM`]).
+pub(crate) const PAIR_PASSES_PARALLEL_FROM: usize = 128;
+
+/// Row blocks for [`NetworkModel::pull_back`] from [`PAIR_PASSES_PARALLEL_FROM`] on:
 /// enough for two to eight threads to share evenly.
 const PULL_BACK_BLOCKS: usize = 16;
 
@@ -799,11 +806,11 @@ mod tests {
             .to_vec()
     }
 
-    /// Above `PARALLEL_FROM` the matrix is built a column at a time on several threads:
-    /// the same weights, bit for bit, as pair by pair.
+    /// From `PAIR_PASSES_PARALLEL_FROM` the matrix is built a column at a time on several
+    /// threads: the same weights, bit for bit, as pair by pair.
     #[test]
     fn the_parallel_adjacency_has_the_pairwise_weights() {
-        let n = PARALLEL_FROM + 13;
+        let n = PAIR_PASSES_PARALLEL_FROM + 13;
         let x = crowd(n, 3);
         for metric in [Metric::L1, Metric::L2] {
             let model = NetworkModel::new(2, 0.8, metric).unwrap();
@@ -821,12 +828,12 @@ mod tests {
         }
     }
 
-    /// Above `PARALLEL_FROM` the chain rule sums fixed blocks of rows: the single pass's
-    /// gradient to rounding (a lost or doubled block would be off by O(1)), and the same
-    /// bits on every call.
+    /// From `PAIR_PASSES_PARALLEL_FROM` the chain rule sums fixed blocks of rows: the single
+    /// pass's gradient to rounding (a lost or doubled block would be off by O(1)), and the
+    /// same bits on every call.
     #[test]
     fn the_blocked_pull_back_is_the_single_pass() {
-        let n = PARALLEL_FROM + 13;
+        let n = PAIR_PASSES_PARALLEL_FROM + 13;
         let x = crowd(n, 4);
         // Not symmetric: `pull_back` takes the n² entries as independent.
         let g = DMatrix::from_fn(n, n, |i, j| ((7 * i + 3 * j) % 11) as f64 / 11.0 - 0.5);

@@ -101,11 +101,27 @@ impl Spectrum {
 }
 
 /// From this size on, [`Parallelism::Auto`] lets faer use every thread of the current
-/// rayon pool for decompositions with eigenvectors and for matrix products. Measured on
-/// 2 cores (docs/performance.md): two threads break even with one at n = 500 and are
-/// 10% faster at 700, 17% at 1000. Eigenvalues alone stay sequential at every size (two
-/// threads were slower).
+/// rayon pool for decompositions with eigenvectors (matrix products from
+/// [`PRODUCT_PARALLEL_FROM`]). Measured on 2 cores (docs/performance.md): two threads
+/// break even with one at n = 500 and are 10% faster at 700, 17% at 1000. Eigenvalues
+/// alone stay sequential at every size (two threads were slower).
 pub const PARALLEL_FROM: usize = 600;
+
+/// From this size on, [`Parallelism::Auto`] (and [`Parallelism::Threads`]) let faer's
+/// matrix products use the pool's threads, below [`PARALLEL_FROM`] too: a product splits
+/// into blocks of its output, so it gains where a decomposition does not. Measured on 2
+/// cores (best of 5, `n × n` times `n × n`): 1.4× at n = 100 and 200, 1.5–1.6× at 150 and
+/// 300, for the full product and for its lower triangle alike. The bits are those of one
+/// thread, since no sum is split.
+pub const PRODUCT_PARALLEL_FROM: usize = 128;
+
+/// From this size on, [`Parallelism::Auto`] (and [`Parallelism::Threads`]) decompose with
+/// eigenvectors through LAPACK (`dsytrd`, `dstedc` and a blocked back-transformation)
+/// where it is available, below [`PARALLEL_FROM`] too, where faer's sequential
+/// decomposition was slower. Measured on 2 cores (best of 5, a 2-D formation's adjacency
+/// matrix): faer 1.60, 4.03, 6.96, 18.0 and 36.8 ms against 1.35, 2.77, 5.18, 13.1 and
+/// 26.0 ms at n = 100, 150, 200, 300 and 400.
+pub const LAPACK_VECTORS_FROM: usize = 128;
 
 /// How many threads the linear algebra of one evaluation (an eigendecomposition, a
 /// matrix product) may use. The design runs its starts in parallel as well, so the two
@@ -121,13 +137,14 @@ pub const PARALLEL_FROM: usize = 600;
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Parallelism {
-    /// One thread below [`PARALLEL_FROM`], every thread of the current rayon pool from
-    /// there on.
+    /// One thread below [`PARALLEL_FROM`] (below [`PRODUCT_PARALLEL_FROM`] for matrix
+    /// products), every thread of the current rayon pool from there on.
     #[default]
     Auto,
     /// Always one thread.
     Sequential,
-    /// Up to this many threads, from [`PARALLEL_FROM`] on.
+    /// Up to this many threads, from [`PARALLEL_FROM`] on ([`PRODUCT_PARALLEL_FROM`] for
+    /// matrix products).
     Threads(std::num::NonZeroUsize),
     /// As [`Parallelism::Auto`], from this many robots on instead of [`PARALLEL_FROM`]:
     /// the designer's, whose starts run one at a time where a start gets several threads
@@ -167,6 +184,32 @@ impl Parallelism {
             faer::Par::rayon(self.threads(n).max(1))
         } else {
             faer::Par::Seq
+        }
+    }
+
+    /// The threads of the LAPACK route for an `n × n` decomposition with eigenvectors
+    /// ([`EigenWorkspace`]), `None` where faer decomposes: from the size from which this
+    /// setting may use several threads, and under `Auto` and `Threads` from
+    /// [`LAPACK_VECTORS_FROM`]. The route is taken outside rayon's workers only, and its
+    /// results do not depend on the thread count.
+    pub(crate) fn lapack_route(self, n: usize) -> Option<usize> {
+        match self {
+            Parallelism::Auto | Parallelism::Threads(_) if n >= LAPACK_VECTORS_FROM => {
+                Some(self.threads(n.max(PARALLEL_FROM)).max(1))
+            }
+            _ => self.large(n).then(|| self.threads(n).max(1)),
+        }
+    }
+
+    /// faer's setting for an `n × n` matrix product: as [`Parallelism::par`], and from
+    /// [`PRODUCT_PARALLEL_FROM`] on with the pool's threads under `Auto` and `Threads`.
+    pub(crate) fn product_par(self, n: usize) -> faer::Par {
+        match self {
+            Parallelism::Auto | Parallelism::Threads(_) if n >= PRODUCT_PARALLEL_FROM => {
+                // The thread count these settings give a large problem.
+                faer::Par::rayon(self.threads(n.max(PARALLEL_FROM)).max(1))
+            }
+            _ => self.par(n),
         }
     }
 
@@ -210,6 +253,9 @@ fn evd_params() -> faer::Spec<faer::linalg::evd::SelfAdjointEvdParams, f64> {
 pub struct EigenWorkspace {
     n: usize,
     par: faer::Par,
+    /// The threads of the LAPACK route, where it may decompose
+    /// ([`Parallelism::lapack_route`]).
+    route: Option<usize>,
     with_vectors: bool,
     mem: faer::dyn_stack::MemBuffer,
     /// LAPACK's scratch, sized on first use ([`EigenWorkspace::lapack`]).
@@ -233,6 +279,7 @@ impl EigenWorkspace {
         EigenWorkspace {
             n,
             par,
+            route: with_vectors.then(|| parallelism.lapack_route(n)).flatten(),
             with_vectors,
             mem,
             lapack: None,
@@ -260,7 +307,10 @@ impl EigenWorkspace {
             let mut cache = cell.borrow_mut();
             let slot = &mut cache[usize::from(with_vectors)];
             let par = Self::par_for(n, Parallelism::Auto, with_vectors);
-            if !matches!(slot, Some(ws) if ws.n == n && ws.par == par) {
+            let route = with_vectors
+                .then(|| Parallelism::Auto.lapack_route(n))
+                .flatten();
+            if !matches!(slot, Some(ws) if ws.n == n && ws.par == par && ws.route == route) {
                 *slot = Some(Self::with_vectors(n, Parallelism::Auto, with_vectors));
             }
             f(slot.as_mut().expect("just filled"))
@@ -300,9 +350,10 @@ impl EigenWorkspace {
             out.values *= p;
             return;
         }
-        if self.with_vectors
-            && self.n >= FAER_FROM
-            && let Some(threads) = lapack_threads(self.par)
+        if self.n >= FAER_FROM
+            && let Some(threads) = self.route
+            && rayon::current_thread_index().is_none()
+            && !faer_only()
             && self.lapack(a, threads, out)
         {
             return;
@@ -777,6 +828,10 @@ pub fn finite_prefix(moments: &[f64]) -> usize {
 /// multiplication. An independent route to the same numbers as [`moments`] of the
 /// eigenvalues, used to cross-check them.
 ///
+/// Only the powers up to `A^⌈s/2⌉` are formed: `tr(A^k) = Σ_ij (A^⌊k/2⌋)_ij (A^⌈k/2⌉)_ji`
+/// costs `O(n²)` where one more product costs `O(n³)`, so `s = 4` takes one product, not
+/// three. The identity holds for any square matrix.
+///
 /// ```
 /// # use nalgebra::DMatrix;
 /// let a = DMatrix::from_row_slice(2, 2, &[0.0, 0.5, 0.5, 0.0]);
@@ -785,13 +840,53 @@ pub fn finite_prefix(moments: &[f64]) -> usize {
 /// ```
 pub fn moments_of_matrix(a: &DMatrix<f64>, s: usize) -> Vec<f64> {
     let n = a.nrows() as f64;
-    let mut power = DMatrix::identity(a.nrows(), a.ncols());
-    (0..s)
-        .map(|_| {
-            power = &power * a;
-            power.trace() / n
+    // powers[j] = A^(j+1), j + 1 ≤ ⌈s/2⌉. The powers of a symmetric matrix (every spectral
+    // matrix) are symmetric, and a product computes one triangle of them.
+    let symmetric = a.is_square() && *a == a.transpose();
+    let mut powers: Vec<DMatrix<f64>> = Vec::new();
+    if s > 0 {
+        powers.push(a.clone());
+    }
+    while powers.len() < s.div_ceil(2) {
+        let last = powers.last().expect("A");
+        let next = if symmetric {
+            symmetric_product(last, a)
+        } else {
+            product(last, a)
+        };
+        powers.push(next);
+    }
+    (1..=s)
+        .map(|k| {
+            let (low, high) = (k / 2, k - k / 2);
+            let trace = if low == 0 {
+                a.trace()
+            } else if symmetric {
+                // tr(PQ) = ⟨P, Q⟩ for symmetric P, Q: contiguous, where the general sum
+                // reads Q by rows.
+                powers[low - 1].dot(&powers[high - 1])
+            } else {
+                trace_of_product(&powers[low - 1], &powers[high - 1])
+            };
+            trace / n
         })
         .collect()
+}
+
+/// `tr(PQ) = Σ_ij P_ij Q_ji` for square matrices of one size, without the product.
+fn trace_of_product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> f64 {
+    let n = p.nrows();
+    let (ps, qs) = (p.as_slice(), q.as_slice());
+    // Column j of P (contiguous) against row j of Q (stride n).
+    (0..n)
+        .map(|j| {
+            ps[j * n..(j + 1) * n]
+                .iter()
+                .enumerate()
+                .map(|(i, pij)| pij * qs[i * n + j])
+                .sum::<f64>()
+        })
+        .sum()
 }
 
 /// Elementary symmetric polynomials `e_0..e_n` from the power sums `p_k = n·m_k`,
@@ -1172,6 +1267,40 @@ mod tests {
     }
 
     #[test]
+    fn moments_from_half_the_powers_are_the_chained_products_traces() {
+        // Non-symmetric, and past FAER_FROM so the products go through faer.
+        let n = FAER_FROM + 9;
+        let a = DMatrix::from_fn(n, n, |i, j| {
+            (((i * 13 + j * 7) % 17) as f64 - 8.0) / (4.0 * n as f64)
+        });
+        let m = moments_of_matrix(&a, 7);
+        let mut power = DMatrix::identity(n, n);
+        for (k, mk) in m.iter().enumerate() {
+            power = &power * &a;
+            let expected = power.trace() / n as f64;
+            assert!(
+                (mk - expected).abs() <= 1e-13 * expected.abs().max(1e-3),
+                "m_{}: {mk} vs {expected}",
+                k + 1
+            );
+        }
+        assert!(moments_of_matrix(&a, 0).is_empty());
+        // And symmetric, through the triangle products.
+        let sym = &a + a.transpose();
+        let m = moments_of_matrix(&sym, 7);
+        let mut power = DMatrix::identity(n, n);
+        for (k, mk) in m.iter().enumerate() {
+            power = &power * &sym;
+            let expected = power.trace() / n as f64;
+            assert!(
+                (mk - expected).abs() <= 1e-13 * expected.abs().max(1e-3),
+                "symmetric m_{}: {mk} vs {expected}",
+                k + 1
+            );
+        }
+    }
+
+    #[test]
     fn matrix_and_eigenvalue_moments_agree() {
         let a = DMatrix::from_row_slice(3, 3, &[0.0, 0.9, 0.1, 0.9, 0.0, 0.4, 0.1, 0.4, 0.0]);
         let from_eigs = Spectrum::of(&a).moments(6);
@@ -1423,7 +1552,7 @@ fn weighted_outer_faer(v: &DMatrix<f64>, h: &[f64]) -> DMatrix<f64> {
 
 /// `p · qᵀ` when the product is known to be symmetric (`V diag(h) Vᵀ`): from
 /// [`FAER_FROM`] on only the lower triangle is computed, which halves the work, and it is
-/// mirrored; from [`PARALLEL_FROM`] on with the threads of [`Parallelism::Auto`].
+/// mirrored; from [`PRODUCT_PARALLEL_FROM`] on with the threads of [`Parallelism::Auto`].
 pub(crate) fn symmetric_product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f64> {
     let n = p.nrows();
     if n < FAER_FROM {
@@ -1441,7 +1570,7 @@ pub(crate) fn symmetric_product(p: &DMatrix<f64>, q: &DMatrix<f64>) -> DMatrix<f
         MatRef::from_column_major_slice(q.as_slice(), n, q.ncols()).transpose(),
         BlockStructure::Rectangular,
         1.0,
-        Parallelism::Auto.par(n),
+        Parallelism::Auto.product_par(n),
     );
     mirror_lower(&mut out);
     out
@@ -1499,7 +1628,7 @@ fn product_impl(
         MatRef::from_column_major_slice(p.as_slice(), n, p.ncols()),
         qf,
         1.0,
-        parallelism.par(n),
+        parallelism.product_par(n),
     );
     out
 }

@@ -436,16 +436,20 @@ pub fn flow_files(
         ),
     ));
 
-    // Thin the path to at most ~1500 points for the moment chart; each needs an
-    // eigendecomposition.
+    // Thin the path to at most ~1500 points for the moment chart. Each point's moments
+    // come from the matrix's powers (one product for m_1..m_4, where an eigendecomposition
+    // cost ten times as much at 200 robots), the points on rayon's threads.
+    use rayon::prelude::*;
     let mut series: Vec<Series> = Vec::new();
     let picked = thinned(flow.times.len(), 1500);
+    let moments: Vec<Vec<f64>> = picked
+        .par_iter()
+        .map(|&k| {
+            crate::model::spectrum::moments_of_matrix(&model.spectral_matrix(&flow.states[k]), 4)
+        })
+        .collect();
     let mut per_k: Vec<Vec<(f64, f64)>> = vec![Vec::new(); 3];
-    for &k in &picked {
-        let m = crate::model::spectrum::moments(
-            &crate::model::spectrum::eigenvalues(&model.spectral_matrix(&flow.states[k])),
-            4,
-        );
+    for (&k, m) in picked.iter().zip(&moments) {
         for (j, pts) in per_k.iter_mut().enumerate() {
             pts.push((flow.times[k], m[j + 1]));
         }
@@ -860,10 +864,12 @@ fn spectral_error_svg(
     .log_x()
     .log_y();
     for m in drawn(run) {
+        use rayon::prelude::*;
         chart = chart.series(Series {
             name: m.label.into(),
+            // Each point is an eigendecomposition: on rayon's threads.
             points: thinned(m.times.len(), 1500)
-                .into_iter()
+                .into_par_iter()
                 .map(|k| (m.times[k], error(&m.states[k])))
                 .collect(),
             marker: None,

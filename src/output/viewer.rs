@@ -228,7 +228,9 @@ pub fn viewer_html(target: &ViewerTarget<'_>, motions: &[ViewerMotion<'_>]) -> S
             .map(|m| {
                 let x: Vec<Vec<f64>> = times.iter().map(|&t| state_at(m, t)).collect();
                 let values: Option<Vec<Vec<f64>>> = spectra.then(|| {
-                    x.iter()
+                    use rayon::prelude::*;
+                    // One eigendecomposition per frame, on rayon's threads.
+                    x.par_iter()
                         .map(|xs| eigenvalues(&target.model.spectral_matrix(xs)))
                         .collect()
                 });
