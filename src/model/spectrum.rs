@@ -1273,30 +1273,21 @@ mod tests {
         let a = DMatrix::from_fn(n, n, |i, j| {
             (((i * 13 + j * 7) % 17) as f64 - 8.0) / (4.0 * n as f64)
         });
-        let m = moments_of_matrix(&a, 7);
-        let mut power = DMatrix::identity(n, n);
-        for (k, mk) in m.iter().enumerate() {
-            power = &power * &a;
-            let expected = power.trace() / n as f64;
-            assert!(
-                (mk - expected).abs() <= 1e-13 * expected.abs().max(1e-3),
-                "m_{}: {mk} vs {expected}",
-                k + 1
-            );
-        }
         assert!(moments_of_matrix(&a, 0).is_empty());
         // And symmetric, through the triangle products.
-        let sym = &a + a.transpose();
-        let m = moments_of_matrix(&sym, 7);
-        let mut power = DMatrix::identity(n, n);
-        for (k, mk) in m.iter().enumerate() {
-            power = &power * &sym;
-            let expected = power.trace() / n as f64;
-            assert!(
-                (mk - expected).abs() <= 1e-13 * expected.abs().max(1e-3),
-                "symmetric m_{}: {mk} vs {expected}",
-                k + 1
-            );
+        let symmetric = &a + a.transpose();
+        for (name, matrix) in [("general", &a), ("symmetric", &symmetric)] {
+            let m = moments_of_matrix(matrix, 7);
+            let mut power = DMatrix::identity(n, n);
+            for (k, mk) in m.iter().enumerate() {
+                power = &power * matrix;
+                let expected = power.trace() / n as f64;
+                assert!(
+                    (mk - expected).abs() <= 1e-13 * expected.abs().max(1e-3),
+                    "{name} m_{}: {mk} vs {expected}",
+                    k + 1
+                );
+            }
         }
     }
 
