@@ -691,15 +691,13 @@ pub fn hessian(model: &NetworkModel, x: &[f64], cost: &dyn SpectralCost) -> Opti
     let a = model.spectral_matrix(x);
     let n = a.nrows();
     let nf = n as f64;
-    // powers[r] = A^r, r = 0..s−1, one triangle per product (they are symmetric).
+    // powers[r] = A^r, r = 0..s−1 (A is symmetric: triangle products).
     let mut powers: Vec<DMatrix<f64>> = vec![DMatrix::identity(n, n)];
-    if s >= 2 {
-        powers.push(a.clone());
-    }
-    while powers.len() < s {
-        let next = crate::model::spectrum::symmetric_product(powers.last().expect("A"), &a);
-        powers.push(next);
-    }
+    powers.extend(crate::model::spectrum::matrix_powers(
+        &a,
+        s.saturating_sub(1),
+        true,
+    ));
     let m: Vec<f64> = (1..=s).map(|k| powers[k - 1].dot(&a) / nf).collect();
     let mut first = vec![0.0; s];
     let value = cost.value_and_moment_derivative(&m, &mut first);
@@ -1005,13 +1003,8 @@ fn by_eigendecomposition_into(
 pub fn by_powers(a: &DMatrix<f64>, s: usize, cost: &dyn SpectralCost) -> (f64, DMatrix<f64>) {
     let n = a.nrows();
     let nf = n as f64;
-    // powers[j] = A^(j+1) for j + 1 ≤ s − 1; m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n. The
-    // powers of a symmetric matrix are symmetric: each product computes one triangle.
-    let mut powers: Vec<DMatrix<f64>> = vec![a.clone()];
-    while powers.len() + 1 < s {
-        let next = crate::model::spectrum::symmetric_product(powers.last().unwrap(), a);
-        powers.push(next);
-    }
+    // powers[j] = A^(j+1) for j + 1 ≤ max(1, s − 1); m_k = tr(A^k)/n = ⟨A^{k−1}, A⟩/n.
+    let powers = crate::model::spectrum::matrix_powers(a, s.saturating_sub(1).max(1), true);
     let mut m = vec![0.0; s];
     for (k, mk) in m.iter_mut().enumerate() {
         *mk = match k {

@@ -1107,22 +1107,14 @@ impl<'a, 'b> Run<'a, 'b> {
                 return false;
             }
         };
+        // Every implicit method factors its Newton matrices by row pivoting (lu.rs).
+        type Lu = super::lu::PartialPivotingLu;
         match method {
-            Integrator::Bdf | Integrator::Auto | Integrator::ProjectedEuler => self.drive(
-                problem.bdf::<super::lu::PartialPivotingLu>(),
-                watch_stall,
-                progress,
-            ),
-            Integrator::Esdirk34 => self.drive(
-                problem.esdirk34::<super::lu::PartialPivotingLu>(),
-                false,
-                progress,
-            ),
-            Integrator::TrBdf2 => self.drive(
-                problem.tr_bdf2::<super::lu::PartialPivotingLu>(),
-                false,
-                progress,
-            ),
+            Integrator::Bdf | Integrator::Auto | Integrator::ProjectedEuler => {
+                self.drive(problem.bdf::<Lu>(), watch_stall, progress)
+            }
+            Integrator::Esdirk34 => self.drive(problem.esdirk34::<Lu>(), false, progress),
+            Integrator::TrBdf2 => self.drive(problem.tr_bdf2::<Lu>(), false, progress),
             Integrator::Dopri5 | Integrator::SampledData => {
                 let tableau = dopri5_tableau();
                 let solver = problem

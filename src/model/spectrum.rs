@@ -163,13 +163,20 @@ impl Parallelism {
 
     /// The threads an `n × n` problem gets.
     pub fn threads(self, n: usize) -> usize {
+        self.threads_from(n, PARALLEL_FROM).unwrap_or(1)
+    }
+
+    /// The threads of an `n × n` problem for work that `Auto` and `Threads` spread from
+    /// `from` robots on (`AutoFrom` from its own size, `Sequential` never): `None` below
+    /// that size, the pool's threads (at most `Threads`' count) from there on, even when
+    /// that is one. Every threshold of this module goes through it.
+    fn threads_from(self, n: usize, from: usize) -> Option<usize> {
+        let pool = rayon::current_num_threads().max(1);
         match self {
-            Parallelism::Sequential => 1,
-            Parallelism::AutoFrom(from) if n < from => 1,
-            Parallelism::AutoFrom(_) => rayon::current_num_threads(),
-            _ if n < PARALLEL_FROM => 1,
-            Parallelism::Auto => rayon::current_num_threads(),
-            Parallelism::Threads(k) => k.get().min(rayon::current_num_threads().max(1)),
+            Parallelism::Sequential => None,
+            Parallelism::AutoFrom(own) => (n >= own).then_some(pool),
+            Parallelism::Auto => (n >= from).then_some(pool),
+            Parallelism::Threads(k) => (n >= from).then(|| k.get().min(pool)),
         }
     }
 
@@ -180,11 +187,7 @@ impl Parallelism {
     /// on the thread count, and a design of 300 robots on one thread (faer's
     /// decomposition) ended at another formation than the same seed on two or more.
     pub(crate) fn par(self, n: usize) -> faer::Par {
-        if self.large(n) {
-            faer::Par::rayon(self.threads(n).max(1))
-        } else {
-            faer::Par::Seq
-        }
+        faer_par(self.threads_from(n, PARALLEL_FROM))
     }
 
     /// The threads of the LAPACK route for an `n × n` decomposition with eigenvectors
@@ -193,35 +196,25 @@ impl Parallelism {
     /// [`LAPACK_VECTORS_FROM`]. The route is taken outside rayon's workers only, and its
     /// results do not depend on the thread count.
     pub(crate) fn lapack_route(self, n: usize) -> Option<usize> {
-        match self {
-            Parallelism::Auto | Parallelism::Threads(_) if n >= LAPACK_VECTORS_FROM => {
-                Some(self.threads(n.max(PARALLEL_FROM)).max(1))
-            }
-            _ => self.large(n).then(|| self.threads(n).max(1)),
-        }
+        self.threads_from(n, LAPACK_VECTORS_FROM)
     }
 
     /// faer's setting for an `n × n` matrix product: as [`Parallelism::par`], and from
     /// [`PRODUCT_PARALLEL_FROM`] on with the pool's threads under `Auto` and `Threads`.
     pub(crate) fn product_par(self, n: usize) -> faer::Par {
-        match self {
-            Parallelism::Auto | Parallelism::Threads(_) if n >= PRODUCT_PARALLEL_FROM => {
-                // The thread count these settings give a large problem.
-                faer::Par::rayon(self.threads(n.max(PARALLEL_FROM)).max(1))
-            }
-            _ => self.par(n),
-        }
+        faer_par(self.threads_from(n, PRODUCT_PARALLEL_FROM))
     }
 
     /// Whether an `n × n` problem is at or above the size from which this setting may
     /// use several threads.
     pub(crate) fn large(self, n: usize) -> bool {
-        match self {
-            Parallelism::Sequential => false,
-            Parallelism::AutoFrom(from) => n >= from,
-            Parallelism::Auto | Parallelism::Threads(_) => n >= PARALLEL_FROM,
-        }
+        self.threads_from(n, PARALLEL_FROM).is_some()
     }
+}
+
+/// `Par::rayon(k)` for `Some(k)`, `Par::Seq` for `None`.
+fn faer_par(threads: Option<usize>) -> faer::Par {
+    threads.map_or(faer::Par::Seq, faer::Par::rayon)
 }
 
 /// faer's decomposition settings: its defaults, except that the reduction to tridiagonal
@@ -840,22 +833,9 @@ pub fn finite_prefix(moments: &[f64]) -> usize {
 /// ```
 pub fn moments_of_matrix(a: &DMatrix<f64>, s: usize) -> Vec<f64> {
     let n = a.nrows() as f64;
-    // powers[j] = A^(j+1), j + 1 ≤ ⌈s/2⌉. The powers of a symmetric matrix (every spectral
-    // matrix) are symmetric, and a product computes one triangle of them.
+    // powers[j] = A^(j+1), j + 1 ≤ ⌈s/2⌉; every spectral matrix is symmetric.
     let symmetric = a.is_square() && *a == a.transpose();
-    let mut powers: Vec<DMatrix<f64>> = Vec::new();
-    if s > 0 {
-        powers.push(a.clone());
-    }
-    while powers.len() < s.div_ceil(2) {
-        let last = powers.last().expect("A");
-        let next = if symmetric {
-            symmetric_product(last, a)
-        } else {
-            product(last, a)
-        };
-        powers.push(next);
-    }
+    let powers = matrix_powers(a, s.div_ceil(2), symmetric);
     (1..=s)
         .map(|k| {
             let (low, high) = (k / 2, k - k / 2);
@@ -871,6 +851,26 @@ pub fn moments_of_matrix(a: &DMatrix<f64>, s: usize) -> Vec<f64> {
             trace / n
         })
         .collect()
+}
+
+/// `A, A², …, A^top` by repeated products (none for `top = 0`). The powers of a symmetric
+/// matrix are symmetric, and then each product computes one triangle of them
+/// ([`symmetric_product`]), half the work.
+pub(crate) fn matrix_powers(a: &DMatrix<f64>, top: usize, symmetric: bool) -> Vec<DMatrix<f64>> {
+    let mut powers: Vec<DMatrix<f64>> = Vec::with_capacity(top);
+    if top > 0 {
+        powers.push(a.clone());
+    }
+    while powers.len() < top {
+        let last = powers.last().expect("A");
+        let next = if symmetric {
+            symmetric_product(last, a)
+        } else {
+            product(last, a)
+        };
+        powers.push(next);
+    }
+    powers
 }
 
 /// `tr(PQ) = Σ_ij P_ij Q_ji` for square matrices of one size, without the product.
