@@ -10,6 +10,8 @@ use nalgebra::{DMatrix, DVector, Dyn};
 
 use crate::model::error::SpectrumError;
 
+mod tridiagonal;
+
 /// The eigendecomposition of a symmetric matrix, eigenvalues **ascending** with their
 /// eigenvectors as the matching columns.
 ///
@@ -398,12 +400,14 @@ impl EigenWorkspace {
     }
 
     /// LAPACK's divide and conquer on a copy of `a` (eigenvalues ascending) into `out`,
-    /// its last step on up to `threads` of rayon's threads ([`lapack_threads`]); if LAPACK
-    /// reports a failure (`false`), faer decomposes instead. The steps are `dsyevd`'s
-    /// (`dsytrd`, `dstedc`, then `Q` applied to the tridiagonal eigenvectors) except the
-    /// last: `dsyevd` applies `Q` through `dormtr` in blocks of 32 reflectors on
-    /// OpenBLAS's threads, here it is applied in blocks of [`BACK_BLOCK`] reflectors to
-    /// blocks of [`COLUMN_BLOCK`] eigenvectors, each block a task.
+    /// its last two steps on up to `threads` of rayon's threads ([`lapack_threads`]); if
+    /// LAPACK reports a failure (`false`), faer decomposes instead. The steps are
+    /// `dsyevd`'s (`dsytrd`, `dstedc`, then `Q` applied to the tridiagonal eigenvectors):
+    /// `dstedc`'s top level runs its two halves and its last merge as tasks
+    /// ([`tridiagonal`], the same bits), and where `dsyevd` applies `Q` through `dormtr`
+    /// in blocks of 32 reflectors on OpenBLAS's threads, here it is applied in blocks of
+    /// [`BACK_BLOCK`] reflectors to blocks of [`COLUMN_BLOCK`] eigenvectors, each block a
+    /// task.
     fn lapack(&mut self, a: &DMatrix<f64>, threads: usize, out: &mut Spectrum) -> bool {
         let n = self.n;
         if n < 2 {
@@ -505,6 +509,8 @@ struct LapackScratch {
     /// every block of eigenvectors (`COLUMN_BLOCK × BACK_BLOCK` each).
     factors: Vec<f64>,
     block_work: Vec<f64>,
+    /// `dstedc`'s top level on rayon's threads ([`tridiagonal`]).
+    top: tridiagonal::TopLevel,
 }
 
 impl LapackScratch {
@@ -523,6 +529,7 @@ impl LapackScratch {
             tridiagonal_iwork: Vec::new(),
             factors: vec![0.0; (n - 1).div_ceil(BACK_BLOCK) * BACK_BLOCK * BACK_BLOCK],
             block_work: vec![0.0; n.div_ceil(COLUMN_BLOCK) * COLUMN_BLOCK * BACK_BLOCK],
+            top: tridiagonal::TopLevel::default(),
         };
         let (mut work, mut iwork, mut info) = ([0.0f64], [0i32], 0);
         let mut z = [0.0f64];
@@ -563,7 +570,8 @@ impl LapackScratch {
         Some(s)
     }
 
-    /// `A = Q T Qᵀ` (`dsytrd`), `T = Z Λ Zᵀ` (`dstedc`), then `V = Q Z`, with `Q` applied
+    /// `A = Q T Qᵀ` (`dsytrd`), `T = Z Λ Zᵀ` (`dstedc`, its top level on the threads
+    /// when there are two or more: [`tridiagonal`]), then `V = Q Z`, with `Q` applied
     /// from its last block of reflectors to its first (`Q = H_1 ⋯ H_{n−1}`), each block
     /// as `I − W F Wᵀ` (`dlarft`, `dlarfb`) on the rows it touches. OpenBLAS runs on one
     /// thread; the factors `F`, and then the blocks of [`COLUMN_BLOCK`] columns of `Z`,
@@ -600,21 +608,43 @@ impl LapackScratch {
                 &mut info,
             );
             lapack_ok("dsytrd", info)?;
-            lapack::dstedc(
-                b'I',
-                ni,
+        }
+        // With two threads or more, dstedc's own steps with its top level on them: the
+        // same bits ([`tridiagonal`]).
+        let top = if threads >= 2 {
+            self.top.solve(
                 &mut self.diagonal,
                 &mut self.off_diagonal,
                 z.as_mut_slice(),
-                ni,
                 &mut self.tridiagonal_work,
-                lt,
-                &mut self.tridiagonal_iwork,
-                lti,
-                &mut info,
-            );
+                threads,
+            )
+        } else {
+            tridiagonal::Outcome::Declined
+        };
+        match top {
+            tridiagonal::Outcome::Solved => {}
+            tridiagonal::Outcome::Failed => return None,
+            tridiagonal::Outcome::Declined => {
+                // SAFETY: as above; z is n × n.
+                unsafe {
+                    lapack::dstedc(
+                        b'I',
+                        ni,
+                        &mut self.diagonal,
+                        &mut self.off_diagonal,
+                        z.as_mut_slice(),
+                        ni,
+                        &mut self.tridiagonal_work,
+                        lt,
+                        &mut self.tridiagonal_iwork,
+                        lti,
+                        &mut info,
+                    );
+                }
+                lapack_ok("dstedc", info)?;
+            }
         }
-        lapack_ok("dstedc", info)?;
         // Reflector i (0-based) lives in column i of `reduced` below row i + 1 (its unit
         // entry, at row i + 1, is implied) and touches rows i + 1.. of the vectors. The
         // columns of Z are independent of one another, so each block of them takes every
