@@ -7,10 +7,9 @@
 //! update `ρ zzᵀ` (`dlaed1`: deflation in `dlaed2`, the secular equations and the new
 //! eigenvectors in `dlaed3`). On one OpenBLAS thread ([`super::lapack_threads`] says why)
 //! all of it runs on one core: at n = 1000, 47 ms, of which the halves 24 ms and the top
-//! merge 24–26 ms. Here the two halves are two rayon tasks, and the top merge's roots,
-//! eigenvector entries and its two products are shared out in fixed blocks of columns
-//! (or rows): on two threads the halves took 11–14 ms and the merge 12–16 ms
-//! (docs/performance.md, "`dstedc`'s top level on two threads").
+//! merge 24–26 ms. Here the two halves are two rayon tasks, the top merge's roots and
+//! eigenvector entries are shared out in fixed blocks of columns (or rows), and its two
+//! products are two tasks (docs/performance.md, "`dstedc`'s top level on two threads").
 //!
 //! Every step is LAPACK's own routine, or a loop that does `dlaed1`'s and `dlaed3`'s
 //! arithmetic in their order, so `Z` and `Λ` are `dstedc`'s to the bit, on any number of
@@ -66,6 +65,23 @@ unsafe extern "C" {
         info: &mut i32,
     );
     fn dlamrg_(n1: &i32, n2: &i32, a: *const f64, dtrd1: &i32, dtrd2: &i32, index: *mut i32);
+    // As blas-sys declares it; the `blas` crate's wrapper takes `C` as a slice, and the
+    // two products below write disjoint rows of the same columns.
+    fn dgemm_(
+        transa: *const std::ffi::c_char,
+        transb: *const std::ffi::c_char,
+        m: &i32,
+        n: &i32,
+        k: &i32,
+        alpha: &f64,
+        a: *const f64,
+        lda: &i32,
+        b: *const f64,
+        ldb: &i32,
+        beta: &f64,
+        c: *mut f64,
+        ldc: &i32,
+    );
 }
 
 /// `dstedc`'s `SMLSIZ` (`ilaenv(9, …)`): from this size down it calls `dsteqr` instead of
@@ -120,11 +136,13 @@ pub(super) struct TopLevel {
     sorted: Vec<f64>,
 }
 
-/// A pointer to one of the two diagonal blocks of `q`, for the two halves' tasks.
+/// A pointer into `q` for two tasks that write disjoint parts of it: the two halves'
+/// diagonal blocks, or the two products' rows.
 #[derive(Clone, Copy)]
 struct Block(*mut f64);
 // SAFETY: the two halves' blocks of `q` have no element in common, and each task's
-// `dlaed0` touches only its own `m × m` block (leading dimension n).
+// `dlaed0` touches only its own `m × m` block (leading dimension n); the two products
+// write rows n1.. and rows ..n1 of the same columns, and read only `q2` and copies.
 unsafe impl Send for Block {}
 unsafe impl Sync for Block {}
 
@@ -150,10 +168,10 @@ impl TopLevel {
         threads: usize,
     ) -> Outcome {
         let n = d.len();
-        debug_assert!(e.len() + 1 == n && z.len() == n * n && work.len() > 4 * n + n * n);
         if n <= SMALL || i32::try_from(n * n).is_err() || !even_depths(n) {
             return Outcome::Declined;
         }
+        debug_assert!(e.len() + 1 == n && z.len() == n * n && work.len() > 4 * n + n * n);
         // dstedc's ORGNRM = DLANST('M', …); with a NaN it is NaN.
         let norm = d.iter().chain(e.iter()).fold(0.0f64, |m, v| {
             if v.abs() > m || v.is_nan() {
@@ -298,27 +316,26 @@ impl TopLevel {
         let (ni, n1i) = (n as i32, n1 as i32);
         let q = &mut self.q[..n * n];
         // dlaed1's layout of its 4n + n² work: z, dlamda, w, then dlaed2's packed columns.
-        let (z, rest) = work[..4 * n + n * n].split_at_mut(n);
-        let (dlamda, rest) = rest.split_at_mut(n);
-        let (w, q2) = rest.split_at_mut(n);
+        let work = &mut work[..4 * n + n * n];
         // z: the last row of the first half's vectors and the first row of the second's.
         for j in 0..n1 {
-            z[j] = q[j * n + n1 - 1];
+            work[j] = q[j * n + n1 - 1];
         }
         for j in n1..n {
-            z[j] = q[j * n + n1];
+            work[j] = q[j * n + n1];
         }
         let indxq = resized(&mut self.indxq, n);
         for (i, v) in indxq.iter_mut().enumerate() {
             *v = if i < n1 { i + 1 } else { i - n1 + 1 } as i32;
         }
         let iwork = resized(&mut self.merge_iwork, 4 * n);
-        let (indx, rest) = iwork.split_at_mut(n);
-        let (indxc, rest) = rest.split_at_mut(n);
-        let (coltyp, indxp) = rest.split_at_mut(n);
         let (mut k, mut rho, mut info) = (0, rho, 0);
+        // dlaed2 reads INDX(N+1) (before its test J > N), which dlaed1's layout puts at
+        // INDXC(1): the arrays are passed as offsets into one allocation each, as there.
+        let (base, ibase) = (work.as_mut_ptr(), iwork.as_mut_ptr());
         // SAFETY: every array has the length dlaed2 documents (q n × n with leading
-        // dimension n, q2 n² + n ≥ n1² + (n − n1)², the rest n), in dlaed1's layout.
+        // dimension n, q2 n² + n ≥ n1² + (n − n1)², the rest n), in dlaed1's layout, and
+        // every offset is within its allocation (4n + n² and 4n).
         unsafe {
             dlaed2_(
                 &mut k,
@@ -329,20 +346,23 @@ impl TopLevel {
                 &ni,
                 indxq.as_mut_ptr(),
                 &mut rho,
-                z.as_mut_ptr(),
-                dlamda.as_mut_ptr(),
-                w.as_mut_ptr(),
-                q2.as_mut_ptr(),
-                indx.as_mut_ptr(),
-                indxc.as_mut_ptr(),
-                indxp.as_mut_ptr(),
-                coltyp.as_mut_ptr(),
+                base,
+                base.add(n),
+                base.add(2 * n),
+                base.add(3 * n),
+                ibase,
+                ibase.add(n),
+                ibase.add(3 * n),
+                ibase.add(2 * n),
                 &mut info,
             )
         };
         if info != 0 {
             return false;
         }
+        let (dlamda, rest) = work[n..].split_at_mut(n);
+        let (w, q2) = rest.split_at_mut(n);
+        let (indxc, coltyp) = (&iwork[n..2 * n], &iwork[2 * n..3 * n]);
         if k == 0 {
             for (i, v) in indxq.iter_mut().enumerate() {
                 *v = i as i32 + 1;
@@ -498,75 +518,85 @@ impl Secular<'_> {
     }
 
     /// `dlaed3`'s last step: the merged vectors `Q = Q2 · S`, the lower `n − n1` rows from
-    /// the lower packed columns and the upper `n1` rows from the upper ones, in blocks of
-    /// columns. `S` is the secular vectors' rows that each product takes: dlaed3 copies
-    /// the lower product's rows, multiplies, then copies the upper product's rows
-    /// `0..n12`, which the lower product (rows `n1..`, `n12 ≤ n1`) has not written; here
-    /// each block copies both from its own columns first.
+    /// the lower packed columns and the upper `n1` rows from the upper ones, the two
+    /// products as two tasks. Each is the one `dgemm` call `dlaed3` makes, not split into
+    /// blocks of columns: OpenBLAS picks its kernel by the shape (small-matrix kernels on
+    /// some cores), and another kernel may round otherwise. `S` is the secular vectors'
+    /// rows that each product takes: `dlaed3` copies the lower product's rows, multiplies,
+    /// then copies the upper product's rows `0..n12`, which the lower product (rows
+    /// `n1..`, `n12 ≤ n1`) has not written; here both are copied first.
     fn products(&self, q: &mut [f64], n: usize, threads: usize) {
         let (k, n1) = (self.k, self.n1);
         let n2 = n - n1;
         let [c1, c2, c3] = self.ctot;
         let (n12, n23) = (c1 + c2, c2 + c3);
+        let mut lower = vec![0.0; n23 * k];
+        let mut upper = vec![0.0; n12 * k];
+        {
+            // Per block of columns, its part of each copy (none where a product has no
+            // inner dimension).
+            fn per_block(v: &mut [f64], rows: usize, k: usize) -> Vec<&mut [f64]> {
+                if rows == 0 {
+                    (0..k.div_ceil(COLUMN_BLOCK)).map(|_| &mut [][..]).collect()
+                } else {
+                    v.chunks_mut(COLUMN_BLOCK * rows).collect()
+                }
+            }
+            let mut blocks: Vec<_> = per_block(&mut lower, n23, k)
+                .into_iter()
+                .zip(per_block(&mut upper, n12, k))
+                .zip(q[..k * n].chunks(COLUMN_BLOCK * n))
+                .map(|((lower, upper), c)| (lower, upper, c))
+                .collect();
+            for_each_task(&mut blocks, threads, |(lower, upper, c)| {
+                for (j, col) in c.chunks(n).enumerate() {
+                    lower[j * n23..(j + 1) * n23].copy_from_slice(&col[c1..c1 + n23]);
+                    upper[j * n12..(j + 1) * n12].copy_from_slice(&col[..n12]);
+                }
+            });
+        }
         let q2 = self.q2;
-        let q2_lower = &q2[n1 * n12..];
-        let mut blocks: Vec<&mut [f64]> = q[..k * n].chunks_mut(COLUMN_BLOCK * n).collect();
-        for_each_task(&mut blocks, threads, |c| {
-            let width = c.len() / n;
-            let mut lower = vec![0.0; n23 * width];
-            let mut upper = vec![0.0; n12 * width];
-            for (j, col) in c.chunks(n).enumerate() {
-                lower[j * n23..(j + 1) * n23].copy_from_slice(&col[c1..c1 + n23]);
-                upper[j * n12..(j + 1) * n12].copy_from_slice(&col[..n12]);
+        let out = Block(q.as_mut_ptr());
+        let (ni, ki) = (n as i32, k as i32);
+        // C = A·S into the `rows` rows of q from `first` on, or zeros where A has no columns.
+        let product = |first: usize, rows: usize, a: &[f64], inner: usize, s: &[f64]| {
+            let c = out;
+            if inner == 0 {
+                for j in 0..k {
+                    // SAFETY: rows first..first + rows of column j < k of q (n × n).
+                    unsafe { std::ptr::write_bytes(c.0.add(j * n + first), 0, rows) };
+                }
+                return;
             }
-            // Two products on the same columns (leading dimension n): one after the other.
-            if n23 > 0 {
-                // SAFETY: q2_lower is n2 × n23 (leading dimension n2), `lower` n23 × width,
-                // and `c[n1..]` holds rows n1.. of `width` columns of q.
-                unsafe {
-                    blas::dgemm(
-                        b'N',
-                        b'N',
-                        n2 as i32,
-                        width as i32,
-                        n23 as i32,
-                        1.0,
-                        q2_lower,
-                        n2 as i32,
-                        &lower,
-                        n23 as i32,
-                        0.0,
-                        &mut c[n1..],
-                        n as i32,
-                    )
-                };
-            } else {
-                c.chunks_mut(n).for_each(|col| col[n1..].fill(0.0));
-            }
-            if n12 > 0 {
-                // SAFETY: q2 starts with the n1 × n12 upper columns, `upper` is n12 × width,
-                // and `c` holds `width` columns of q.
-                unsafe {
-                    blas::dgemm(
-                        b'N',
-                        b'N',
-                        n1 as i32,
-                        width as i32,
-                        n12 as i32,
-                        1.0,
-                        q2,
-                        n1 as i32,
-                        &upper,
-                        n12 as i32,
-                        0.0,
-                        c,
-                        n as i32,
-                    )
-                };
-            } else {
-                c.chunks_mut(n).for_each(|col| col[..n1].fill(0.0));
-            }
-        });
+            let (m, l) = (rows as i32, inner as i32);
+            // SAFETY: `a` is rows × inner (leading dimension rows), `s` inner × k, and C
+            // rows first.. of k columns of q (leading dimension n), all in bounds.
+            unsafe {
+                dgemm_(
+                    c"N".as_ptr(),
+                    c"N".as_ptr(),
+                    &m,
+                    &ki,
+                    &l,
+                    &1.0,
+                    a.as_ptr(),
+                    &m,
+                    s.as_ptr(),
+                    &l,
+                    &0.0,
+                    c.0.add(first),
+                    &ni,
+                )
+            };
+        };
+        let lower_product = || product(n1, n2, &q2[n1 * n12..], n23, &lower);
+        let upper_product = || product(0, n1, q2, n12, &upper);
+        if threads >= 2 {
+            rayon::join(lower_product, upper_product);
+        } else {
+            lower_product();
+            upper_product();
+        }
     }
 }
 
