@@ -346,9 +346,7 @@ impl EigenWorkspace {
             return;
         }
         if self.n >= FAER_FROM
-            && let Some(threads) = self.route
-            && rayon::current_thread_index().is_none()
-            && !faer_only()
+            && let Some(threads) = lapack_threads(self.route)
             && self.lapack(a, threads, out)
         {
             return;
@@ -734,8 +732,8 @@ pub(crate) fn single_openblas_thread() {
     openblas_set_num_threads(1);
 }
 
-/// The threads for work that faer would run on `par`, or `None` when faer should run
-/// it: LAPACK from the system OpenBLAS (linked already for Clarabel's PSD cone) takes an
+/// The threads for work that may use `threads` (a [`Parallelism`]'s share of the pool, or
+/// `None` below its size), or `None` when faer should run it: LAPACK from the system OpenBLAS (linked already for Clarabel's PSD cone) takes an
 /// eigendecomposition with eigenvectors, and the product `V diag(h) Vᵀ` after it, when
 /// they may use more than one thread and the call is not made from inside a rayon task
 /// (there it is one of several running side by side, the designer's parallel starts,
@@ -751,13 +749,8 @@ pub(crate) fn single_openblas_thread() {
 /// cores. The work that does gain from the threads is split into fixed blocks of
 /// columns ([`COLUMN_BLOCK`]), each a rayon task of single-threaded BLAS, so the results
 /// do not depend on the thread count.
-fn lapack_threads(par: faer::Par) -> Option<usize> {
-    match par {
-        faer::Par::Rayon(k) if rayon::current_thread_index().is_none() && !faer_only() => {
-            Some(k.get())
-        }
-        _ => None,
-    }
+fn lapack_threads(threads: Option<usize>) -> Option<usize> {
+    threads.filter(|_| rayon::current_thread_index().is_none() && !faer_only())
 }
 
 /// `SPECTRAL_DESIGN_LINALG=faer` keeps every decomposition and product on faer, to compare
@@ -1455,7 +1448,7 @@ pub(crate) fn weighted_outer_into(
 ) {
     let n = v.nrows();
     if n >= FAER_FROM
-        && let Some(threads) = lapack_threads(Parallelism::Auto.par(n))
+        && let Some(threads) = lapack_threads(Parallelism::Auto.threads_from(n, PARALLEL_FROM))
         && weighted_outer_blas(v, h, threads, columns, out).is_some()
     {
         return;

@@ -131,6 +131,10 @@ pub(super) struct TopLevel {
     /// `dlaed1`'s integer work, laid out as `dlaed1` lays it out (`dlaed2` reads one entry
     /// past some of its arrays, into the next): `indx`, `indxc`, `coltyp`, `indxp`.
     merge_iwork: Vec<i32>,
+    /// The rows of the secular vectors that `dlaed3`'s two products take (its `S`), kept:
+    /// at n = 1000 they are 4–8 MB, which fresh would fault their pages in on every call.
+    lower: Vec<f64>,
+    upper: Vec<f64>,
     /// The permutation that sorts the merged values.
     indxq: Vec<i32>,
     sorted: Vec<f64>,
@@ -378,7 +382,8 @@ impl TopLevel {
             indx: indxc,
             q2,
         };
-        if !secular.solve(d, q, n, dlamda, w, threads) {
+        let rows = (&mut self.lower, &mut self.upper);
+        if !secular.solve(d, q, n, dlamda, w, rows, threads) {
             return false;
         }
         // SAFETY: d has n entries, indxq n.
@@ -402,6 +407,7 @@ struct Secular<'a> {
 impl Secular<'_> {
     /// `dlaed3`: the roots of the secular equation into `d[..k]` and the merged
     /// eigenvectors into the first `k` columns of `q` (`n × n`), in parallel blocks.
+    #[allow(clippy::too_many_arguments)]
     fn solve(
         &self,
         d: &mut [f64],
@@ -409,6 +415,7 @@ impl Secular<'_> {
         n: usize,
         dlamda: &mut [f64],
         w: &mut [f64],
+        rows: (&mut Vec<f64>, &mut Vec<f64>),
         threads: usize,
     ) -> bool {
         let k = self.k;
@@ -464,7 +471,7 @@ impl Secular<'_> {
         } else if k > 2 {
             self.vectors(q, n, dlamda, w, threads);
         }
-        self.products(q, n, threads);
+        self.products(q, n, rows, threads);
         true
     }
 
@@ -525,13 +532,19 @@ impl Secular<'_> {
     /// rows that each product takes: `dlaed3` copies the lower product's rows, multiplies,
     /// then copies the upper product's rows `0..n12`, which the lower product (rows
     /// `n1..`, `n12 ≤ n1`) has not written; here both are copied first.
-    fn products(&self, q: &mut [f64], n: usize, threads: usize) {
+    fn products(
+        &self,
+        q: &mut [f64],
+        n: usize,
+        (lower, upper): (&mut Vec<f64>, &mut Vec<f64>),
+        threads: usize,
+    ) {
         let (k, n1) = (self.k, self.n1);
         let n2 = n - n1;
         let [c1, c2, c3] = self.ctot;
         let (n12, n23) = (c1 + c2, c2 + c3);
-        let mut lower = vec![0.0; n23 * k];
-        let mut upper = vec![0.0; n12 * k];
+        let lower = resized(lower, n23 * k);
+        let upper = resized(upper, n12 * k);
         {
             // Per block of columns, its part of each copy (none where a product has no
             // inner dimension).
@@ -542,9 +555,9 @@ impl Secular<'_> {
                     v.chunks_mut(COLUMN_BLOCK * rows).collect()
                 }
             }
-            let mut blocks: Vec<_> = per_block(&mut lower, n23, k)
+            let mut blocks: Vec<_> = per_block(lower, n23, k)
                 .into_iter()
-                .zip(per_block(&mut upper, n12, k))
+                .zip(per_block(upper, n12, k))
                 .zip(q[..k * n].chunks(COLUMN_BLOCK * n))
                 .map(|((lower, upper), c)| (lower, upper, c))
                 .collect();
@@ -589,8 +602,9 @@ impl Secular<'_> {
                 )
             };
         };
-        let lower_product = || product(n1, n2, &q2[n1 * n12..], n23, &lower);
-        let upper_product = || product(0, n1, q2, n12, &upper);
+        let (lower, upper) = (&*lower, &*upper);
+        let lower_product = || product(n1, n2, &q2[n1 * n12..], n23, lower);
+        let upper_product = || product(0, n1, q2, n12, upper);
         if threads >= 2 {
             rayon::join(lower_product, upper_product);
         } else {
